@@ -1,0 +1,213 @@
+"""The view sphere, intrinsics and poses. Every coordinate convention of the workbook lives here.
+
+Conventions (stated once; every other module imports them)
+------------------------------------------------------------
+World frame
+    Right-handed, ``+Z`` up. The scene is centered at the origin and fits in the cube
+    ``[-grid_extent/2, grid_extent/2]^3``; a table top (when present) lies below the objects.
+
+Camera frame (OpenCV)
+    ``+x`` right, ``+y`` down, ``+z`` forward (the optical axis). A camera at elevation ``e`` and
+    azimuth ``a`` (degrees) sits at ``C = radius * (cos e cos a, cos e sin a, sin e)`` and looks
+    at the origin. World to camera: ``X_cam = R @ X_world + t`` with ``t = (0, 0, radius)`` for
+    every view, because every camera looks at the origin from the same distance.
+
+Depth
+    Metric *z-depth*: the ``z`` coordinate of the surface point in the camera frame, not the
+    distance along the ray. Background pixels have depth ``0`` (and mask ``0``).
+
+Pixels
+    Image arrays are ``(H, W)`` = ``(rows v, columns u)``. Pixel ``(v, u)`` covers
+    ``[u, u+1) x [v, v+1)``; its center is ``(u + 0.5, v + 0.5)``. Intrinsics
+    ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]`` with ``f = (W/2) / tan(fov/2)``. In
+    ``torch.nn.functional.grid_sample`` terms this is ``align_corners=False``:
+    ``x_norm = 2 u / W - 1``.
+
+Memory (voxel) frame
+    The memory grid is a cube of side ``grid_extent`` with ``S^3`` voxels, centered at the world
+    origin and axis-aligned with the *reference* camera (the first view of a sequence). Tensors
+    are ``(..., D, H, W)`` = ``(z, y, x)`` of that camera: index ``[k, j, i]`` has its center at
+    camera coordinates ``x = -E/2 + (i + 0.5) E / S``, ``y`` likewise with ``j``, and
+    ``z = radius - E/2 + (k + 0.5) E / S``. So ``D`` runs away from the reference camera,
+    ``H`` runs down its image and ``W`` runs right. Ground truth for a sequence is voxelized in
+    this frame, so that losses and IoU compare like with like.
+
+Moves
+    The 8 actions step to an adjacent view: ``(d_elev, d_azim)`` in ``{-1, 0, 1}^2`` minus
+    ``(0, 0)``, in units of one elevation ring (20 deg) and one azimuth step (20 deg). Azimuth
+    wraps around; elevation is clamped to the sphere, so at the top or bottom ring the elevation
+    part of a move is dropped (a pure elevation move off the sphere stays in place).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+WORLD_UP = np.array([0.0, 0.0, 1.0])
+
+#: The 8 adjacent-view moves as (d_elevation_index, d_azimuth_index).
+ACTIONS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
+ACTION_NAMES = ("up", "down", "left", "right", "up-left", "up-right", "down-left", "down-right")
+
+
+@dataclass(frozen=True)
+class ViewSphere:
+    """The ``len(elevations) x n_azimuths`` grid of views; a view is an index ``e * n_az + a``."""
+
+    elevations: tuple = (20.0, 40.0, 60.0)
+    azimuth_step: float = 20.0
+    radius: float = 2.0
+    fov_deg: float = 30.0
+
+    @classmethod
+    def from_config(cls, data_cfg) -> "ViewSphere":
+        return cls(tuple(data_cfg.elevations), data_cfg.azimuth_step, data_cfg.radius, data_cfg.fov_deg)
+
+    @property
+    def n_elev(self) -> int:
+        return len(self.elevations)
+
+    @property
+    def n_azim(self) -> int:
+        n = 360.0 / self.azimuth_step
+        if abs(n - round(n)) > 1e-9:
+            raise ValueError(f"azimuth step {self.azimuth_step} must divide 360")
+        return int(round(n))
+
+    @property
+    def n_views(self) -> int:
+        return self.n_elev * self.n_azim
+
+    @property
+    def azimuths(self) -> np.ndarray:
+        return np.arange(self.n_azim) * self.azimuth_step
+
+    def view_index(self, e_idx: int, a_idx: int) -> int:
+        return int(e_idx) * self.n_azim + int(a_idx) % self.n_azim
+
+    def view_coords(self, view: int) -> tuple[int, int]:
+        """``(elevation index, azimuth index)`` of a view index."""
+        if not 0 <= int(view) < self.n_views:
+            raise ValueError(f"view index {view} out of range 0..{self.n_views - 1}")
+        return divmod(int(view), self.n_azim)
+
+    def angles(self, view: int) -> tuple[float, float]:
+        """``(elevation, azimuth)`` in degrees."""
+        e, a = self.view_coords(view)
+        return float(self.elevations[e]), float(a * self.azimuth_step)
+
+    def all_angles(self) -> np.ndarray:
+        """``(n_views, 2)`` array of (elevation, azimuth) degrees, in view-index order."""
+        return np.array([self.angles(v) for v in range(self.n_views)])
+
+    def move(self, view: int, action: int) -> int:
+        """The view reached from ``view`` by ``ACTIONS[action]`` (wrap azimuth, clamp elevation)."""
+        if not 0 <= int(action) < len(ACTIONS):
+            raise ValueError(f"action {action} out of range 0..{len(ACTIONS) - 1}")
+        e, a = self.view_coords(view)
+        de, da = ACTIONS[int(action)]
+        e = min(max(e + de, 0), self.n_elev - 1)
+        return self.view_index(e, a + da)
+
+    def neighbors(self, view: int) -> list[int]:
+        """The views reached by the 8 actions (in action order; duplicates at the edges)."""
+        return [self.move(view, k) for k in range(len(ACTIONS))]
+
+    def random_walk(self, rng: np.random.Generator, length: int, start: int | None = None) -> np.ndarray:
+        """A sequence of ``length`` views along random adjacent moves that change the view."""
+        view = int(rng.integers(self.n_views)) if start is None else int(start)
+        out = [view]
+        while len(out) < length:
+            choices = [v for v in self.neighbors(view) if v != view]
+            view = int(choices[rng.integers(len(choices))])
+            out.append(view)
+        return np.array(out, dtype=np.int64)
+
+    def intrinsics(self, image_size: int) -> np.ndarray:
+        return intrinsics(image_size, self.fov_deg)
+
+    def rotation(self, view: int) -> np.ndarray:
+        return rotation_world_to_camera(*self.angles(view))
+
+    def extrinsics(self, view: int) -> np.ndarray:
+        return extrinsics(*self.angles(view), self.radius)
+
+    def camera_center(self, view: int) -> np.ndarray:
+        return camera_center(*self.angles(view), self.radius)
+
+
+def intrinsics(image_size: int, fov_deg: float) -> np.ndarray:
+    """``(3, 3)`` pinhole intrinsics of a square image, principal point at the image center."""
+    f = (image_size / 2.0) / np.tan(np.deg2rad(fov_deg) / 2.0)
+    return np.array([[f, 0.0, image_size / 2.0], [0.0, f, image_size / 2.0], [0.0, 0.0, 1.0]])
+
+
+def camera_center(elev_deg: float, azim_deg: float, radius: float) -> np.ndarray:
+    e, a = np.deg2rad(elev_deg), np.deg2rad(azim_deg)
+    return radius * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+
+
+def rotation_world_to_camera(elev_deg: float, azim_deg: float) -> np.ndarray:
+    """``(3, 3)`` rotation ``R`` with rows = camera x (right), y (down), z (forward) in world."""
+    fwd = -camera_center(elev_deg, azim_deg, 1.0)
+    right = np.cross(fwd, WORLD_UP)
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    return np.stack([right, down, fwd])
+
+
+def extrinsics(elev_deg: float, azim_deg: float, radius: float) -> np.ndarray:
+    """``(4, 4)`` world-to-camera matrix ``[[R, t], [0, 1]]`` with ``t = (0, 0, radius)``."""
+    T = np.eye(4)
+    T[:3, :3] = rotation_world_to_camera(elev_deg, azim_deg)
+    T[:3, 3] = [0.0, 0.0, radius]
+    return T
+
+
+def project(points_world: np.ndarray, K: np.ndarray, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Project ``(N, 3)`` world points: returns pixel coords ``(N, 2)`` as (u, v) and z-depth ``(N,)``."""
+    pts = np.asarray(points_world, dtype=np.float64)
+    cam = pts @ T_wc[:3, :3].T + T_wc[:3, 3]
+    uvw = cam @ K.T
+    return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
+
+
+def voxel_centers(grid_size: int, extent: float) -> np.ndarray:
+    """``(S, S, S, 3)`` centers, indexed ``[k, j, i]``, as (x, y, z) *relative to the grid center*.
+
+    Add ``(0, 0, radius)`` for coordinates in the reference camera frame.
+    """
+    c = (np.arange(grid_size) + 0.5) * (extent / grid_size) - extent / 2.0
+    z, y, x = np.meshgrid(c, c, c, indexing="ij")
+    return np.stack([x, y, z], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Batched torch versions (differentiable in the angles, used by unprojection and noise ablations)
+# ---------------------------------------------------------------------------------------------
+
+def rotation_world_to_camera_torch(elev_deg: torch.Tensor, azim_deg: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3)`` rotations for broadcastable tensors of elevations and azimuths in degrees."""
+    e = torch.deg2rad(torch.as_tensor(elev_deg, dtype=torch.float32))
+    a = torch.deg2rad(torch.as_tensor(azim_deg, dtype=torch.float32))
+    e, a = torch.broadcast_tensors(e, a)
+    ce, se, ca, sa = torch.cos(e), torch.sin(e), torch.cos(a), torch.sin(a)
+    zero = torch.zeros_like(e)
+    fwd = torch.stack([-ce * ca, -ce * sa, -se], dim=-1)
+    # fwd x up, normalized: (-ce*sa, ce*ca, 0) / ce  ->  (-sa, ca, 0)
+    right = torch.stack([-sa, ca, zero], dim=-1)
+    down = torch.linalg.cross(fwd, right, dim=-1)
+    return torch.stack([right, down, fwd], dim=-2)
+
+
+def relative_rotation_torch(ref_angles: torch.Tensor, cur_angles: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3)`` rotation taking reference-camera coordinates to current-camera coordinates.
+
+    ``ref_angles`` and ``cur_angles`` are ``(..., 2)`` (elevation, azimuth) in degrees. Because every
+    camera looks at the origin from the same distance, ``X_cur - t = R_rel (X_ref - t)``.
+    """
+    R_ref = rotation_world_to_camera_torch(ref_angles[..., 0], ref_angles[..., 1])
+    R_cur = rotation_world_to_camera_torch(cur_angles[..., 0], cur_angles[..., 1])
+    return R_cur @ R_ref.transpose(-1, -2)

@@ -1,0 +1,188 @@
+"""Profiles: one source of truth for every size, count and width in the workbook.
+
+A profile is a frozen dataclass composed of one dataclass per concern (data, model, train).
+Three profiles exist:
+
+- ``smoke``: 16^3 grid, 32x32 images, a handful of scenes; each notebook in about a minute.
+- ``cpu``:   32^3 grid, 64x64 images, hundreds of scenes; the default, sized for a 2-core CPU.
+- ``paper``: 64^3 grid, 128x128 images, the layer widths of the paper's supplementary tables;
+  meant for a GPU (it builds and runs a step on the CPU).
+
+The notebooks pick a profile with ``PROFILE = os.environ.get("GARNET_PROFILE", "cpu")`` in their
+``parameters`` cell, so that notebook tests run under ``smoke``. ``config_hash`` names cached
+artifacts: a change of any field gives a new cache key, never a silent reuse.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field, replace
+
+PROFILES = ("smoke", "cpu", "paper")
+ENVIRONMENTS = ("single", "multi")
+SINGLE_CATEGORIES = ("chair", "car", "airplane")
+MULTI_CATEGORIES = ("helmet", "mug", "bowl", "camera")
+CATEGORIES = SINGLE_CATEGORIES + MULTI_CATEGORIES
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """What is rendered and voxelized."""
+
+    image_size: int = 64  # H = W of rendered views
+    grid_size: int = 32  # S: the memory grid and ground truth are S^3
+    n_train: dict = field(default_factory=lambda: {"single": 480, "multi": 320})
+    n_test: dict = field(default_factory=lambda: {"single": 120, "multi": 120})
+    fov_deg: float = 30.0  # full field of view of the pinhole camera
+    radius: float = 2.0  # camera distance from the origin (world units)
+    grid_extent: float = 1.0  # side of the cubic memory grid, centered at the origin
+    elevations: tuple = (20.0, 40.0, 60.0)
+    azimuth_step: float = 20.0  # 18 azimuths 0, 20, ..., 340
+    seq_len: int = 4  # T: views per training sequence
+    shard_size: int = 40  # scenes per cache shard
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Widths of the networks; ``paper`` uses the supplementary tables' widths."""
+
+    gru_channels: int = 16  # paper: 1x1x1 conv to 16 channels, ConvGRU 16 channels
+    unet3d_channels: tuple = (16, 32, 64, 128)  # encoder widths, each a stride-2 4^3 conv
+    unet3d_bottleneck: int = 128
+    depthnet_channels: tuple = (32, 64, 128, 256)  # 2D U-Net encoder widths
+    lstm_hidden: int = 512  # paper: 4096
+    lstm_encoder_channels: tuple = (32, 64, 64, 128, 128, 128, 256)  # paper: 64..512
+    lstm_decoder_channels: tuple = (64, 64, 32, 32, 16, 16, 16)
+    lsm_feature_channels: int = 16  # 2D U-Net features unprojected by LSM (its paper: 32)
+    embed_dim: int = 16  # segmentation embedding (authors: 28)
+    n_classes: int = 4  # per-voxel class logits (helmet, mug, bowl, camera)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimization; bf16 autocast and channels_last_3d where the CPU supports them."""
+
+    batch_size: int = 4
+    iterations: int = 1500
+    lr: float = 1e-3
+    pos_weight: float = 2.0  # positive weight of the occupancy cross-entropy
+    iou_threshold: float = 0.4  # one fixed threshold for every table, as 3D-R2N2 (p >= 0.4)
+    amp: str = "auto"  # "auto": bf16 where supported, "off": fp32
+    channels_last: bool = True
+    log_every: int = 25
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    data: DataConfig
+    model: ModelConfig
+    train: TrainConfig
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def with_overrides(self, **sections) -> "Profile":
+        """``profile.with_overrides(train={"iterations": 10})`` returns a modified copy."""
+        new = {}
+        for key, values in sections.items():
+            if key not in ("data", "model", "train"):
+                raise ValueError(f"unknown config section {key!r}; expected one of data, model, train")
+            current = getattr(self, key)
+            names = {f.name for f in dataclasses.fields(current)}
+            bad = set(values) - names
+            if bad:
+                raise ValueError(f"unknown {key} fields {sorted(bad)}; allowed: {sorted(names)}")
+            new[key] = replace(current, **values)
+        return replace(self, **new)
+
+
+def _smoke() -> Profile:
+    return Profile(
+        name="smoke",
+        data=DataConfig(
+            image_size=32,
+            grid_size=16,
+            n_train={"single": 12, "multi": 12},
+            n_test={"single": 6, "multi": 6},
+            shard_size=6,
+        ),
+        model=ModelConfig(
+            gru_channels=8,
+            unet3d_channels=(8, 16),
+            unet3d_bottleneck=16,
+            depthnet_channels=(8, 16, 32),
+            lstm_hidden=64,
+            lstm_encoder_channels=(8, 16, 16, 32),
+            lstm_decoder_channels=(16, 16, 8, 8),
+            lsm_feature_channels=8,
+            embed_dim=8,
+        ),
+        train=TrainConfig(batch_size=2, iterations=6, log_every=2),
+    )
+
+
+def _cpu() -> Profile:
+    return Profile(name="cpu", data=DataConfig(), model=ModelConfig(), train=TrainConfig())
+
+
+def _paper() -> Profile:
+    return Profile(
+        name="paper",
+        data=DataConfig(
+            image_size=128,
+            grid_size=64,
+            n_train={"single": 2000, "multi": 232},  # the paper: 332 two-object scenes, 70% train
+            n_test={"single": 400, "multi": 100},
+            shard_size=20,
+        ),
+        model=ModelConfig(
+            gru_channels=16,
+            unet3d_channels=(16, 32, 64, 128, 256),
+            unet3d_bottleneck=256,
+            depthnet_channels=(64, 128, 256, 512, 512, 512, 512),
+            lstm_hidden=4096,
+            lstm_encoder_channels=(64, 128, 128, 256, 256, 256, 512),
+            lstm_decoder_channels=(128, 128, 64, 64, 32, 32, 32),
+            lsm_feature_channels=32,
+            embed_dim=28,
+        ),
+        train=TrainConfig(batch_size=4, iterations=10000, lr=2e-4),
+    )
+
+
+_BUILDERS = {"smoke": _smoke, "cpu": _cpu, "paper": _paper}
+
+
+def get_profile(name: str | None = None) -> Profile:
+    """Return a profile by name; ``None`` reads ``GARNET_PROFILE`` (default ``cpu``)."""
+    if name is None:
+        name = os.environ.get("GARNET_PROFILE", "cpu")
+    if name not in _BUILDERS:
+        raise ValueError(f"unknown profile {name!r}; allowed profiles: {', '.join(PROFILES)}")
+    profile = _BUILDERS[name]()
+    check_grid_size(profile.data.grid_size, len(profile.model.unet3d_channels))
+    return profile
+
+
+def check_grid_size(grid_size: int, n_down: int) -> None:
+    """The 3D U-Net halves the grid ``n_down`` times: S must be divisible by 2**n_down."""
+    if not isinstance(grid_size, int) or grid_size < 8 or grid_size % (2 ** n_down):
+        allowed = [s for s in (16, 32, 48, 64, 96, 128) if s % (2 ** n_down) == 0]
+        raise ValueError(
+            f"grid size {grid_size!r} cannot be halved {n_down} times by the 3D U-Net; "
+            f"use a multiple of {2 ** n_down}, e.g. one of {allowed}"
+        )
+
+
+def config_hash(*parts) -> str:
+    """A short stable hash of dataclasses / dicts / strings, for cache keys."""
+    def norm(p):
+        if dataclasses.is_dataclass(p):
+            return dataclasses.asdict(p)
+        return p
+
+    blob = json.dumps([norm(p) for p in parts], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
