@@ -58,6 +58,9 @@ class ModelConfig:
     lsm_feature_channels: int = 16  # 2D U-Net features unprojected by LSM (its paper: 32)
     embed_dim: int = 16  # segmentation embedding (authors: 28)
     n_classes: int = 4  # per-voxel class logits (helmet, mug, bowl, camera)
+    policy_fc: int = 512  # hidden width of the policy's two fc layers (paper: 4096)
+    norm: str = "group"  # norm layers of the 2D/3D U-Nets and encoders: group, batch or none
+    gru_norm: str = "layer"  # ConvGRU pre-activation norm (authors' code: layer norm) or none
 
 
 @dataclass(frozen=True)
@@ -119,6 +122,7 @@ def _smoke() -> Profile:
             lstm_decoder_channels=(16, 16, 8, 8),
             lsm_feature_channels=8,
             embed_dim=8,
+            policy_fc=64,
         ),
         train=TrainConfig(batch_size=2, iterations=6, log_every=2),
     )
@@ -148,6 +152,7 @@ def _paper() -> Profile:
             lstm_decoder_channels=(128, 128, 64, 64, 32, 32, 32),
             lsm_feature_channels=32,
             embed_dim=28,
+            policy_fc=4096,
         ),
         train=TrainConfig(batch_size=4, iterations=10000, lr=2e-4),
     )

@@ -1,0 +1,190 @@
+"""Headless rendering with Open3D's ``RaycastingScene`` (CPU ray casting, no display, no GPU).
+
+Per view we cast one ray through each pixel center, get the first hit's distance, geometry id and
+face normal, and shade RGB ourselves: Lambert from one directional light plus ambient, with cast
+shadows from a second ray cast toward the light. Open3D's Filament ``OffscreenRenderer`` would be
+the obvious choice but needs software Vulkan here and takes 0.4-60 s per frame (see the reference
+notes); ray casting gives the same geometry (depth, masks, ids) exactly and about a thousand times
+faster. ``tests/benchmarks/bench_render.py`` measures both.
+
+Conventions are those of :mod:`garnet_lib.camera`: depth is metric z-depth, 0 on the background.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from .camera import ViewSphere
+
+# Open3D is imported lazily so that a missing system library gives a clear message.
+_O3D = None
+
+
+def o3d():
+    """Import open3d, with a clear error if the Debian libraries it needs are missing."""
+    global _O3D
+    if _O3D is None:
+        try:
+            import open3d
+        except OSError as e:  # pragma: no cover - depends on the machine
+            raise ImportError(
+                f"import open3d failed ({e}); it needs Debian's libusb-1.0-0 and libgomp1: "
+                "run `make env` (or apt-get install libusb-1.0-0 libgomp1)"
+            ) from e
+        _O3D = open3d
+    return _O3D
+
+
+def to_o3d_mesh(mesh):
+    """A trimesh.Trimesh as an ``open3d.t.geometry.TriangleMesh`` (float32 / int32)."""
+    core = o3d().core
+    t = o3d().t.geometry.TriangleMesh()
+    t.vertex.positions = core.Tensor(np.asarray(mesh.vertices, dtype=np.float32))
+    t.triangle.indices = core.Tensor(np.asarray(mesh.faces, dtype=np.int32))
+    return t
+
+
+@dataclass
+class RayScene:
+    """A built ``RaycastingScene`` and the per-geometry colors and instance ids."""
+
+    scene: object
+    colors: np.ndarray  # (G + 1, 3): color of geometry g, last row = background
+    instance: np.ndarray  # (G + 1,) uint8: instance id of geometry g (0 = table/background)
+
+
+def build_ray_scene(scene, background=(0.92, 0.92, 0.92)) -> RayScene:
+    """Add every part of every object (and the table) to one ``RaycastingScene``."""
+    rs = o3d().t.geometry.RaycastingScene()
+    colors, inst = [], []
+    for obj in scene.objects:
+        for part in obj.shape.parts:
+            rs.add_triangles(to_o3d_mesh(part.mesh))
+            colors.append(part.color)
+            inst.append(obj.instance_id)
+    if scene.table is not None:
+        rs.add_triangles(to_o3d_mesh(scene.table.mesh))
+        colors.append(scene.table.color)
+        inst.append(0)
+    colors.append(background)
+    inst.append(0)
+    return RayScene(rs, np.asarray(colors, dtype=np.float32), np.asarray(inst, dtype=np.uint8))
+
+
+def camera_rays(sphere: ViewSphere, views, image_size: int) -> np.ndarray:
+    """``(V, H, W, 6)`` float32 rays (origin, direction) through pixel centers.
+
+    Directions have camera-frame ``z = 1``, so a ray's ``t_hit`` *is* the z-depth of its hit.
+    """
+    K = sphere.intrinsics(image_size)
+    c = np.arange(image_size) + 0.5
+    u, v = np.meshgrid(c, c, indexing="xy")
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    out = np.empty((len(views), image_size, image_size, 6), dtype=np.float32)
+    for i, view in enumerate(views):
+        R = sphere.rotation(view)
+        out[i, ..., :3] = sphere.camera_center(view)
+        out[i, ..., 3:] = d_cam @ R  # R^T d: camera to world
+    return out
+
+
+@dataclass(frozen=True)
+class Light:
+    direction: tuple = (0.45, 0.3, 0.84)  # toward the light, world frame
+    ambient: float = 0.35
+    diffuse: float = 0.65
+    shadows: bool = True
+
+
+def render_views(scene, sphere: ViewSphere, image_size: int, views=None, light: Light = Light(),
+                 ray_scene: RayScene | None = None) -> dict:
+    """Render ``views`` (default: all of the sphere) of ``scene``.
+
+    Returns a dict of arrays, ``V`` views of ``H = W = image_size``:
+      - ``rgb``: (V, H, W, 3) float32 in [0, 1]
+      - ``depth``: (V, H, W) float32 metric z-depth, 0 where no surface was hit
+      - ``mask``: (V, H, W) bool, foreground objects (not the table)
+      - ``instance``: (V, H, W) uint8 instance id per pixel (0: background or table)
+      - ``normal``: (V, H, W, 3) float32 world-frame normals facing the camera (0 on background)
+    """
+    views = list(range(sphere.n_views)) if views is None else [int(v) for v in views]
+    rs = ray_scene or build_ray_scene(scene)
+    core = o3d().core
+    rays = camera_rays(sphere, views, image_size)
+    hit = rs.scene.cast_rays(core.Tensor(rays))
+    t = hit["t_hit"].numpy()
+    gid = hit["geometry_ids"].numpy().astype(np.int64)
+    n = hit["primitive_normals"].numpy()
+    valid = np.isfinite(t)
+    gid = np.where(valid, gid, len(rs.colors) - 1)
+    depth = np.where(valid, t, 0.0).astype(np.float32)
+
+    d = rays[..., 3:]
+    n = np.where((np.sum(n * d, -1, keepdims=True) > 0), -n, n)  # face the camera
+    n = np.where(valid[..., None], n, 0.0)
+    L = np.asarray(light.direction, dtype=np.float32)
+    L = L / np.linalg.norm(L)
+    lambert = np.clip(n @ L, 0.0, 1.0)
+    if light.shadows and valid.any():
+        p = rays[..., :3] + d * depth[..., None]
+        sr = np.concatenate([p[valid] + 1e-3 * n[valid], np.broadcast_to(L, (int(valid.sum()), 3))], -1)
+        occluded = rs.scene.test_occlusions(core.Tensor(sr.astype(np.float32))).numpy()
+        shadow = np.ones_like(depth)
+        shadow[valid] = np.where(occluded, 0.0, 1.0)
+        lambert = lambert * shadow
+    shade = np.where(valid, light.ambient + light.diffuse * lambert, 1.0)
+    rgb = np.clip(rs.colors[gid] * shade[..., None], 0.0, 1.0).astype(np.float32)
+    instance = rs.instance[gid]
+    return {
+        "rgb": rgb,
+        "depth": depth,
+        "mask": instance > 0,
+        "instance": instance,
+        "normal": n.astype(np.float32),
+    }
+
+
+def surface_visibility(scene, sphere: ViewSphere, n_points: int = 2000, seed: int = 0,
+                       ray_scene: RayScene | None = None) -> dict:
+    """How much of each object's surface each view sees.
+
+    Samples ``n_points`` points on each object's surface (area-weighted, on the union's outside:
+    points inside another part of the same object are discarded) and tests, for every view, whether
+    the segment from the camera to the point is free. Returns:
+      - ``visible``: (V, n_objects) fraction visible with everything in the scene
+      - ``visible_alone``: (V, n_objects) fraction visible if the object were alone (self-occlusion only)
+      - ``points_visible``: list over objects of (V, N) bool, per sampled point and view
+    The difference of the first two is the share hidden by the *other* objects (and the table).
+    """
+    rng = np.random.default_rng(seed)
+    rs = ray_scene or build_ray_scene(scene)
+    core = o3d().core
+    V = sphere.n_views
+    centers = np.stack([sphere.camera_center(v) for v in range(V)])
+    vis = np.zeros((V, scene.n_objects))
+    alone = np.zeros((V, scene.n_objects))
+    per_point = []
+    for k, obj in enumerate(scene.objects):
+        merged = trimesh.util.concatenate([p.mesh for p in obj.shape.parts])
+        pts, fidx = trimesh.sample.sample_surface(merged, n_points * 2, seed=int(rng.integers(2**31)))
+        normals = merged.face_normals[fidx]
+        own = build_ray_scene(type(scene)(scene.kind, [obj], None))
+        # keep points on the outside of the union of parts
+        occ = np.zeros(len(pts), bool)
+        for part in obj.shape.parts:
+            single = o3d().t.geometry.RaycastingScene()
+            single.add_triangles(to_o3d_mesh(part.mesh))
+            occ |= single.compute_occupancy(core.Tensor((pts + 1e-3 * normals).astype(np.float32))).numpy() > 0
+        pts = pts[~occ][:n_points]
+        for which, target in ((rs, vis), (own, alone)):
+            d = pts[None] - centers[:, None]  # (V, N, 3) camera -> point
+            rays = np.concatenate([np.broadcast_to(centers[:, None], d.shape), d], -1).reshape(-1, 6)
+            hit = which.scene.cast_rays(core.Tensor(rays.astype(np.float32)), nthreads=0)
+            t = hit["t_hit"].numpy().reshape(V, -1)
+            seen = t > 1.0 - 2e-3 / np.linalg.norm(d, axis=-1)
+            target[:, k] = seen.mean(1)
+            if which is rs:
+                per_point.append(seen)
+    return {"visible": vis, "visible_alone": alone, "points_visible": per_point}
