@@ -10,10 +10,12 @@ Scene kinds
     One object of ``chair``, ``car`` or ``airplane``, rotated uniformly about the vertical axis,
     largest side 0.75-0.9 of the memory grid, standing on the table top.
 ``multi``
-    Two objects of ``helmet``, ``mug``, ``bowl``, ``camera`` of similar size (largest side 0.30-0.36)
+    Two objects of ``helmet``, ``mug``, ``bowl``, ``camera`` of similar size (largest side 0.40-0.46)
     whose centroids lie 0.25-0.35 from the origin on a line through the origin, on opposite sides,
     the whole arrangement rotated uniformly in [-90, 90] degrees about the vertical axis (the
-    paper's protocol). Seen along that line, one object hides the other.
+    paper's protocol). Seen along that line, one object hides the other. If the two footprints
+    would overlap, both are pushed apart along the line (0.01 at a time) until a gap of 0.02 is left;
+    the fit to the grid below then scales the pair down as a whole.
 
 Every scene is scaled about the origin, if needed, so that all objects fit inside the memory grid
 (``|x|, |y|, |z| <= 0.47`` for a grid of extent 1), so ground truth is never cut off.
@@ -125,20 +127,22 @@ def make_scene(kind: str, rng: np.random.Generator, extent: float = 1.0, categor
         table_z = bottom
     else:
         picks = [cats[rng.integers(len(cats))] for _ in range(2)]
-        base = float(rng.uniform(0.30, 0.36)) * extent
+        base = float(rng.uniform(0.40, 0.46)) * extent
         dists = rng.uniform(0.25, 0.35, size=2) * extent
         theta = float(rng.uniform(-90, 90))
         u = np.array([np.cos(np.deg2rad(theta)), np.sin(np.deg2rad(theta))])
         table_z = -0.2 * extent
-        objects, sizes, yaws = [], [], []
-        for i, cat in enumerate(picks):
-            shape = make_shape(cat, rng)
-            size = base * float(rng.uniform(0.92, 1.08))  # similar sizes
-            yaw = float(rng.uniform(0, 360))
-            xy = dists[i] * u * (1 if i == 0 else -1)
-            objects.append(SceneObject(_place(shape, size, yaw, xy, table_z), cat, i + 1))
-            sizes.append(size)
-            yaws.append(yaw)
+        shapes = [make_shape(cat, rng) for cat in picks]
+        sizes = [base * float(rng.uniform(0.92, 1.08)) for _ in picks]  # similar sizes
+        yaws = [float(rng.uniform(0, 360)) for _ in picks]
+        while True:  # push the pair apart along the line until their footprints do not overlap
+            objects = [SceneObject(_place(shapes[i], sizes[i], yaws[i], dists[i] * u * (1 if i == 0 else -1), table_z),
+                                   picks[i], i + 1) for i in range(2)]
+            b0, b1 = objects[0].shape.bounds(), objects[1].shape.bounds()
+            gap = np.maximum(b0[0, :2] - b1[1, :2], b1[0, :2] - b0[1, :2]).max()
+            if gap >= 0.02 * extent:
+                break
+            dists = dists + 0.01 * extent
         params = {"sizes": sizes, "yaws": yaws, "distances": dists.tolist(), "rotation": theta}
 
     table = _table(rng, table_z) if with_table else None

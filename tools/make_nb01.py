@@ -108,7 +108,8 @@ for env, r in vis.items():
     axes[0].plot(range(1, 5), 100 * r["coverage"], marker="o", label=env)
 hidden = 100 * (vis["multi"]["visible_alone"] - vis["multi"]["visible"])
 print(f"two-object scenes: in {100 * (hidden > 20).mean():.1f}% of (object, view) pairs the other object hides "
-      f"more than 20% of the surface; the most hidden: {hidden.max():.0f}%")
+      f"more than 20% of the surface; in its worst view an object has on average {hidden.max(1).mean():.0f}% "
+      f"of its surface hidden by the other (at most {hidden.max():.0f}%)")
 axes[0].set(xlabel="views along a random walk", ylabel="% of surface seen", title="surface coverage"); axes[0].legend()
 axes[1].hist(hidden.ravel(), bins=25)
 axes[1].set(xlabel="% of an object's surface hidden by the other object", ylabel="(object, view) pairs",
