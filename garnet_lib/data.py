@@ -19,7 +19,8 @@ gives byte-identical arrays. Per scene we store all 54 views and ground truth:
 Cache
 -----
 ``<cache>/data/<profile>-<hash>/<env>/<split>/shard_XXX.npz`` plus a ``manifest.json`` written
-last. The hash covers the data config and the seed. Every file is written to a temporary name and
+last. The hash covers the data config, the seed and the source of the generating modules
+(``generator_version``). Every file is written to a temporary name and
 renamed, and the manifest records each shard's content digest, so a partial or corrupted cache is
 detected on load and regenerated (never silently used), and a failed run overwrites nothing.
 """
@@ -92,8 +93,21 @@ def _worker(args):
     return generate_scene_record(*args)
 
 
+GENERATOR_MODULES = ("shapes.py", "scenes.py", "render.py", "voxels.py", "camera.py")
+
+
+def generator_version() -> str:
+    """A digest of the source of the modules that generate data: a code change is a new cache."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in GENERATOR_MODULES:
+        h.update((Path(__file__).parent / name).read_bytes())
+    return h.hexdigest()[:12]
+
+
 def dataset_dir(profile_name: str, data_cfg: DataConfig, seed: int, root: Path | None = None) -> Path:
-    key = config_hash(data_cfg, {"seed": seed, "format": FORMAT_VERSION})
+    key = config_hash(data_cfg, {"seed": seed, "format": FORMAT_VERSION, "code": generator_version()})
     return Path(root or cache_root()) / "data" / f"{profile_name}-{key}"
 
 
