@@ -1,0 +1,434 @@
+"""Unprojection of RGB, depth and mask into the 7-channel memory tensor, and egomotion warps.
+
+This is the paper's "Unprojection" and "Recurrent memory update" step (Sec. 3.1): every voxel of
+the ``S^3`` memory grid is projected into the current view and filled with the bilinearly
+interpolated RGB, depth and mask found there, so all voxels along one camera ray carry (nearly)
+the same values -- the ray-shaped smear of the paper's Figure 2. Two extra channels are computed
+from geometry alone: a *surface shell* (the thin layer of voxels just behind the observed depth)
+and the *grid depth* (each voxel's own depth along the camera axis). The tensor is then expressed
+in the frame of the first (reference) camera of the sequence.
+
+All conventions (OpenCV camera frame, z-depth, pixel centers at ``+0.5``, the memory grid's
+``(D, H, W) = (z, y, x)`` layout centered ``radius`` in front of the reference camera) are those
+of :mod:`garnet_lib.camera`. Everything here is plain differentiable torch, batched, stateless.
+
+Channels (:data:`CHANNELS`), in order
+-------------------------------------
+``r, g, b``
+    Sampled RGB minus 0.5, so that 0 (what out-of-frustum voxels get) is a neutral grey.
+``depth``
+    ``(d - radius) * m`` where ``m`` is the sampled mask and ``d`` the sampled depth; zero on the
+    background. We sample the premultiplied image ``(depth - radius) * mask`` (bilinear is
+    linear, so this *is* ``(d - radius) * m`` with ``d`` the mask-weighted ("normalized
+    convolution") depth ``d = sample((depth - radius) * mask) / sample(mask) + radius``). Taking
+    ``d`` as the plain bilinear sample of the raw depth instead would mix the background's 0 into
+    ``d`` at silhouettes (half a pixel off the edge ``d`` would be ~1 unit in front of the object).
+``mask``
+    Sampled mask.
+``surface``
+    The shell of voxels directly visible from the camera: inside the mask and with grid z in
+    ``[d, d + thickness)``. Soft (default, differentiable in depth and mask)::
+
+        shell = sigmoid((z - d) / tau) * sigmoid((d + thickness - z) / tau) * m
+
+    with ``tau = sharpness * E / S`` (default ``sharpness = 0.1`` voxel: the window's edges rise
+    from 0.12 to 0.88 within +-0.2 voxel). Hard (``soft=False``): ``1[d <= z < d + thickness] *
+    1[m >= 0.5]``, a binary grid as in the paper. The default ``thickness = 1.5 E / S``: any window
+    at least one voxel long contains a voxel center of each grid column, so the shell has no holes
+    seen from the camera; the extra half voxel absorbs bilinear depth error and the soft edges. It
+    is the same metric thickness as the authors' ~3 voxels at 64^3 when ``S = 32``.
+``grid_depth``
+    ``(z - radius) / (E / 2)``: the voxel's depth along the *current* camera's axis, in ``[-1, 1]``
+    for a camera-frame grid (up to ``sqrt 3`` in magnitude for a rotated one).
+
+Out-of-frustum voxels (behind the camera, or projecting outside the image: ``|u_norm| > 1`` or
+``|v_norm| > 1``) are all zero: they are sampled far outside the image (zero padding) and the grid
+depth is multiplied by the hard in-frustum indicator. Voxels projecting within half a pixel inside
+the image border blend with the zero padding, as bilinear sampling does.
+
+Two ways to the reference frame
+-------------------------------
+``two_step`` (the paper's): :func:`unproject_camera_frame` fills a grid axis-aligned with the
+current camera, then :func:`rotate_to_reference` resamples it trilinearly into the reference grid.
+``fused`` (:func:`unproject_to_reference`): each reference voxel center is mapped straight into
+the current camera (rotation composed with projection) and the images are sampled once. It avoids
+the second interpolation (less blur, exact silhouettes and shell edges) and the intermediate
+7-channel volume (faster); see ``tests/benchmarks/bench_unproject.py``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .camera import relative_rotation_torch, voxel_centers
+
+CHANNELS = ("r", "g", "b", "depth", "mask", "surface", "grid_depth")
+N_CHANNELS = len(CHANNELS)
+METHODS = ("fused", "two_step")
+
+_MASK_EPS = 1e-6
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------------------------
+
+def _shape_str(t) -> str:
+    return "(" + ", ".join(str(s) for s in t.shape) + ")"
+
+
+def _check(t, name: str, expected: str, ndim: int, checks: dict) -> None:
+    """Raise ``ValueError("<name> must be <expected>, got (...)")`` unless ``t`` fits."""
+    if not isinstance(t, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor of shape {expected}, got {type(t).__name__}")
+    if t.dim() != ndim or any(t.shape[d] != v for d, v in checks.items() if v is not None):
+        raise ValueError(f"{name} must be {expected}, got {_shape_str(t)}")
+
+
+def grid_points(grid_size: int, extent: float, dtype=torch.float32, device=None) -> torch.Tensor:
+    """``(S, S, S, 3)`` voxel centers ``[k, j, i] -> (x, y, z)`` relative to the grid center."""
+    return torch.as_tensor(voxel_centers(grid_size, extent), dtype=dtype, device=device)
+
+
+def default_thickness(grid_size: int, extent: float) -> float:
+    """Default shell thickness, ``1.5`` voxel sizes (see the module docstring)."""
+    return 1.5 * extent / grid_size
+
+
+def _focal(image_size: int, fov_deg: float) -> float:
+    return (image_size / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
+
+
+def _project_normalized(X: torch.Tensor, H: int, W: int, fov_deg: float):
+    """Camera-frame points ``(..., 3)`` to grid_sample coordinates ``(..., 2)`` and an in-frustum mask.
+
+    ``u = f X / Z + W/2``, ``u_norm = 2 u / W - 1 = 2 f X / (W Z)`` (align_corners=False), and
+    ``v_norm = 2 f Y / (H Z)``. Square pixels: ``f`` is computed from the width, as
+    :func:`garnet_lib.camera.intrinsics`. Points behind the camera get a clamped ``Z``; they are
+    outside the frustum and every caller multiplies by ``valid``.
+    """
+    f = _focal(W, fov_deg)
+    Z = X[..., 2:3]
+    scale = torch.tensor([2.0 * f / W, 2.0 * f / H], dtype=X.dtype, device=X.device)
+    uv = X[..., :2] * scale / Z.clamp_min(1e-6)
+    valid = (Z[..., 0] > 1e-6) & (uv.abs().amax(-1) <= 1.0)
+    # out-of-frustum points go far outside the image: zero padding then gives exact zeros there
+    uv = uv.masked_fill(~valid[..., None], -2.0)
+    return uv, valid
+
+
+def _image_stack(rgb, depth, mask, radius):
+    """``(N, 5, H, W)`` = [rgb - 0.5, (depth - radius) * mask, mask]; what gets sampled."""
+    return torch.cat([rgb - 0.5, (depth - radius) * mask, mask], dim=1)
+
+
+def _features(samples, Z, valid, radius, grid_size, extent, shell_thickness, soft, sharpness):
+    """Build the 7 channels from sampled images and per-voxel camera depth.
+
+    samples: (N, 5, S, S, S) sampled [rgb-0.5, (depth-radius)*mask, mask]
+    Z: (N, S, S, S) voxel z in the current camera frame; valid: (N, S, S, S) bool in-frustum.
+    Returns (N, 7, S, S, S).
+    """
+    voxel = extent / grid_size
+    th = default_thickness(grid_size, extent) if shell_thickness is None else float(shell_thickness)
+    dm, m = samples[:, 3], samples[:, 4]
+    # mask-normalized depth; where m <= eps the shell is ~0 anyway (it is multiplied by m)
+    d_rel = dm / m.clamp_min(_MASK_EPS)
+    z_rel = Z - radius  # voxel z relative to the grid center, along the current camera axis
+    if soft:
+        inv_tau = 1.0 / (sharpness * voxel)
+        a = z_rel - d_rel
+        shell = torch.sigmoid(a * inv_tau) * torch.sigmoid((th - a) * inv_tau) * m
+    else:
+        a = z_rel - d_rel
+        shell = ((a >= 0) & (a < th) & (m >= 0.5)).to(samples.dtype)  # m = 0 outside the frustum
+    gd = z_rel * (2.0 / extent) * valid.to(samples.dtype)
+    # samples (hence shell, a multiple of m) are exactly 0 outside the frustum: see _project_normalized
+    return torch.cat([samples, shell[:, None], gd[:, None]], dim=1)
+
+
+def _sample_images(images, X, fov_deg):
+    """Sample ``(N, C, H, W)`` images at camera-frame points ``X (N, S, S, S, 3)``.
+
+    Returns samples ``(N, C, S, S, S)`` and the in-frustum mask ``(N, S, S, S)``.
+    """
+    N, C, H, W = images.shape
+    S = X.shape[1]
+    uv, valid = _project_normalized(X, H, W, fov_deg)
+    grid = uv.reshape(N, S, S * S, 2).to(images.dtype)
+    out = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out.reshape(N, C, S, S, S), valid
+
+
+# ---------------------------------------------------------------------------------------------
+# public API
+# ---------------------------------------------------------------------------------------------
+
+def _check_images(rgb, depth, mask):
+    _check(rgb, "rgb", "(B, 3, H, W)", 4, {1: 3})
+    B, _, H, W = rgb.shape
+    _check(depth, "depth", f"(B, 1, H, W) = ({B}, 1, {H}, {W}) like rgb", 4, {0: B, 1: 1, 2: H, 3: W})
+    _check(mask, "mask", f"(B, 1, H, W) = ({B}, 1, {H}, {W}) like rgb", 4, {0: B, 1: 1, 2: H, 3: W})
+    if H != W:
+        raise ValueError(f"images must be square (H == W, as camera.intrinsics), got {H}x{W}")
+
+
+def unproject_camera_frame(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, fov_deg: float,
+                           radius: float, grid_size: int, extent: float, shell_thickness: float | None = None,
+                           soft: bool = True, sharpness: float = 0.1) -> torch.Tensor:
+    """Unproject into a memory grid axis-aligned with the *current* camera.
+
+    Args:
+        rgb: ``(B, 3, H, W)`` in [0, 1]; depth: ``(B, 1, H, W)`` metric z-depth, 0 on background;
+        mask: ``(B, 1, H, W)`` in [0, 1]. ``H == W``.
+        fov_deg, radius: the camera; grid_size ``S`` and extent ``E``: the memory grid.
+        shell_thickness: metric thickness of the surface shell (default ``1.5 E / S``).
+        soft: smooth (differentiable) shell window; ``False`` gives a binary shell.
+        sharpness: width ``tau`` of the soft window's sigmoids, in voxel sizes.
+
+    Returns:
+        ``(B, 7, S, S, S)`` tensor, channels :data:`CHANNELS`, indexed ``[k, j, i]`` = (z, y, x)
+        of the current camera.
+    """
+    _check_images(rgb, depth, mask)
+    dtype, device = rgb.dtype, rgb.device
+    B = rgb.shape[0]
+    S = int(grid_size)
+    X = grid_points(S, extent, dtype, device).clone()
+    X[..., 2] += radius
+    X = X.expand(B, S, S, S, 3)
+    samples, valid = _sample_images(_image_stack(rgb, depth, mask, radius), X, fov_deg)
+    return _features(samples, X[..., 2], valid, radius, S, extent, shell_thickness, soft, sharpness)
+
+
+def rotate_to_reference(volume: torch.Tensor, R_rel: torch.Tensor, extent: float, radius: float | None = None,
+                        mode: str = "bilinear") -> torch.Tensor:
+    """Resample a current-camera-frame volume into the reference camera's grid.
+
+    For each reference voxel center ``p`` (relative to the grid center) its position in the current
+    camera's grid is ``R_rel p`` (``X_cur - t = R_rel (X_ref - t)``, see
+    :func:`garnet_lib.camera.relative_rotation_torch`); the volume is sampled there trilinearly
+    (``mode="bilinear"`` on a 5-D input; ``"nearest"`` for label grids), zeros outside.
+    ``radius`` is accepted for symmetry with the other functions; the rotation is about the grid
+    center, so it is not needed.
+
+    Args:
+        volume: ``(B, C, S, S, S)``; R_rel: ``(B, 3, 3)`` reference-to-current rotation.
+    Returns:
+        ``(B, C, S, S, S)`` in the reference frame.
+    """
+    _check(volume, "volume", "(B, C, S, S, S)", 5, {})
+    B, C, S = volume.shape[0], volume.shape[1], volume.shape[2]
+    if volume.shape[3] != S or volume.shape[4] != S:
+        raise ValueError(f"volume must be a cube (B, C, S, S, S), got {_shape_str(volume)}")
+    _check(R_rel, "R_rel", f"(B, 3, 3) with B = {B}", 3, {0: B, 1: 3, 2: 3})
+    p = grid_points(S, extent, volume.dtype, volume.device)  # (S, S, S, 3) reference
+    q = torch.einsum("bij,kyxj->bkyxi", R_rel.to(volume.dtype), p)  # current frame, rel. center
+    grid = q / (extent / 2.0)  # align_corners=False: center of voxel i <-> 2 (i + .5) / S - 1
+    return F.grid_sample(volume, grid, mode=mode, padding_mode="zeros", align_corners=False)
+
+
+def _angles_check(a, name, B):
+    _check(a, name, f"(B, 2) = ({B}, 2) (elevation, azimuth) in degrees", 2, {0: B, 1: 2})
+
+
+def unproject_to_reference(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, ref_angles: torch.Tensor,
+                           cur_angles: torch.Tensor, fov_deg: float, radius: float, grid_size: int, extent: float,
+                           angle_noise: torch.Tensor | None = None, shell_thickness: float | None = None,
+                           soft: bool = True, sharpness: float = 0.1) -> torch.Tensor:
+    """Fused unprojection: fill the *reference* grid directly with one sampling.
+
+    Each reference voxel center ``p`` is mapped into the current camera, ``X = R_rel p + t``, and
+    projected; the images are sampled there. ``grid_depth`` is the voxel's depth along the current
+    camera's axis, ``(X_z - radius) / (E / 2)``; the shell compares that same ``X_z`` with the
+    sampled depth. Same channels and arguments as :func:`unproject_camera_frame`.
+
+    Args:
+        rgb, depth, mask: ``(B, 3|1|1, H, W)``, as :func:`unproject_camera_frame`.
+        ref_angles, cur_angles: ``(B, 2)`` (elevation, azimuth) in degrees.
+        angle_noise: ``(B, 2)`` degrees added to ``cur_angles`` (egomotion noise), or None.
+    Returns:
+        ``(B, 7, S, S, S)`` in the reference frame.
+    """
+    _check_images(rgb, depth, mask)
+    B = rgb.shape[0]
+    _angles_check(ref_angles, "ref_angles", B)
+    _angles_check(cur_angles, "cur_angles", B)
+    if angle_noise is not None:
+        _angles_check(angle_noise, "angle_noise", B)
+        cur_angles = cur_angles + angle_noise
+    R_rel = relative_rotation_torch(ref_angles, cur_angles)
+    return _fused(rgb, depth, mask, R_rel, fov_deg, radius, grid_size, extent, shell_thickness, soft, sharpness)
+
+
+def _fused(rgb, depth, mask, R_rel, fov_deg, radius, grid_size, extent, shell_thickness, soft, sharpness):
+    dtype, device = rgb.dtype, rgb.device
+    S = int(grid_size)
+    p = grid_points(S, extent, dtype, device)
+    X = torch.einsum("bij,kyxj->bkyxi", R_rel.to(dtype), p)
+    X = X + torch.tensor([0.0, 0.0, radius], dtype=dtype, device=device)
+    samples, valid = _sample_images(_image_stack(rgb, depth, mask, radius), X, fov_deg)
+    return _features(samples, X[..., 2], valid, radius, S, extent, shell_thickness, soft, sharpness)
+
+
+def unproject_sequence(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, angles: torch.Tensor,
+                       fov_deg: float, radius: float, grid_size: int, extent: float, method: str = "fused",
+                       noise: torch.Tensor | None = None, shell_thickness: float | None = None,
+                       soft: bool = True, sharpness: float = 0.1) -> torch.Tensor:
+    """Unproject every view of a sequence into the frame of its first view (vectorized over B*T).
+
+    Args:
+        rgb: ``(B, T, 3, H, W)``; depth, mask: ``(B, T, 1, H, W)``.
+        angles: ``(B, T, 2)`` true (elevation, azimuth) degrees of each view; ``angles[:, 0]`` is the
+            reference.
+        method: ``"fused"`` (:func:`unproject_to_reference`) or ``"two_step"``
+            (:func:`unproject_camera_frame` then :func:`rotate_to_reference`).
+        noise: ``(B, T, 2)`` degrees added to the angles of each view when computing its relative
+            pose to the (un-noised) reference -- the pose the observer *believes*
+            (see :func:`noise_angles`; its first view has zero noise). None: exact egomotion.
+    Returns:
+        ``(B, T, 7, S, S, S)``.
+    """
+    _check(rgb, "rgb", "(B, T, 3, H, W)", 5, {2: 3})
+    B, T, _, H, W = rgb.shape
+    _check(depth, "depth", f"(B, T, 1, H, W) = ({B}, {T}, 1, {H}, {W}) like rgb", 5, {0: B, 1: T, 2: 1, 3: H, 4: W})
+    _check(mask, "mask", f"(B, T, 1, H, W) = ({B}, {T}, 1, {H}, {W}) like rgb", 5, {0: B, 1: T, 2: 1, 3: H, 4: W})
+    _check(angles, "angles", f"(B, T, 2) = ({B}, {T}, 2) (elevation, azimuth) in degrees", 3, {0: B, 1: T, 2: 2})
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    angles = angles.to(rgb.dtype)
+    cur = angles if noise is None else angles + _noise_checked(noise, B, T).to(angles.dtype)
+    ref = angles[:, :1].expand(B, T, 2)
+    R_rel = relative_rotation_torch(ref.reshape(B * T, 2), cur.reshape(B * T, 2)).to(rgb.dtype)
+    flat = lambda x: x.reshape((B * T,) + tuple(x.shape[2:]))  # noqa: E731
+    kw = dict(shell_thickness=shell_thickness, soft=soft, sharpness=sharpness)
+    if method == "fused":
+        out = _fused(flat(rgb), flat(depth), flat(mask), R_rel, fov_deg, radius, grid_size, extent, **kw)
+    else:
+        cam = unproject_camera_frame(flat(rgb), flat(depth), flat(mask), fov_deg, radius, grid_size, extent, **kw)
+        out = rotate_to_reference(cam, R_rel, extent, radius)
+    return out.reshape((B, T) + tuple(out.shape[1:]))
+
+
+def _noise_checked(noise, B, T):
+    _check(noise, "noise", f"(B, T, 2) = ({B}, {T}, 2) degrees", 3, {0: B, 1: T, 2: 2})
+    return noise
+
+
+def noise_angles(rng, B: int, T: int, sigma_deg: float, mode: str = "independent") -> torch.Tensor:
+    """``(B, T, 2)`` float32 egomotion perturbations in degrees (elevation, azimuth).
+
+    The first view has zero noise (it defines the memory frame). ``independent``: each later view
+    gets iid ``N(0, sigma_deg^2)`` per angle; ``accumulating``: a random walk, the cumulative sum
+    of such steps (error that grows with the sequence, as integrated odometry).
+
+    ``rng`` is a ``numpy.random.Generator``, a ``torch.Generator`` or an int seed.
+    """
+    if mode not in ("independent", "accumulating"):
+        raise ValueError(f"mode must be 'independent' or 'accumulating', got {mode!r}")
+    if isinstance(rng, torch.Generator):
+        steps = torch.randn(B, T - 1, 2, generator=rng, dtype=torch.float64).numpy()
+    else:
+        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        steps = gen.standard_normal((B, T - 1, 2))
+    steps = steps * float(sigma_deg)
+    if mode == "accumulating":
+        steps = np.cumsum(steps, axis=1)
+    out = np.concatenate([np.zeros((B, 1, 2)), steps], axis=1)
+    return torch.as_tensor(out, dtype=torch.float32)
+
+
+def project_volume_to_image(volume: torch.Tensor, depth: torch.Tensor, ref_angles: torch.Tensor,
+                            cur_angles: torch.Tensor, fov_deg: float, radius: float, extent: float) -> torch.Tensor:
+    """Read a reference-frame volume back into a view, at the view's observed surface.
+
+    Each pixel's 3D surface point ``X = depth * K^-1 (u + .5, v + .5, 1)`` (current camera) is
+    mapped to the reference grid, ``p = R_rel^T (X - t)``, and the volume is sampled there
+    trilinearly. Pixels with ``depth == 0`` (background) read 0. The inverse of unprojection on the
+    observed surface: ``project_volume_to_image(unproject(...))[:, :3] + 0.5`` reproduces the RGB
+    inside the mask up to interpolation.
+
+    Args:
+        volume: ``(B, C, S, S, S)`` reference frame; depth: ``(B, 1, H, W)``; angles ``(B, 2)``.
+    Returns:
+        ``(B, C, H, W)``.
+    """
+    _check(volume, "volume", "(B, C, S, S, S)", 5, {})
+    B = volume.shape[0]
+    _check(depth, "depth", f"(B, 1, H, W) with B = {B}", 4, {0: B, 1: 1})
+    _angles_check(ref_angles, "ref_angles", B)
+    _angles_check(cur_angles, "cur_angles", B)
+    H, W = depth.shape[2:]
+    dtype, device = volume.dtype, volume.device
+    f = _focal(W, fov_deg)
+    u = (torch.arange(W, dtype=dtype, device=device) + 0.5 - W / 2.0) / f
+    v = (torch.arange(H, dtype=dtype, device=device) + 0.5 - H / 2.0) / f
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    ray = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1)  # (H, W, 3), z = 1
+    d = depth[:, 0].to(dtype)
+    X = ray[None] * d[..., None]  # (B, H, W, 3)
+    X = X - torch.tensor([0.0, 0.0, radius], dtype=dtype, device=device)
+    R_rel = relative_rotation_torch(ref_angles, cur_angles).to(dtype)
+    p = torch.einsum("bji,bhwj->bhwi", R_rel, X)  # R_rel^T (X - t)
+    grid = (p / (extent / 2.0))[:, None]  # (B, 1, H, W, 3)
+    out = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[:, :, 0]
+    return out * (d > 0)[:, None].to(dtype)
+
+
+# ---------------------------------------------------------------------------------------------
+# An analytic scene (for tests, benchmarks and the walkthrough): a textured sphere
+# ---------------------------------------------------------------------------------------------
+
+def sphere_texture(points_world: np.ndarray) -> np.ndarray:
+    """Smooth RGB in [0.1, 0.9] of world points ``(..., 3)``: a fixed pattern painted on space."""
+    p = np.asarray(points_world, dtype=np.float64)
+    phase = np.array([0.0, 2.0, 4.0])
+    return 0.5 + 0.4 * np.sin(6.0 * p[..., [0, 1, 2]] + 3.0 * p[..., [1, 2, 0]] + phase)
+
+
+def sphere_ray_hits(points_cam: np.ndarray, rotation: np.ndarray, center, r: float, radius: float):
+    """Exact first hit of camera rays through ``points_cam (..., 3)`` with a sphere.
+
+    ``rotation`` is the camera's world-to-camera ``R``; the sphere has world ``center`` and radius
+    ``r``. Returns ``(depth, hit, rgb)``: z-depth ``(...)`` (0 where missed), bool ``(...)``,
+    ``(..., 3)`` texture color (0 where missed).
+    """
+    R = np.asarray(rotation, dtype=np.float64)
+    c_cam = R @ np.asarray(center, dtype=np.float64) + np.array([0.0, 0.0, radius])
+    P = np.asarray(points_cam, dtype=np.float64)
+    d = P / P[..., 2:3]  # z = 1, so the ray parameter is the z-depth
+    dd = np.sum(d * d, -1)
+    dc = d @ c_cam
+    disc = dc ** 2 - dd * (c_cam @ c_cam - r * r)
+    hit = disc > 0
+    s = np.where(hit, (dc - np.sqrt(np.maximum(disc, 0.0))) / dd, 0.0)
+    hit &= s > 0
+    s = np.where(hit, s, 0.0)
+    X_world = (d * s[..., None] - np.array([0.0, 0.0, radius])) @ R  # R^T (X - t)
+    rgb = np.where(hit[..., None], sphere_texture(X_world), 0.0)
+    return s, hit, rgb
+
+
+def analytic_sphere_views(angles, image_size: int, fov_deg: float, radius: float, center=(0.0, 0.0, 0.0),
+                          r: float = 0.3) -> dict:
+    """Exact views of a textured sphere from cameras at ``angles (V, 2)`` (elevation, azimuth) deg.
+
+    Returns float32 numpy ``rgb (V, 3, H, W)``, ``depth (V, 1, H, W)`` z-depth (0 on background),
+    ``mask (V, 1, H, W)`` in {0, 1}; pixel rays through pixel centers, as the renderer.
+    """
+    from .camera import rotation_world_to_camera
+
+    f = _focal(image_size, fov_deg)
+    c = (np.arange(image_size) + 0.5 - image_size / 2.0) / f
+    v, u = np.meshgrid(c, c, indexing="ij")
+    P = np.stack([u, v, np.ones_like(u)], -1)
+    out = {"rgb": [], "depth": [], "mask": []}
+    for e, a in np.asarray(angles, dtype=np.float64):
+        s, hit, rgb = sphere_ray_hits(P, rotation_world_to_camera(e, a), center, r, radius)
+        out["rgb"].append(rgb.transpose(2, 0, 1))
+        out["depth"].append(s[None])
+        out["mask"].append(hit[None].astype(np.float64))
+    return {k: np.stack(vs).astype(np.float32) for k, vs in out.items()}
