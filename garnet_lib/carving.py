@@ -1,0 +1,112 @@
+"""Learning-free space carving from depth maps: the no-learning baseline of Table 1.
+
+Every voxel of the reference (first-view) memory grid is projected into each view (the
+conventions of :mod:`garnet_lib.camera`: ``X_cur - t = R_rel (X_ref - t)``, ``t = (0, 0, radius)``,
+pinhole ``K`` with ``f = (W/2) / tan(fov/2)``; a voxel center reads the pixel its projection
+falls in, ``floor(u), floor(v)``). A view *frees* (carves) a voxel when the voxel center lies
+inside the view's frustum (``0 <= u < W``, ``0 <= v < H``, ``z > 0``) and
+
+- the pixel is background (depth ``0``: the ray hits nothing): the whole ray is free;
+- the pixel sees the table or another non-object surface (mask ``0``, depth ``d > 0``): free in
+  front of it, ``z < d - margin`` (``carve_behind_table=True`` frees the whole ray: objects stand
+  on the table, so nothing of interest lies behind it; off by default);
+- the pixel sees an object (mask ``1``, depth ``d``): free in front of it, ``z < d - margin``.
+
+Voxels behind an observed surface stay "occupied / unknown". **A voxel outside every frustum so
+far stays unknown and counts as occupied** (``unseen="occupied"``, the conservative visual-hull
+convention under which carving never removes an occupied voxel; ``unseen="free"`` is the
+alternative). The occupancy after ``t`` views is "not carved by any of views ``1..t``", so it can
+only shrink with more views. Outputs are hard 0/1 probabilities, so any threshold in (0, 1]
+gives the same IoU.
+
+``margin`` defaults to half a voxel side: a tolerance against the depth of the pixel center's
+ray differing from the depth at the voxel center's own ray.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .camera import relative_rotation_torch, voxel_centers
+
+
+def reference_voxel_centers(grid_size: int, extent: float, device=None) -> torch.Tensor:
+    """``(S^3, 3)`` voxel centers relative to the grid center, in ``[k, j, i]`` order, float32."""
+    return torch.as_tensor(voxel_centers(grid_size, extent).reshape(-1, 3), dtype=torch.float32, device=device)
+
+
+def carve_views(depth: torch.Tensor, mask: torch.Tensor, angles: torch.Tensor, data_cfg,
+                margin: float | None = None, carve_behind_table: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-view carving of the first view's grid.
+
+    ``depth``, ``mask`` ``(B, T, 1, H, W)``, ``angles`` ``(B, T, 2)`` degrees. Returns ``free`` and
+    ``seen``, both ``(B, T, S^3)`` bool: view ``t`` frees the voxel / has the voxel in its frustum.
+    """
+    B, T, _, H, W = depth.shape
+    if H != W:
+        raise ValueError(f"square images expected, got {H}x{W}")
+    S, E, r = int(data_cfg.grid_size), float(data_cfg.grid_extent), float(data_cfg.radius)
+    margin = 0.5 * E / S if margin is None else float(margin)
+    dev = depth.device
+    f = (W / 2.0) / math.tan(math.radians(float(data_cfg.fov_deg)) / 2.0)
+    pts = reference_voxel_centers(S, E, dev)  # (N, 3) relative to the grid center
+    ang = angles.to(dev, torch.float32)
+    R = relative_rotation_torch(ang[:, :1].expand(B, T, 2), ang).to(dev)  # (B, T, 3, 3) ref -> cur
+    cam = torch.einsum("btij,nj->btni", R, pts)  # (B, T, N, 3)
+    x, y, z = cam[..., 0], cam[..., 1], cam[..., 2] + r
+    zs = z.clamp(min=1e-6)
+    u = f * x / zs + W / 2.0
+    v = f * y / zs + H / 2.0
+    seen = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    col = u.floor().clamp(0, W - 1).long()
+    row = v.floor().clamp(0, H - 1).long()
+    flat = (row * W + col)  # (B, T, N)
+    d = depth.reshape(B, T, H * W).float().gather(2, flat)
+    m = mask.reshape(B, T, H * W).float().gather(2, flat) > 0.5
+    background = d <= 0
+    in_front = z < d - margin
+    if carve_behind_table:
+        free = background | (~m) | in_front
+    else:
+        free = background | in_front
+    return free & seen, seen
+
+
+def carve_sequence(batch: dict, data_cfg, margin: float | None = None, unseen: str = "occupied",
+                   carve_behind_table: bool = False) -> torch.Tensor:
+    """Occupancy after each view ``(B, T, 1, S, S, S)`` (float 0/1) in the first view's frame.
+
+    Uses ``batch["depth"]``, ``batch["mask"]`` (``(B, T, 1, H, W)``) and ``batch["angles"]``
+    (``(B, T, 2)``). Occupied after ``t`` views = not carved by views ``1..t``; voxels no view so
+    far has seen are occupied (``unseen="occupied"``) or free (``unseen="free"``).
+    """
+    if unseen not in ("occupied", "free"):
+        raise ValueError(f"unseen must be 'occupied' or 'free', got {unseen!r}")
+    free, seen = carve_views(batch["depth"], batch["mask"], batch["angles"], data_cfg, margin, carve_behind_table)
+    carved = torch.cummax(free.to(torch.uint8), dim=1).values.bool()
+    occ = ~carved
+    if unseen == "free":
+        ever_seen = torch.cummax(seen.to(torch.uint8), dim=1).values.bool()
+        occ = occ & ever_seen
+    B, T = occ.shape[:2]
+    S = int(data_cfg.grid_size)
+    return occ.float().reshape(B, T, 1, S, S, S)
+
+
+class SpaceCarving(torch.nn.Module):
+    """:func:`carve_sequence` as a parameter-free model for :func:`garnet_lib.metrics.evaluate`.
+
+    Returns ``{"occupancy_probs": ...}`` in the reference frame.
+    """
+
+    output_frame = "reference"
+
+    def __init__(self, data_cfg, margin: float | None = None, unseen: str = "occupied",
+                 carve_behind_table: bool = False):
+        super().__init__()
+        self.data_cfg, self.margin, self.unseen, self.carve_behind_table = data_cfg, margin, unseen, carve_behind_table
+
+    def forward(self, batch: dict) -> dict:
+        return {"occupancy_probs": carve_sequence(batch, self.data_cfg, self.margin, self.unseen,
+                                                  self.carve_behind_table)}

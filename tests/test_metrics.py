@@ -1,0 +1,272 @@
+"""IoU, evaluation, Table 1 and space carving (analytic sphere scenes with exact depth maps)."""
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from garnet_lib.camera import ViewSphere, voxel_centers
+from garnet_lib.carving import SpaceCarving, carve_sequence
+from garnet_lib.config import CATEGORIES, get_profile
+from garnet_lib.data import ViewSequenceDataset, collate
+from garnet_lib.metrics import (area_under_curve, evaluate, iou, mean_per_view, paper_table1, paper_tables_path,
+                                per_category, per_view_iou, save_results_csv, summary_rows, table1_rows)
+
+# ---------------------------------------------------------------------------------------------
+# Analytic scenes: a sphere (optionally above a table plane), exact z-depth from camera.py
+# ---------------------------------------------------------------------------------------------
+
+
+def ray_dirs_world(sphere: ViewSphere, view: int, H: int) -> np.ndarray:
+    """(H, W, 3) world directions of pixel-center rays, scaled so that camera z = 1."""
+    f = sphere.intrinsics(H)[0, 0]
+    u, v = np.meshgrid(np.arange(H) + 0.5, np.arange(H) + 0.5)
+    d_cam = np.stack([(u - H / 2) / f, (v - H / 2) / f, np.ones_like(u)], -1)
+    return d_cam @ sphere.rotation(view)  # R^T d
+
+
+def analytic_depth(sphere: ViewSphere, views, H: int, rad: float, table_z: float | None = None):
+    """(V, H, W) z-depth and object mask of a sphere of radius ``rad`` at the origin (+ table plane)."""
+    depths, masks = [], []
+    for view in views:
+        C = sphere.camera_center(view)
+        d = ray_dirs_world(sphere, view, H)
+        a, b, c = (d ** 2).sum(-1), 2 * (d @ C), C @ C - rad ** 2
+        disc = b * b - 4 * a * c
+        t_s = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), np.inf)
+        t_p = np.full((H, H), np.inf)
+        if table_z is not None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (table_z - C[2]) / d[..., 2]
+            t_p = np.where(t > 0, t, np.inf)
+        t = np.minimum(t_s, t_p)  # with z-normalized directions, t is the z-depth
+        depths.append(np.where(np.isfinite(t), t, 0.0))
+        masks.append(np.isfinite(t_s) & (t_s <= t_p))
+    return np.stack(depths).astype(np.float32), np.stack(masks)
+
+
+def sphere_gt(S: int, E: float, rad: float) -> np.ndarray:
+    return np.linalg.norm(voxel_centers(S, E), axis=-1) <= rad
+
+
+def sphere_batch(data_cfg, views, rad=0.3, table_z=None) -> dict:
+    sphere = ViewSphere.from_config(data_cfg)
+    d, m = analytic_depth(sphere, views, data_cfg.image_size, rad, table_z)
+    return {
+        "depth": torch.from_numpy(d)[None, :, None],
+        "mask": torch.from_numpy(m.astype(np.float32))[None, :, None],
+        "angles": torch.tensor(sphere.all_angles()[np.asarray(views)], dtype=torch.float32)[None],
+    }
+
+
+def sphere_arrays(data_cfg, radii, categories) -> dict:
+    """A data.py-style arrays dict of sphere scenes (all 54 views), for evaluate()."""
+    sphere = ViewSphere.from_config(data_cfg)
+    V, H, S = sphere.n_views, data_cfg.image_size, data_cfg.grid_size
+    out = {k: [] for k in ("rgb", "depth", "instance", "labels", "labels_world", "categories")}
+    for rad, cats in zip(radii, categories):
+        d, m = analytic_depth(sphere, range(V), H, rad)
+        gt = sphere_gt(S, data_cfg.grid_extent, rad).astype(np.uint8)  # rotation invariant
+        out["rgb"].append(np.zeros((V, H, H, 3), np.uint8))
+        out["depth"].append(d.astype(np.float16))
+        out["instance"].append(m.astype(np.uint8))
+        out["labels"].append(np.broadcast_to(gt, (V,) + gt.shape).copy())
+        out["labels_world"].append(gt)
+        out["categories"].append(np.array(cats, np.int8))
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return get_profile("cpu").data  # 64x64 images, 32^3 grid
+
+
+# ---------------------------------------------------------------------------------------------
+# IoU
+# ---------------------------------------------------------------------------------------------
+
+
+def test_iou_hand_computed():
+    pred = torch.tensor([[0.1, 0.4, 0.5, 0.39, 0.9, 0.0],
+                         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    target = torch.tensor([[0, 1, 0, 1, 1, 0],
+                           [0, 0, 0, 0, 0, 0],
+                           [1, 0, 0, 0, 0, 0]], dtype=torch.float32)
+    # row 0 at p >= 0.4: pred {1, 2, 4}, target {1, 3, 4}: |inter| = 2, |union| = 4
+    out = iou(pred, target, threshold=0.4)
+    assert out.shape == (3,)
+    assert out[0].item() == pytest.approx(0.5)
+    assert out[1].item() == 1.0  # empty vs empty
+    assert out[2].item() == 0.0
+    # 0.4 itself counts as occupied (p >= threshold): at 0.41 row 0 becomes {2, 4} vs {1, 3, 4}
+    assert iou(pred, target, threshold=0.41)[0].item() == pytest.approx(1 / 4)
+    # booleans are taken as they are; numpy works too
+    assert iou(pred.numpy() >= 0.4, target.numpy(), threshold=0.99)[0].item() == pytest.approx(0.5)
+
+
+def test_iou_matches_sklearn():
+    sk = pytest.importorskip("sklearn.metrics")
+    rng = np.random.default_rng(0)
+    prob = rng.random((5, 1, 6, 6, 6))
+    tgt = (rng.random((5, 1, 6, 6, 6)) < 0.3).astype(np.float32)
+    ours = iou(torch.from_numpy(prob), torch.from_numpy(tgt), 0.4).numpy()
+    ref = [sk.jaccard_score(tgt[b].ravel().astype(int), (prob[b].ravel() >= 0.4).astype(int)) for b in range(5)]
+    np.testing.assert_allclose(ours, ref, rtol=1e-12)
+
+
+def test_per_view_iou_and_summaries():
+    rng = np.random.default_rng(1)
+    tgt = torch.from_numpy((rng.random((3, 1, 4, 4, 4)) < 0.4).astype(np.float32))
+    pred = torch.from_numpy(rng.random((3, 4, 1, 4, 4, 4)))
+    pv = per_view_iou(pred, tgt, 0.4)
+    assert pv.shape == (3, 4)
+    for b in range(3):
+        for t in range(4):
+            assert pv[b, t].item() == pytest.approx(iou(pred[b, t][None], tgt[b][None], 0.4).item())
+    res = {"iou": np.array([[0.2, 0.4], [0.6, 0.8], [1.0, 1.0]]),
+           "categories": np.array([[0, -1], [3, 4], [4, -1]])}
+    np.testing.assert_allclose(mean_per_view(res), [0.6, 0.7333333333])
+    pc = per_category(res)
+    assert set(pc) == {CATEGORIES[0], CATEGORIES[3], CATEGORIES[4]}
+    np.testing.assert_allclose(pc[CATEGORIES[4]], [0.8, 0.9])  # the two-object scene counts for both
+    np.testing.assert_allclose(pc[CATEGORIES[3]], [0.6, 0.8])
+    assert area_under_curve([0.2, 0.4, 0.6, 0.8]) == pytest.approx(0.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Table 1
+# ---------------------------------------------------------------------------------------------
+
+
+def test_paper_table_is_package_data():
+    p = paper_tables_path()
+    assert p.exists() and "garnet_lib" in p.parts and "shared" not in p.parts
+    t1 = paper_table1()
+    np.testing.assert_allclose(t1["single"]["LSM"], [0.63, 0.66, 0.68, 0.69])
+    np.testing.assert_allclose(t1["multi"]["ours+learnt depth"], [0.45, 0.56, 0.60, 0.62])
+    assert "ours+learnt depth" not in t1["single"]
+
+
+def test_table1_rows_and_files(tmp_path):
+    ours = {"single": {"grnn": np.array([0.5, 0.6, 0.7, 0.8]), "carving": np.array([0.2, 0.3, 0.4, 0.5])},
+            "multi": {"grnn": {"iou": np.array([[0.4, 0.5, 0.6, 0.7]] * 2)}}}
+    rows = table1_rows(ours, out_dir=tmp_path, name="t1")
+    by = {(r["method"], r["source"]): r for r in rows}
+    assert by[("ours+gt depth", "ours")]["single_view_2"] == pytest.approx(0.6)
+    assert by[("ours+gt depth", "ours")]["single_auc"] == pytest.approx(0.65)
+    assert by[("ours+gt depth", "ours")]["multi_view_4"] == pytest.approx(0.7)
+    assert by[("ours+gt depth", "paper")]["single_view_1"] == pytest.approx(0.55)
+    assert by[("ours+gt depth", "paper")]["multi_auc"] == pytest.approx(np.mean([0.47, 0.58, 0.62, 0.64]))
+    assert math.isnan(by[("space carving (no learning)", "ours")]["multi_view_1"])
+    assert ("space carving (no learning)", "paper") not in by
+    assert math.isnan(by[("ours+learnt depth", "paper")]["single_view_1"])
+    assert [r["method"] for r in rows][:2] == ["1D-LSTM", "LSM"]  # the paper's row order
+    with open(tmp_path / "t1.csv") as f:
+        back = list(csv.DictReader(f))
+    assert len(back) == len(rows) and back[0]["source"] == "paper"
+    md = (tmp_path / "t1.md").read_text()
+    assert "| ours+gt depth | ours | 0.50 | 0.60 | 0.70 | 0.80 | 0.65 | 0.40 |" in md
+    assert "single view-1" in md and "multi AUC" in md
+
+
+# ---------------------------------------------------------------------------------------------
+# Space carving
+# ---------------------------------------------------------------------------------------------
+
+
+def test_carving_sphere_many_views_approaches_sphere(cfg):
+    S, E, rad = cfg.grid_size, cfg.grid_extent, 0.3
+    views = np.arange(54)
+    occ = carve_sequence(sphere_batch(cfg, views, rad), cfg)
+    assert occ.shape == (1, 54, 1, S, S, S)
+    assert set(torch.unique(occ).tolist()) <= {0.0, 1.0}
+    gt = torch.from_numpy(sphere_gt(S, E, rad)).float()[None, None]
+    pv = per_view_iou(occ, gt)[0]
+    assert pv[-1] > 0.93, pv[-1]
+    assert pv[-1] > pv[0] + 0.4  # one view leaves everything behind the sphere
+    # occupancy only shrinks with more views
+    assert torch.all(occ[:, 1:] <= occ[:, :-1])
+    # never removes a truly occupied voxel, except within one voxel of the sphere's surface
+    removed = (occ[0, -1, 0] == 0).numpy() & sphere_gt(S, E, rad)
+    dist = np.linalg.norm(voxel_centers(S, E), axis=-1)
+    assert np.all(dist[removed] > rad - E / S)
+    assert removed.sum() < 0.06 * sphere_gt(S, E, rad).sum()
+
+
+def test_carving_four_views_and_unseen_choice(cfg):
+    S, E, rad = cfg.grid_size, cfg.grid_extent, 0.25
+    sphere = ViewSphere.from_config(cfg)
+    views = sphere.random_walk(np.random.default_rng(3), 4)
+    batch = sphere_batch(cfg, views, rad)
+    gt = torch.from_numpy(sphere_gt(S, E, rad)).float()[None, None]
+    occ = carve_sequence(batch, cfg)
+    free_unseen = carve_sequence(batch, cfg, unseen="free")
+    assert torch.all(free_unseen <= occ)  # unseen="free" only removes voxels no view has seen
+    # the first view cannot see the grid's near corners: they stay occupied by default
+    assert occ[0, 0, 0, 0, 0, 0] == 1 and free_unseen[0, 0, 0, 0, 0, 0] == 0
+    pv = per_view_iou(occ, gt)[0].numpy()
+    assert np.all(np.diff(pv) >= -1e-9) and pv[-1] > pv[0]
+    assert 0.1 < pv[0] < 0.8
+
+
+def test_carving_table_frees_only_in_front(cfg):
+    S, E, rad, table_z = cfg.grid_size, cfg.grid_extent, 0.2, -0.25
+    sphere = ViewSphere.from_config(cfg)
+    views = [sphere.view_index(2, 0)]  # elevation 60: the table fills most of the image
+    batch = sphere_batch(cfg, views, rad, table_z=table_z)
+    assert (batch["mask"] == 0).any() and ((batch["mask"] == 0) & (batch["depth"] > 0)).any()
+    occ = carve_sequence(batch, cfg)[0, 0, 0]
+    occ_all = carve_sequence(batch, cfg, carve_behind_table=True)[0, 0, 0]
+    assert torch.all(occ_all <= occ)
+    # voxels well below the table top, seen by the camera: kept by default, freed with the option
+    R = torch.tensor(sphere.rotation(views[0]), dtype=torch.float32)
+    world = torch.from_numpy(voxel_centers(S, E).reshape(-1, 3)).float() @ R  # grid -> world
+    below = (world[:, 2] < table_z - 2 * E / S).reshape(S, S, S)
+    above = (world[:, 2] > table_z + 2 * E / S).reshape(S, S, S)
+    ball = torch.from_numpy(sphere_gt(S, E, rad))
+    seen_below = below & (occ_all == 0)
+    assert seen_below.sum() > 50
+    assert torch.all(occ[seen_below] == 1)
+    # above the table and outside the sphere's shadow, the table pixels do free space
+    assert (occ[above & ~ball] == 0).float().mean() > 0.5
+    assert torch.all(occ[ball & (torch.from_numpy(np.linalg.norm(voxel_centers(S, E), axis=-1)) < rad - E / S)] == 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluate
+# ---------------------------------------------------------------------------------------------
+
+
+def test_evaluate_oracle_and_carving(cfg, tmp_path):
+    arrays = sphere_arrays(cfg, radii=[0.2, 0.3, 0.25], categories=[[0, -1], [3, 5], [1, -1]])
+    ds = ViewSequenceDataset(arrays, cfg, walks_per_scene=2, seed=7)
+
+    def oracle(batch):
+        T = batch["depth"].shape[1]
+        return batch["occupancy"][:, None].expand(-1, T, -1, -1, -1, -1) * 0.6  # 0.6 >= 0.4
+
+    res = evaluate(oracle, ds, batch_size=4, threshold=0.4)
+    assert res["iou"].shape == (6, 4)
+    np.testing.assert_allclose(res["iou"], 1.0)
+    assert res["category"][1] == f"{CATEGORIES[3]}+{CATEGORIES[5]}" and res["frame"] == "reference"
+    assert res["threshold"] == 0.4
+    # with threshold 0.7 the oracle predicts nothing: IoU 0
+    np.testing.assert_allclose(evaluate(oracle, ds, batch_size=4, threshold=0.7)["iou"], 0.0)
+
+    carve = evaluate(SpaceCarving(cfg), ds, batch_size=3)
+    direct = per_view_iou(carve_sequence(collate([ds[i] for i in range(6)]), cfg),
+                          collate([ds[i] for i in range(6)])["occupancy"])
+    np.testing.assert_allclose(carve["iou"], direct.numpy())
+    pv = mean_per_view(carve)
+    assert np.all(np.diff(pv) >= -1e-9)
+    rows = summary_rows(carve, "carving")
+    assert rows[0]["category"] == "all" and rows[0]["n"] == 6
+    assert rows[0]["auc"] == pytest.approx(pv.mean())
+    path = save_results_csv(carve, tmp_path / "res.csv")
+    with open(path) as f:
+        back = list(csv.DictReader(f))
+    assert len(back) == 6 and float(back[0]["iou_view_1"]) == pytest.approx(carve["iou"][0, 0], abs=1e-6)

@@ -1,0 +1,278 @@
+"""The training loop: learning, determinism, checkpoint resume / reuse / mismatch / corruption, DDP."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+import warnings
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+from garnet_lib.config import get_profile
+from garnet_lib.utils import arrays_digest
+from garnet_lib.train import (CheckpointMismatchError, ShardedStream, checkpoint_dir, parameter_digest,
+                              plot_history, train_model)
+
+PROFILE = get_profile("smoke")
+FP32 = {"amp": "off"}
+
+
+class Tiny(nn.Module):
+    """Stand-in model: a learned per-voxel prior mixed with a per-view image statistic by a 3^3 conv."""
+
+    output_frame = "reference"
+
+    def __init__(self, name=None, profile=PROFILE):
+        super().__init__()
+        S = profile.data.grid_size
+        self.S = S
+        self.prior = nn.Parameter(torch.zeros(1, 1, S, S, S))
+        self.conv = nn.Conv3d(2, 1, 3, padding=1)
+        self.calls = 0
+
+    def forward(self, batch):
+        self.calls += 1
+        B, T = batch["depth"].shape[:2]
+        S = self.S
+        stat = (batch["depth"] * batch["mask"]).mean(dim=(2, 3, 4)).reshape(B * T, 1, 1, 1, 1)
+        x = torch.cat([self.prior.expand(B * T, 1, S, S, S), stat.expand(B * T, 1, S, S, S)], 1)
+        return {"occupancy_logits": self.conv(x).reshape(B, T, 1, S, S, S)}
+
+
+class TinyAux(Tiny):
+    """Also returns an auxiliary loss."""
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        out["aux_loss"] = 0.1 * (self.prior ** 2).mean()
+        return out
+
+
+def tiny_fn(name, profile):
+    return TinyAux(name, profile) if name == "tiny_aux" else Tiny(name, profile)
+
+
+def synthetic_arrays(n=12, seed=0) -> dict:
+    """data.py-shaped arrays (random blobs) if the renderer cannot be imported."""
+    rng = np.random.default_rng(seed)
+    H, S, V = PROFILE.data.image_size, PROFILE.data.grid_size, 54
+    inst = (rng.random((n, V, H, H)) < 0.3).astype(np.uint8)
+    c = np.linspace(-1, 1, S)
+    ball = (c[:, None, None] ** 2 + c[None, :, None] ** 2 + c[None, None, :] ** 2) < 0.4
+    return {"rgb": rng.integers(0, 255, (n, V, H, H, 3), dtype=np.uint8),
+            "depth": (inst * rng.uniform(1.6, 2.4, (n, V, H, H))).astype(np.float16),
+            "instance": inst,
+            "labels": np.broadcast_to(ball, (n, V, S, S, S)).astype(np.uint8),
+            "labels_world": np.broadcast_to(ball, (n, S, S, S)).astype(np.uint8),
+            "categories": np.tile(np.array([0, -1], np.int8), (n, 1))}
+
+
+@pytest.fixture(scope="module")
+def arrays(tmp_path_factory):
+    """The smoke training split (12 rendered scenes), or synthetic arrays without a renderer."""
+    try:
+        from garnet_lib.data import get_split
+
+        return get_split(PROFILE, "single", "train", root=tmp_path_factory.mktemp("data")).load(progress=False)
+    except ImportError as e:  # renderer / shapes not importable
+        warnings.warn(f"real smoke data unavailable ({e}); using synthetic arrays")
+        return synthetic_arrays()
+
+
+@pytest.fixture(autouse=True)
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "cache"))
+    for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
+        monkeypatch.delenv(k, raising=False)
+    return tmp_path / "cache"
+
+
+def run(arrays, iterations, name="tiny", seed=0, train=None, **kw):
+    kw.setdefault("progress", False)
+    return train_model(name, PROFILE, "single", seed=seed, iterations=iterations, device="cpu", arrays=arrays,
+                       model_fn=tiny_fn, train=dict(FP32, **(train or {})), **kw)
+
+
+def params(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def assert_same_params(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def test_stream_is_pure_and_sharded():
+    s = ShardedStream(50, batch_size=3, seed=1)
+    assert s.indices(7) == ShardedStream(50, 3, 1).indices(7)
+    seen = sum((s.indices(i) for i in range(50 // 3)), [])
+    assert len(set(seen)) == len(seen)  # one epoch: no repeats
+    r0, r1 = ShardedStream(50, 3, 1, world_size=2, rank=0), ShardedStream(50, 3, 1, world_size=2, rank=1)
+    a, b = sum((r0.indices(i) for i in range(8)), []), sum((r1.indices(i) for i in range(8)), [])
+    assert not set(a) & set(b)
+    assert ShardedStream(50, 3, 2).indices(0) != s.indices(0)
+
+
+def test_loss_decreases(arrays, cache):
+    model, hist = run(arrays, 20, name="tiny_aux", train={"lr": 1e-2})
+    loss = np.array(hist["loss"])
+    assert len(loss) == 20 and hist["iteration"] == list(range(1, 21))
+    assert loss[-5:].mean() < 0.7 * loss[:5].mean(), loss
+    assert "aux" in hist["aux"] and len(hist["aux"]["aux"]) == 20
+    np.testing.assert_allclose(loss, np.array(hist["occupancy_loss"]) + np.array(hist["aux"]["aux"]), rtol=1e-5)
+    # the model is the trained one: its prior moved
+    assert model.prior.abs().max() > 0.01 and not model.training
+    (folder,) = list((cache / "checkpoints").iterdir())
+    assert folder.name.startswith("smoke-single-tiny_aux-")
+    assert folder == checkpoint_dir("tiny_aux", PROFILE, "single", seed=0, data_id="arrays:" + arrays_digest(arrays),
+                                    train={"lr": 1e-2, "amp": "off"})
+    assert json.loads((folder / "history.json").read_text())["loss"] == hist["loss"]
+    ax = plot_history(folder / "history.json")
+    assert len(ax.lines) >= 2
+
+
+def test_same_seed_same_history(arrays):
+    _, h1 = run(arrays, 6)
+    _, h2 = run(arrays, 6, retrain=True)
+    assert h2["meta"]["resumed_from"] == 0 and not h2["meta"]["reused"]
+    assert h1["loss"] == h2["loss"] and h1["items"] == h2["items"]
+    _, h3 = run(arrays, 6, seed=1)
+    assert h3["loss"] != h1["loss"] and h3["items"] != h1["items"]
+
+
+def test_resume_equals_uninterrupted(arrays, tmp_path, monkeypatch):
+    m4, h4 = run(arrays, 4, checkpoint_every=2)
+    assert len(h4["loss"]) == 4
+    m8, h8 = run(arrays, 8, checkpoint_every=2)
+    assert h8["meta"]["resumed_from"] == 4 and h8["iteration"] == list(range(1, 9))
+    assert h8["loss"][:4] == h4["loss"]
+    state = torch.load(h8["meta"]["checkpoint"], weights_only=True)
+    assert state["iteration"] == 8 and state["done"]
+
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "other"))
+    m8u, h8u = run(arrays, 8, checkpoint_every=100)
+    assert h8u["meta"]["resumed_from"] == 0
+    assert h8u["loss"] == h8["loss"]
+    assert_same_params(params(m8u), params(m8))
+
+
+def test_interrupted_run_resumes_from_last_checkpoint(arrays, tmp_path, monkeypatch):
+    def stop_at_5(it, hist):
+        if it == 5:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(arrays, 8, checkpoint_every=2, callback=stop_at_5)
+    m, h = run(arrays, 8, checkpoint_every=2)
+    assert h["meta"]["resumed_from"] == 4
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "other"))
+    mu, hu = run(arrays, 8)
+    assert hu["loss"] == h["loss"]
+    assert_same_params(params(mu), params(m))
+
+
+def test_rerun_reuses_finished_checkpoint(arrays):
+    m1, h1 = run(arrays, 4)
+    path = h1["meta"]["checkpoint"]
+    mtime = os.stat(path).st_mtime_ns
+    m2, h2 = run(arrays, 4)
+    assert h2["meta"]["reused"] and m2.calls == 0  # no forward pass at all
+    assert os.stat(path).st_mtime_ns == mtime
+    assert h2["loss"] == h1["loss"]
+    assert_same_params(params(m1), params(m2))
+    with pytest.warns(UserWarning, match="more than the 2 asked"):
+        _, h3 = run(arrays, 2)
+    assert h3["meta"]["reused"]
+    _, h4 = run(arrays, 4, retrain=True)
+    assert not h4["meta"]["reused"] and h4["loss"] == h1["loss"]
+
+
+def test_mismatched_config_raises(arrays, tmp_path):
+    folder = tmp_path / "fixed"
+    run(arrays, 2, ckpt_dir=folder)
+    with pytest.raises(CheckpointMismatchError, match="lr"):
+        run(arrays, 2, ckpt_dir=folder, train={"lr": 5e-2})
+    # a tampered stored config under the default folder is refused too
+    _, h = run(arrays, 2)
+    state = torch.load(h["meta"]["checkpoint"], weights_only=True)
+    state["config"]["seed"] = 123
+    torch.save(state, h["meta"]["checkpoint"])
+    with pytest.raises(CheckpointMismatchError, match="seed"):
+        run(arrays, 2)
+    _, h2 = run(arrays, 2, retrain=True)  # retrain overwrites it
+    assert not h2["meta"]["reused"]
+
+
+def test_truncated_checkpoint_retrains(arrays):
+    _, h1 = run(arrays, 4)
+    path = h1["meta"]["checkpoint"]
+    data = open(path, "rb").read()
+    with open(path, "wb") as f:
+        f.write(data[: len(data) // 2])
+    with pytest.warns(RuntimeWarning, match="unreadable"):
+        _, h2 = run(arrays, 4)
+    assert h2["meta"]["resumed_from"] == 0 and not h2["meta"]["reused"]
+    assert h2["loss"] == h1["loss"]
+    assert os.path.exists(path + ".corrupt")
+    assert torch.load(path, weights_only=True)["done"]
+
+
+def test_bf16_channels_last_runs(arrays):
+    _, h = run(arrays, 3, train={"amp": "auto", "channels_last": True})
+    assert np.all(np.isfinite(h["loss"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# DistributedDataParallel on gloo, two processes
+# ---------------------------------------------------------------------------------------------
+
+
+def _ddp_worker(rank, world_size, port, cache, arrays, out_dir):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank), GARNET_CACHE=cache)
+    torch.set_num_threads(1)
+    model, hist = train_model("tiny", PROFILE, "single", seed=0, iterations=4, device="cpu", progress=False,
+                              arrays=arrays, model_fn=tiny_fn, train={"amp": "off", "lr": 1e-2})
+    with open(os.path.join(out_dir, f"rank{rank}.json"), "w") as f:
+        json.dump({"items": hist["items"], "loss": hist["loss"], "params": parameter_digest(model),
+                   "pid": os.getpid(), "meta": hist["meta"]}, f)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_processes_gloo(arrays, tmp_path, cache):
+    import torch.multiprocessing as mp
+
+    small = {k: v[:4] for k, v in arrays.items()}
+    ctx = mp.start_processes(_ddp_worker, args=(2, _free_port(), str(cache), small, str(tmp_path)),
+                             nprocs=2, join=False, start_method="spawn")
+    deadline = time.time() + 120
+    while not ctx.join(timeout=5):
+        if time.time() > deadline:
+            for p in ctx.processes:
+                p.kill()
+            pytest.fail("DDP run timed out after 120 s")
+    r = [json.loads((tmp_path / f"rank{i}.json").read_text()) for i in range(2)]
+    assert r[0]["pid"] != r[1]["pid"] and r[0]["pid"] != os.getpid()
+    assert r[0]["meta"]["world_size"] == 2
+    seen0, seen1 = sum(r[0]["items"], []), sum(r[1]["items"], [])
+    assert len(seen0) == len(seen1) == 4 * PROFILE.train.batch_size
+    assert not set(seen0) & set(seen1)  # different shards
+    assert r[0]["params"] == r[1]["params"]  # replicas stayed identical
+    assert r[0]["loss"] == r[1]["loss"]  # all-reduced mean loss
+    ckpts = list((cache / "checkpoints").glob("*/checkpoint.pt"))
+    assert len(ckpts) == 1  # only rank 0 wrote
+    state = torch.load(ckpts[0], weights_only=True)
+    assert state["done"] and state["iteration"] == 4 and state["config"]["world_size"] == 2
