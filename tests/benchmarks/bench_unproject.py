@@ -65,8 +65,14 @@ def naive_time_per_voxel(S=16, image_size=32):
     return (time.perf_counter() - t0) / S ** 3
 
 
-def main():
-    threads = max(1, min(os.cpu_count() or 1, 2))
+def main(argv=None):
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=max(1, min(os.cpu_count() or 1, 2)),
+                    help="torch threads (default: the cores available, at most 2)")
+    args = ap.parse_args(argv)
+    threads = args.threads
     torch.set_num_threads(threads)
     B, T = 4, 4
     per_voxel = naive_time_per_voxel()
