@@ -59,8 +59,8 @@ class ModelConfig:
     embed_dim: int = 16  # segmentation embedding (authors: 28)
     n_classes: int = 4  # per-voxel class logits (helmet, mug, bowl, camera)
     policy_fc: int = 512  # hidden width of the policy's two fc layers (paper: 4096)
-    norm: str = "group"  # norm layers of the 2D/3D U-Nets and encoders: group, batch or none
-    gru_norm: str = "layer"  # ConvGRU pre-activation norm (authors' code: layer norm) or none
+    norm: str = "layer"  # norm of the U-Nets and encoders: layer (GroupNorm(1)), group, batch, none
+    gru_norm: str = "none"  # ConvGRU pre-activation norm: none (the paper's equations) or layer
 
 
 @dataclass(frozen=True)

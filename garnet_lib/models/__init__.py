@@ -1,0 +1,73 @@
+"""Networks of the workbook.
+
+Reconstruction models share one interface: ``forward(batch: dict) -> dict`` with at least
+``"occupancy_logits" (B, T, 1, S, S, S)`` -- the prediction after each of the T views -- and an
+attribute ``output_frame``: ``"reference"`` (compare with ``batch["occupancy"]``, the first view's
+frame) or ``"world"`` (compare with ``batch["occupancy_world"]``; LSM). :func:`target_for` picks it.
+
+==========================  =================================================================
+``build_model`` name        model
+==========================  =================================================================
+``grnn``                    :class:`GRNN` with ground-truth depth and mask (the paper's model)
+``grnn_learnt_depth``       :class:`GRNN` with :class:`DepthNet` predictions, trained end to end
+``lstm``                    :class:`LSTMBaseline` (the paper's 1D-LSTM, RGB + depth + pose)
+``lsm``                     :class:`LSM` from RGB (Learnt Stereo Machines, world grid)
+``lsm_depth``               :class:`LSM` from RGB + depth + mask
+==========================  =================================================================
+
+Every model is a :class:`Net`: ``model.to(memory_format=torch.channels_last_3d)`` works even for
+models that mix 2D and 3D convolutions, and all run under ``torch.autocast(..., torch.bfloat16)``.
+"""
+from __future__ import annotations
+
+import torch
+
+from ..config import Profile, get_profile
+from .baselines import LSM, LSTMBaseline, project_world_grid
+from .depthnet import DepthNet, depthnet_loss
+from .grnn import GRNN, OCCUPANCY_PRIOR
+from .losses import contrastive_embedding_loss, downsample_labels, occupancy_loss
+from .memory import ConvGRU3d, MaxPoolMemory, MeanPoolMemory, build_memory, run_memory
+from .policy import PolicyNet
+from .unet import Net, UNet2d, UNet3d, set_memory_format
+
+MODEL_NAMES = ("grnn", "grnn_learnt_depth", "lstm", "lsm", "lsm_depth")
+
+
+def build_model(name: str, profile: Profile | str | None = None, **kwargs) -> torch.nn.Module:
+    """Build a reconstruction model by name (see the module docstring) for a profile (object or name).
+
+    Extra keyword arguments go to the model's constructor (e.g. ``with_segmentation=True`` or
+    ``memory="mean"`` for the GRNNs). Unknown names raise ``ValueError`` listing the allowed ones.
+    """
+    if not isinstance(profile, Profile):
+        profile = get_profile(profile)
+    if name == "grnn":
+        return GRNN(profile, learnt_depth=False, **kwargs)
+    if name == "grnn_learnt_depth":
+        return GRNN(profile, learnt_depth=True, **kwargs)
+    if name == "lstm":
+        return LSTMBaseline(profile, **kwargs)
+    if name == "lsm":
+        return LSM(profile, use_depth=False, **kwargs)
+    if name == "lsm_depth":
+        return LSM(profile, use_depth=True, **kwargs)
+    raise ValueError(f"unknown model {name!r}; allowed: {', '.join(MODEL_NAMES)}")
+
+
+def target_for(model: torch.nn.Module, batch: dict) -> torch.Tensor:
+    """The ground truth ``(B, 1, S, S, S)`` a model's output is compared with (by ``output_frame``)."""
+    frame = getattr(model, "output_frame", "reference")
+    if frame == "reference":
+        return batch["occupancy"]
+    if frame == "world":
+        return batch["occupancy_world"]
+    raise ValueError(f"unknown output_frame {frame!r}; expected 'reference' or 'world'")
+
+
+__all__ = [
+    "MODEL_NAMES", "build_model", "target_for", "GRNN", "DepthNet", "depthnet_loss", "LSTMBaseline", "LSM",
+    "PolicyNet", "ConvGRU3d", "MeanPoolMemory", "MaxPoolMemory", "build_memory", "run_memory", "UNet2d",
+    "UNet3d", "Net", "set_memory_format", "occupancy_loss", "contrastive_embedding_loss", "downsample_labels",
+    "project_world_grid", "OCCUPANCY_PRIOR",
+]

@@ -1,0 +1,197 @@
+"""Recurrent 3D memories: the paper's convolutional GRU and the pooling alternatives it tried.
+
+Every memory has the same interface, so :class:`garnet_lib.models.grnn.GRNN` can swap them:
+
+``init_state(x) -> state``
+    The state before the first view, for an input ``x (B, C_in, D, H, W)``.
+``step(x, state) -> state``
+    One update with the (egomotion-aligned) features of one view.
+``read(state) -> (B, hidden, D, H, W)``
+    The memory tensor that the decoder and the policy see.
+
+Precision: under bf16 autocast the convolutions and gates run in bf16. The GRU state is float32
+with ``state_dtype="float32"`` (the blend ``u h + (1 - u) c`` is then evaluated in fp32) or in the
+compute dtype with ``state_dtype="compute"`` (what the models use: measured at 32^3, the state then
+differs from an fp32 run by <= 0.003 after 8 views instead of 0.002, the logits no more than with an
+fp32 state, and a training step is ~12% faster because no dtype conversions are needed).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+MEMORIES = ("gru", "mean", "max")
+GRU_NORMS = ("layer", "group", "none")
+
+
+def _like(x: torch.Tensor, shape, fill: float = 0.0) -> torch.Tensor:
+    """A float32 tensor of ``shape`` on ``x``'s device, in ``x``'s memory format (channels_last_3d too)."""
+    channels_last = x.dim() == 5 and x.shape[1] > 1 and x.stride(1) == 1
+    fmt = torch.channels_last_3d if channels_last else torch.contiguous_format
+    return torch.full(shape, fill, dtype=torch.float32, device=x.device).contiguous(memory_format=fmt)
+
+
+class ConvGRU3d(nn.Module):
+    """3D convolutional GRU, the paper's equations (1)-(2)::
+
+        u, r = sigmoid(conv3d([x, h], [W_u, W_r]))
+        h'   = u * h + (1 - u) * tanh(conv3d([x, r * h], W_h))
+
+    Note the paper's convention: ``u`` weighs the *old* state (``u = 1`` keeps ``h``).
+
+    Args:
+        in_ch: channels of the input ``x``; hidden: channels of the state ``h``.
+        kernel: odd cubic kernel size ("same" padding).
+        norm: ``"none"`` gives exactly the equations above. ``"layer"`` (the authors' code uses a
+            layer-normalized GRU) normalizes each of the three pre-activations (u, r and the
+            candidate) over (C, D, H, W) per sample, with a per-channel affine, before the
+            nonlinearity -- ``GroupNorm(1, hidden)``. ``"group"`` uses ``GroupNorm(4, hidden)``.
+
+    Shapes: ``x (B, in_ch, D, H, W)``, ``h (B, hidden, D, H, W)`` -> ``(B, hidden, D, H, W)`` fp32.
+    """
+
+    def __init__(self, in_ch: int, hidden: int, kernel: int = 3, norm: str = "none", state_dtype: str = "float32"):
+        super().__init__()
+        if state_dtype not in ("float32", "compute"):
+            raise ValueError(f"state_dtype must be 'float32' or 'compute', got {state_dtype!r}")
+        self.state_dtype = state_dtype
+        if kernel % 2 != 1:
+            raise ValueError(f"kernel must be odd for 'same' padding, got {kernel}")
+        if norm not in GRU_NORMS:
+            raise ValueError(f"unknown GRU norm {norm!r}; allowed: {', '.join(GRU_NORMS)}")
+        self.in_ch, self.hidden, self.kernel, self.norm = in_ch, hidden, kernel, norm
+        pad = kernel // 2
+        self.gates = nn.Conv3d(in_ch + hidden, 2 * hidden, kernel, padding=pad)  # [W_u, W_r]
+        self.candidate = nn.Conv3d(in_ch + hidden, hidden, kernel, padding=pad)  # W_h
+        if norm == "none":
+            self.norm_u = self.norm_r = self.norm_c = nn.Identity()
+        else:
+            groups = 1 if norm == "layer" else (4 if hidden % 4 == 0 else 1)
+            self.norm_u = nn.GroupNorm(groups, hidden)
+            self.norm_r = nn.GroupNorm(groups, hidden)
+            self.norm_c = nn.GroupNorm(groups, hidden)
+
+    def init_state(self, x: torch.Tensor) -> torch.Tensor:
+        """Zeros ``(B, hidden, D, H, W)`` in float32, in ``x``'s memory format."""
+        B, _, D, H, W = x.shape
+        return _like(x, (B, self.hidden, D, H, W))
+
+    def step(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """One GRU update, equations (1)-(2); returns the new state (float32 by default).
+
+        Under autocast the convolutions and gate nonlinearities run in bf16. With the float32
+        state the blend ``u h + (1 - u) c = c + u (h - c)`` is evaluated in fp32 (type promotion),
+        so the state does not lose precision from view to view; ``state_dtype="compute"`` keeps
+        the state in the autocast dtype instead (one fused ``lerp``; measured: state error 0.003
+        instead of 0.002 after 8 views at 32^3, logits unchanged).
+        """
+        hx = h.to(x.dtype) if x.dtype != h.dtype else h
+        g = self.gates(torch.cat([x, hx], dim=1))
+        if self.norm == "none":
+            u, r = torch.sigmoid(g).chunk(2, dim=1)  # one sigmoid over contiguous memory
+        else:
+            gu, gr = g.chunk(2, dim=1)
+            u, r = torch.sigmoid(self.norm_u(gu)), torch.sigmoid(self.norm_r(gr))
+        c = self.candidate(torch.cat([x, (r * hx).to(x.dtype)], dim=1))
+        c = torch.tanh(self.norm_c(c))
+        if self.state_dtype == "compute" or h.dtype == c.dtype:
+            hc = hx.to(c.dtype)
+            return torch.lerp(c, hc, u.to(c.dtype))  # c + u (h - c)
+        return c + u * (h - c)
+
+    def read(self, h: torch.Tensor) -> torch.Tensor:
+        return h
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor | None = None) -> torch.Tensor:
+        return self.step(x, self.init_state(x) if h is None else h)
+
+
+class _PoolMemory(nn.Module):
+    """Shared part of the pooling memories: an optional 1x1x1 projection ``in_ch -> hidden``."""
+
+    def __init__(self, in_ch: int, hidden: int):
+        super().__init__()
+        self.in_ch, self.hidden = in_ch, hidden
+        self.proj = nn.Identity() if in_ch == hidden else nn.Conv3d(in_ch, hidden, 1)
+
+    def _x(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(x).float()
+
+
+class MeanPoolMemory(_PoolMemory):
+    """Running mean of the view features: ``read = (1/t) sum_s x_s``.
+
+    State: a tuple ``(sum (B, hidden, D, H, W) fp32, count (scalar tensor))``.
+    """
+
+    def init_state(self, x: torch.Tensor):
+        B, _, D, H, W = x.shape
+        return _like(x, (B, self.hidden, D, H, W)), torch.zeros((), device=x.device)
+
+    def step(self, x: torch.Tensor, state):
+        total, count = state
+        return total + self._x(x), count + 1
+
+    def read(self, state) -> torch.Tensor:
+        total, count = state
+        return total / count.clamp(min=1)
+
+
+class MaxPoolMemory(_PoolMemory):
+    """Running element-wise max of the view features. State: ``(B, hidden, D, H, W)`` fp32.
+
+    Before the first step the state is ``-inf``; ``read`` maps it to 0.
+    """
+
+    def init_state(self, x: torch.Tensor) -> torch.Tensor:
+        B, _, D, H, W = x.shape
+        return _like(x, (B, self.hidden, D, H, W), float("-inf"))
+
+    def step(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(h, self._x(x))
+
+    def read(self, h: torch.Tensor) -> torch.Tensor:
+        return torch.where(torch.isinf(h), torch.zeros_like(h), h)
+
+
+def build_memory(kind: str, in_ch: int, hidden: int, norm: str = "none", state_dtype: str = "float32") -> nn.Module:
+    """``"gru"`` (:class:`ConvGRU3d`), ``"mean"`` or ``"max"``."""
+    if kind == "gru":
+        return ConvGRU3d(in_ch, hidden, 3, norm=norm, state_dtype=state_dtype)
+    if kind == "mean":
+        return MeanPoolMemory(in_ch, hidden)
+    if kind == "max":
+        return MaxPoolMemory(in_ch, hidden)
+    raise ValueError(f"unknown memory {kind!r}; allowed: {', '.join(MEMORIES)}")
+
+
+def run_memory(memory: nn.Module, xs: torch.Tensor, state=None):
+    """Run a memory over a sequence ``xs (B, T, C, D, H, W)`` from ``state`` (None: the initial one).
+
+    Returns ``(reads (B, T, hidden, D, H, W) fp32, final state)``; pass the state back to continue
+    the sequence one view at a time (the active-vision loop). The reads are a (non-contiguous)
+    view of a time-major buffer; see :func:`run_memory_folded`, which the models use.
+    """
+    B, T = xs.shape[:2]
+    folded = xs.transpose(0, 1).reshape((T * B,) + tuple(xs.shape[2:]))
+    reads, state = run_memory_folded(memory, folded, B, state)
+    return reads.reshape((T, B) + tuple(reads.shape[1:])).transpose(0, 1), state
+
+
+def run_memory_folded(memory: nn.Module, xs: torch.Tensor, batch_size: int, state=None):
+    """Time-major version: ``xs (T*B, C, D, H, W)`` -> ``(reads (T*B, hidden, D, H, W) fp32, state)``.
+
+    Row ``t * B + b`` is view ``t`` of scene ``b``: the per-view slices are contiguous (in
+    channels_last_3d too), so the loop copies nothing, and the reads go to a decoder as they are.
+    """
+    B = int(batch_size)
+    T = xs.shape[0] // B
+    if T * B != xs.shape[0]:
+        raise ValueError(f"{xs.shape[0]} rows are not a multiple of the batch size {B}")
+    if state is None:
+        state = memory.init_state(xs[:B])
+    outs = []
+    for xt in xs.split(B, dim=0):  # split (backward: one cat), not T slices (T zero-filled grads)
+        state = memory.step(xt, state)
+        outs.append(memory.read(state))
+    return torch.cat(outs, dim=0), state

@@ -1,0 +1,133 @@
+"""Benchmark one training iteration of every model: fp32 default layout vs bf16 autocast + channels_last_3d.
+
+Run: ``python tests/benchmarks/bench_models.py [--profile cpu] [--batch 4] [--views 4] [--repeats 3]``.
+Prints, asserts nothing. One iteration = forward + occupancy loss + backward + Adam step, at
+``B x T`` views of the profile's image size and grid (default ``cpu``: 64x64 images, 32^3 grid).
+
+It also counts the conv3d / conv-transpose3d FLOPs of one iteration with forward hooks (forward
+FLOPs x 3 for forward + backward) and compares the achieved rate with a "peak": a large 3x3x3
+conv3d 32 -> 32 at 32^3, batch 4, in bf16 channels_last_3d (forward only).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from garnet_lib.camera import ViewSphere
+from garnet_lib.config import get_profile
+from garnet_lib.models import MODEL_NAMES, build_model, occupancy_loss, target_for
+
+
+def synthetic_batch(profile, B: int, T: int, seed: int = 0) -> dict:
+    """Random tensors in the batch format of :mod:`garnet_lib.data` (random-walk view angles)."""
+    rng = np.random.default_rng(seed)
+    g = torch.Generator().manual_seed(seed)
+    H, S, r = profile.data.image_size, profile.data.grid_size, profile.data.radius
+    sphere = ViewSphere.from_config(profile.data)
+    views = np.stack([sphere.random_walk(rng, T) for _ in range(B)])
+    angles = torch.tensor(np.array([[sphere.angles(v) for v in row] for row in views]), dtype=torch.float32)
+    mask = (torch.rand(B, T, 1, H, H, generator=g) > 0.6).float()
+    depth = mask * (r + 0.5 * torch.rand(B, T, 1, H, H, generator=g) - 0.25)
+    occ = (torch.rand(B, 1, S, S, S, generator=g) > 0.9).float()
+    return {"rgb": torch.rand(B, T, 3, H, H, generator=g), "depth": depth, "mask": mask, "angles": angles,
+            "views": torch.as_tensor(views), "occupancy": occ, "occupancy_world": occ.flip(2),
+            "instance_grid": occ[:, 0].long(), "object_categories": torch.zeros(B, 2, dtype=torch.long)}
+
+
+def conv_flops(model: nn.Module, batch: dict) -> dict:
+    """Forward FLOPs (2 x multiply-adds) of the 3D and 2D convolutions of one forward pass."""
+    counts = {"conv3d": 0, "conv2d": 0}
+
+    def hook(mod, inp, out):
+        k = int(np.prod(mod.kernel_size))
+        if isinstance(mod, (nn.Conv3d, nn.Conv2d)):
+            f = 2 * out.numel() * (mod.in_channels // mod.groups) * k
+        else:  # transposed: every input element scatters into C_out * k outputs
+            f = 2 * inp[0].numel() * (mod.out_channels // mod.groups) * k
+        counts["conv3d" if isinstance(mod, (nn.Conv3d, nn.ConvTranspose3d)) else "conv2d"] += f
+
+    handles = [m.register_forward_hook(hook) for m in model.modules()
+               if isinstance(m, (nn.Conv3d, nn.ConvTranspose3d, nn.Conv2d, nn.ConvTranspose2d))]
+    with torch.no_grad():
+        model(batch)
+    for h in handles:
+        h.remove()
+    return counts
+
+
+def time_train_step(model, batch, optimized: bool, repeats: int, pos_weight: float = 2.0) -> float:
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    target = target_for(model, batch)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=optimized):
+            out = model(batch)
+        loss = occupancy_loss(out["occupancy_logits"], target, pos_weight)
+        loss.backward()
+        opt.step()
+
+    step()  # warm-up (oneDNN primitive creation)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def peak_conv3d(repeats: int = 5) -> float:
+    """FLOP/s of a 3x3x3 conv3d 32 -> 32 at 32^3, batch 4, bf16 channels_last_3d (forward)."""
+    conv = nn.Conv3d(32, 32, 3, padding=1).to(memory_format=torch.channels_last_3d)
+    x = torch.randn(4, 32, 32, 32, 32).to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
+    flops = 2 * 4 * 32 * 32 ** 3 * 32 * 27
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        conv(x)
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            conv(x)
+            times.append(time.perf_counter() - t)
+    return flops / min(times)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--profile", default="cpu")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--models", default=",".join(MODEL_NAMES))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    profile = get_profile(args.profile)
+    batch = synthetic_batch(profile, args.batch, args.views)
+    peak = peak_conv3d()
+    print(f"profile {profile.name}: B={args.batch} T={args.views} images {profile.data.image_size}^2 "
+          f"grid {profile.data.grid_size}^3, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    print(f"peak: 3x3x3 conv3d 32->32 at 32^3 B=4 bf16 channels_last_3d forward: {peak / 1e12:.2f} TFLOP/s")
+    header = (f"{'model':<20}{'fp32 s/it':>10}{'bf16+CL s/it':>14}{'speedup':>9}{'conv3d GFLOP/it':>17}"
+              f"{'conv3d TFLOP/s (bf16)':>23}{'% peak':>8}")
+    print(header)
+    for name in args.models.split(","):
+        torch.manual_seed(0)
+        model = build_model(name, profile)
+        flops = conv_flops(model, batch)
+        t32 = time_train_step(model, batch, optimized=False, repeats=args.repeats)
+        torch.manual_seed(0)
+        model = build_model(name, profile).to(memory_format=torch.channels_last_3d)
+        t16 = time_train_step(model, batch, optimized=True, repeats=args.repeats)
+        f3 = 3 * flops["conv3d"]  # forward + backward (input and weight gradients)
+        rate = f3 / t16
+        print(f"{name:<20}{t32:>10.3f}{t16:>14.3f}{t32 / t16:>8.2f}x{f3 / 1e9:>17.1f}{rate / 1e12:>23.3f}"
+              f"{100 * rate / peak:>7.1f}%")
+        del model
+
+
+if __name__ == "__main__":
+    main()

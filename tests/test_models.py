@@ -1,0 +1,394 @@
+"""Tests of garnet_lib.models: shapes, the GRU's equations, LSM's projection, training signal, bf16."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from garnet_lib import camera
+from garnet_lib.camera import ViewSphere
+from garnet_lib.config import get_profile
+from garnet_lib.models import (
+    LSM, MODEL_NAMES, ConvGRU3d, DepthNet, GRNN, LSTMBaseline, MaxPoolMemory, MeanPoolMemory, PolicyNet, UNet2d,
+    UNet3d, build_model, contrastive_embedding_loss, depthnet_loss, downsample_labels, occupancy_loss,
+    project_world_grid, run_memory, target_for,
+)
+
+torch.set_num_threads(2)
+SMOKE = get_profile("smoke")
+
+
+def synthetic_batch(profile, B=2, T=3, seed=0) -> dict:
+    """Random tensors in the batch format of garnet_lib.data, random-walk angles on the view sphere."""
+    rng = np.random.default_rng(seed)
+    g = torch.Generator().manual_seed(seed)
+    H, S, r = profile.data.image_size, profile.data.grid_size, profile.data.radius
+    sphere = ViewSphere.from_config(profile.data)
+    views = np.stack([sphere.random_walk(rng, T) for _ in range(B)])
+    angles = torch.tensor(np.array([[sphere.angles(v) for v in row] for row in views]), dtype=torch.float32)
+    # a blob in the middle of the image, so that depth/mask have structure
+    yy, xx = torch.meshgrid(torch.arange(H), torch.arange(H), indexing="ij")
+    blob = (((yy - H / 2) ** 2 + (xx - H / 2) ** 2) < (H / 4) ** 2).float()
+    mask = (blob * (torch.rand(B, T, 1, H, H, generator=g) > 0.1)).float()
+    depth = mask * (r - 0.2 + 0.2 * torch.rand(B, T, 1, H, H, generator=g))
+    occ = torch.zeros(B, 1, S, S, S)
+    occ[..., S // 4: 3 * S // 4, S // 4: 3 * S // 4, S // 3: 2 * S // 3] = 1.0
+    inst = occ[:, 0].long()
+    inst[..., : S // 2] *= 2
+    return {"rgb": torch.rand(B, T, 3, H, H, generator=g), "depth": depth, "mask": mask, "angles": angles,
+            "views": torch.as_tensor(views), "occupancy": occ, "occupancy_world": occ.flip(-1),
+            "instance_grid": inst, "object_categories": torch.tensor([[0, 1]] * B)}
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return synthetic_batch(SMOKE)
+
+
+# ---------------------------------------------------------------------------------------------
+# shapes and interface
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_output_shapes(name, batch):
+    torch.manual_seed(0)
+    model = build_model(name, SMOKE)
+    out = model(batch)
+    B, T = batch["rgb"].shape[:2]
+    S = SMOKE.data.grid_size
+    assert out["occupancy_logits"].shape == (B, T, 1, S, S, S)
+    assert out["occupancy_logits"].dtype == torch.float32
+    assert torch.isfinite(out["occupancy_logits"]).all()
+    assert model.output_frame == ("world" if name.startswith("lsm") else "reference")
+    assert target_for(model, batch) is batch["occupancy_world" if name.startswith("lsm") else "occupancy"]
+    if name.startswith("grnn") or name.startswith("lsm"):
+        C = SMOKE.model.gru_channels if name.startswith("grnn") else SMOKE.model.lsm_feature_channels
+        assert out["memory_states"].shape == (B, T, C, S, S, S)
+    if name == "grnn_learnt_depth":
+        H = SMOKE.data.image_size
+        for k in ("inv_depth", "mask_logits", "depth_pred", "mask_pred"):
+            assert out[k].shape == (B, T, 1, H, H)
+
+
+def test_segmentation_and_policy_shapes(batch):
+    m = SMOKE.model
+    S = SMOKE.data.grid_size
+    model = GRNN(SMOKE, with_segmentation=True)
+    out = model(batch)
+    B, T = batch["rgb"].shape[:2]
+    assert out["embeddings"].shape == (B, T, m.embed_dim, S // 2, S // 2, S // 2)
+    assert out["class_logits"].shape == (B, T, m.n_classes, S // 2, S // 2, S // 2)
+    policy = PolicyNet(SMOKE)
+    mem = out["memory_states"][:, -1]
+    logits = policy(batch["rgb"][:, -1], mem)
+    assert logits.shape == (B, 8)
+    # the memory's gradient is stopped
+    mem_leaf = mem.detach().requires_grad_()
+    policy(batch["rgb"][:, -1], mem_leaf).sum().backward()
+    assert mem_leaf.grad is None
+    assert all(p.grad is not None for p in policy.memory_branch.parameters())
+
+
+def test_build_model_unknown_name():
+    with pytest.raises(ValueError, match="grnn_learnt_depth.*lsm_depth"):
+        build_model("resnet", SMOKE)
+
+
+def test_unet_halving_errors():
+    with pytest.raises(ValueError, match="cannot be halved 3 times"):
+        UNet3d(4, 1, (8, 8, 8), 8)(torch.zeros(1, 4, 20, 20, 20))
+    with pytest.raises(ValueError, match="cannot be halved 2 times"):
+        UNet2d(3, 2, (8, 8))(torch.zeros(1, 3, 30, 30))
+    out = UNet3d(4, 1, (8, 8), 8, embed_dim=3, n_classes=2)(torch.zeros(1, 4, 16, 16, 16))
+    assert out["out"].shape == (1, 1, 16, 16, 16) and out["embeddings"].shape == (1, 3, 8, 8, 8)
+    assert out["class_logits"].shape == (1, 2, 8, 8, 8)
+    assert UNet2d(3, 2, (8, 8))(torch.zeros(1, 3, 32, 32)).shape == (1, 2, 32, 32)
+
+
+# ---------------------------------------------------------------------------------------------
+# memory
+# ---------------------------------------------------------------------------------------------
+
+def _reference_gru(gru: ConvGRU3d, x, h):
+    """The paper's equations (1)-(2) written out with F.conv3d on the module's weights."""
+    C = gru.hidden
+    Wg, bg = gru.gates.weight, gru.gates.bias
+    Wc, bc = gru.candidate.weight, gru.candidate.bias
+    pad = gru.kernel // 2
+    pre = F.conv3d(torch.cat([x, h], 1), Wg, bg, padding=pad)
+    pu, pr = pre[:, :C], pre[:, C:]
+    if gru.norm == "layer":
+        pu = F.group_norm(pu, 1, gru.norm_u.weight, gru.norm_u.bias)
+        pr = F.group_norm(pr, 1, gru.norm_r.weight, gru.norm_r.bias)
+    u, r = torch.sigmoid(pu), torch.sigmoid(pr)
+    pc = F.conv3d(torch.cat([x, r * h], 1), Wc, bc, padding=pad)
+    if gru.norm == "layer":
+        pc = F.group_norm(pc, 1, gru.norm_c.weight, gru.norm_c.bias)
+    return u * h + (1 - u) * torch.tanh(pc)
+
+
+@pytest.mark.parametrize("norm,state_dtype", [("none", "float32"), ("layer", "float32"), ("none", "compute")])
+def test_convgru_matches_equations(norm, state_dtype):
+    torch.manual_seed(0)
+    gru = ConvGRU3d(5, 6, 3, norm=norm, state_dtype=state_dtype)
+    if norm == "layer":  # non-trivial affine parameters
+        for mod in (gru.norm_u, gru.norm_r, gru.norm_c):
+            torch.nn.init.normal_(mod.weight, 1.0, 0.3)
+            torch.nn.init.normal_(mod.bias, 0.0, 0.3)
+    x, h = torch.randn(2, 5, 6, 7, 8), torch.randn(2, 6, 6, 7, 8)
+    got = gru.step(x, h)
+    want = _reference_gru(gru, x, h)
+    assert got.shape == h.shape
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    # from zeros over a short sequence
+    xs = torch.randn(2, 3, 5, 6, 7, 8)
+    reads, state = run_memory(gru, xs)
+    hh = torch.zeros(2, 6, 6, 7, 8)
+    for t in range(3):
+        hh = _reference_gru(gru, xs[:, t], hh)
+        torch.testing.assert_close(reads[:, t], hh, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(state, hh, atol=1e-5, rtol=1e-5)
+
+
+def test_convgru_update_gate_one_keeps_state():
+    torch.manual_seed(1)
+    gru = ConvGRU3d(3, 4)
+    with torch.no_grad():
+        gru.gates.weight.zero_()
+        gru.gates.bias[:4] = 60.0  # u = sigmoid(60) = 1 in float32
+    h = torch.randn(1, 4, 5, 5, 5)
+    out = gru.step(torch.randn(1, 3, 5, 5, 5), h)
+    torch.testing.assert_close(out, h, atol=1e-6, rtol=0)
+    with torch.no_grad():
+        gru.gates.bias[:4] = -60.0  # u = 0: the state is replaced by the candidate
+    assert (gru.step(torch.randn(1, 3, 5, 5, 5), h) - h).abs().max() > 0.1
+
+
+def test_pool_memories():
+    xs = torch.randn(2, 4, 3, 4, 4, 4)
+    reads, _ = run_memory(MeanPoolMemory(3, 3), xs)
+    torch.testing.assert_close(reads[:, -1], xs.mean(1))
+    torch.testing.assert_close(reads[:, 1], xs[:, :2].mean(1))
+    reads, _ = run_memory(MaxPoolMemory(3, 3), xs)
+    torch.testing.assert_close(reads[:, 2], xs[:, :3].amax(1))
+    model = GRNN(SMOKE, memory="mean")
+    assert model(synthetic_batch(SMOKE, 1, 2))["occupancy_logits"].shape[1] == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# LSM's late unprojection
+# ---------------------------------------------------------------------------------------------
+
+def test_lsm_projection_matches_camera_project():
+    """A one-hot feature image lands in the world voxels that camera.project maps onto that pixel,
+    with exactly the bilinear weights, and the depth channel is the camera z of the voxel."""
+    S, E, H = 8, 1.0, 32
+    prof = SMOKE.with_overrides(data={"grid_size": S, "image_size": H, "grid_extent": E})
+    lsm = LSM(prof.with_overrides(model={"unet3d_channels": (4,), "unet3d_bottleneck": 4}))
+    K = camera.intrinsics(H, prof.data.fov_deg)
+    centers = camera.voxel_centers(S, E).reshape(-1, 3)  # world grid: [k, j, i] -> (x_i, y_j, z_k)
+    for elev, azim in [(20.0, 0.0), (40.0, 140.0), (60.0, 300.0)]:
+        T_wc = camera.extrinsics(elev, azim, prof.data.radius)
+        # hot pixel: the one containing the projection of a known world point (a voxel center)
+        k, j, i = 5, 2, 6
+        p = camera.voxel_centers(S, E)[k, j, i]
+        uv, z = camera.project(p[None], K, T_wc)
+        u0, v0 = int(np.floor(uv[0, 0])), int(np.floor(uv[0, 1]))
+        img = torch.zeros(1, 1, H, H)
+        img[0, 0, v0, u0] = 1.0
+        vol = lsm.unproject(img, torch.tensor([[elev, azim]]))  # (1, 2, S, S, S)
+        assert vol.shape == (1, 2, S, S, S)
+        # the voxel of the point is lit, with the bilinear weight of the hot pixel's center
+        w = (1 - abs(uv[0, 0] - (u0 + 0.5))) * (1 - abs(uv[0, 1] - (v0 + 0.5)))
+        assert vol[0, 0, k, j, i].item() == pytest.approx(w, abs=1e-5)
+        # and every voxel matches an independent computation from camera.project
+        uv_all, z_all = camera.project(centers, K, T_wc)
+        wu = np.clip(1 - np.abs(uv_all[:, 0] - (u0 + 0.5)), 0, None)
+        wv = np.clip(1 - np.abs(uv_all[:, 1] - (v0 + 0.5)), 0, None)
+        inside = (uv_all >= 0).all(1) & (uv_all <= H).all(1) & (z_all > 0)
+        want = (wu * wv * inside).reshape(S, S, S)
+        np.testing.assert_allclose(vol[0, 0].numpy(), want, atol=1e-5)
+        want_z = ((z_all - prof.data.radius) / (E / 2) * inside).reshape(S, S, S)
+        np.testing.assert_allclose(vol[0, 1].numpy(), want_z, atol=1e-5)
+    grid, Z, valid = project_world_grid(torch.tensor([[20.0, 0.0]]), S, E, 2.0, 30.0, H)
+    assert grid.shape == (1, S, S * S, 2) and Z.shape == valid.shape == (1, S, S, S)
+
+
+# ---------------------------------------------------------------------------------------------
+# training signal
+# ---------------------------------------------------------------------------------------------
+
+def test_grnn_overfits_tiny_batch():
+    torch.manual_seed(0)
+    b = synthetic_batch(SMOKE, B=2, T=2, seed=3)
+    model = GRNN(SMOKE)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(6):
+        opt.zero_grad()
+        loss = occupancy_loss(model(b)["occupancy_logits"], b["occupancy"], pos_weight=2.0)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[1] < losses[0]
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_gradients_reach_depthnet():
+    torch.manual_seed(0)
+    b = synthetic_batch(SMOKE, B=1, T=2)
+    model = build_model("grnn_learnt_depth", SMOKE)
+    out = model(b)
+    occupancy_loss(out["occupancy_logits"], b["occupancy"], 2.0).backward(retain_graph=True)
+    grads = [p.grad for p in model.depthnet.parameters()]
+    assert all(g is not None for g in grads)
+    assert sum(g.abs().sum().item() for g in grads) > 0
+    # and the depthnet loss trains it too
+    model.zero_grad()
+    depthnet_loss({"inv_depth": out["inv_depth"], "mask_logits": out["mask_logits"]}, b["depth"], b["mask"]).backward()
+    assert model.depthnet.unet.encoder[0][0].weight.grad.abs().sum() > 0
+
+
+def test_depthnet_outputs_and_loss():
+    torch.manual_seed(0)
+    net = DepthNet(SMOKE)
+    H = SMOKE.data.image_size
+    pred = net(torch.rand(2, 3, H, H))
+    depth, mask = DepthNet.to_metric(pred)
+    assert depth.shape == mask.shape == (2, 1, H, H)
+    assert (depth >= net.d_min - 1e-4).all() and (depth <= net.d_max + 1e-4).all()
+    assert ((mask > 0) & (mask < 1)).all()
+    gt_mask = (torch.rand(2, 1, H, H) > 0.5).float()
+    gt_depth = gt_mask * 2.1
+    perfect = {"inv_depth": torch.where(gt_mask > 0, 1 / gt_depth.clamp(min=1e-6), torch.rand(2, 1, H, H)),
+               "mask_logits": (gt_mask * 2 - 1) * 30.0}
+    parts = depthnet_loss(perfect, gt_depth, gt_mask, return_parts=True)
+    assert parts["inv_depth"] < 1e-10 and parts["mask"] < 1e-10
+    assert depthnet_loss(pred, gt_depth, gt_mask) > 0.1
+
+
+def test_lstm_starts_calibrated(batch):
+    torch.manual_seed(0)
+    model = LSTMBaseline(SMOKE)
+    p = torch.sigmoid(model(batch)["occupancy_logits"]).mean().item()
+    assert 0.01 < p < 0.2
+
+
+# ---------------------------------------------------------------------------------------------
+# losses
+# ---------------------------------------------------------------------------------------------
+
+def test_occupancy_loss():
+    torch.manual_seed(0)
+    logits = torch.randn(2, 3, 1, 4, 4, 4)
+    target = (torch.rand(2, 1, 4, 4, 4) > 0.7).float()
+    per = occupancy_loss(logits, target, 3.0, per_view=True)
+    for t in range(3):
+        x, y = logits[:, t], target
+        want = -(3.0 * y * F.logsigmoid(x) + (1 - y) * F.logsigmoid(-x)).mean()
+        torch.testing.assert_close(per[t], want)
+    torch.testing.assert_close(occupancy_loss(logits, target, 3.0), per.mean())
+    with pytest.raises(ValueError):
+        occupancy_loss(logits[:, 0], target, 1.0)
+
+
+def test_contrastive_loss():
+    s = 4
+    inst = torch.zeros(1, s, s, s, dtype=torch.long)
+    inst[0, :2, :2, :2] = 1
+    inst[0, 2:, 2:, 2:] = 2
+    centers = torch.tensor([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]])  # far apart regions
+    emb = centers[inst].permute(0, 4, 1, 2, 3).contiguous()  # (1, 2, s, s, s)
+    g = torch.Generator().manual_seed(0)
+    assert contrastive_embedding_loss(emb, inst, 64, generator=g).item() == pytest.approx(0.0, abs=1e-3)
+    emb_bad = torch.randn(1, 2, s, s, s, generator=g) * 0.3  # everything close: pushes violated
+    parts = contrastive_embedding_loss(emb_bad.requires_grad_(), inst, 64, generator=g, return_parts=True)
+    assert parts["push"] > 0.3 and parts["loss"] > parts["push"]
+    parts["loss"].backward()
+    assert emb_bad.grad.abs().sum() > 0
+    # a single region: nothing to push or pull
+    assert contrastive_embedding_loss(emb, torch.zeros_like(inst), 16).item() == 0.0
+    # half-resolution labels: majority, ties to the object
+    lab = torch.zeros(1, 4, 4, 4, dtype=torch.long)
+    lab[0, :2, :2, :1] = 1  # half of block (0, 0, 0)
+    lab[0, 2:, 2:, 2:] = 2
+    lab[0, 2, 2, 2] = 0  # 7 of 8
+    down = downsample_labels(lab)
+    assert down.shape == (1, 2, 2, 2)
+    assert down[0, 0, 0, 0] == 1 and down[0, 1, 1, 1] == 2 and down.sum() == 3
+
+
+# ---------------------------------------------------------------------------------------------
+# precision and memory format
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_bf16_channels_last_matches_fp32(name, batch):
+    torch.manual_seed(0)
+    model = build_model(name, SMOKE).eval()
+    with torch.no_grad():
+        ref = torch.sigmoid(model(batch)["occupancy_logits"])
+        model.to(memory_format=torch.channels_last_3d)
+        same = torch.sigmoid(model(batch)["occupancy_logits"])  # fp32, channels-last: same numbers
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(batch)
+    torch.testing.assert_close(same, ref, atol=1e-4, rtol=1e-4)
+    got = torch.sigmoid(out["occupancy_logits"])
+    assert got.dtype == torch.float32
+    assert (got - ref).abs().max() < 0.05
+    assert (got - ref).abs().mean() < 0.005
+    conv = next(m for m in model.modules()
+                if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d)) and m.kernel_size[0] > 1)
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last_3d)
+
+
+@pytest.mark.parametrize("gru_state", ["compute", "float32"])
+def test_bf16_training_step_runs(gru_state):
+    torch.manual_seed(0)
+    b = synthetic_batch(SMOKE, B=2, T=2)
+    model = GRNN(SMOKE, with_segmentation=True, gru_state=gru_state).to(memory_format=torch.channels_last_3d)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(b)
+    loss = occupancy_loss(out["occupancy_logits"], b["occupancy"], 2.0)
+    loss = loss + contrastive_embedding_loss(out["embeddings"][:, -1], downsample_labels(b["instance_grid"]), 32)
+    loss = loss + F.cross_entropy(out["class_logits"][:, -1].mean((2, 3, 4)), b["object_categories"][:, 0])
+    assert loss.dtype == torch.float32 and torch.isfinite(loss)
+    loss.backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in model.parameters())
+    assert out["memory_states"].dtype == torch.float32
+    assert out["embeddings"].dtype == torch.float32 and torch.isfinite(out["class_logits"]).all()
+    policy = PolicyNet(SMOKE).to(memory_format=torch.channels_last_3d)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        logits = policy(b["rgb"][:, -1], out["memory_states"][:, -1])
+    assert logits.shape == (2, 8) and logits.dtype == torch.float32 and torch.isfinite(logits).all()
+
+
+def test_two_step_unprojection_model(batch):
+    torch.manual_seed(0)
+    model = GRNN(SMOKE, unproject_method="two_step")
+    assert model(batch)["occupancy_logits"].shape[:2] == batch["rgb"].shape[:2]
+
+
+# ---------------------------------------------------------------------------------------------
+# the paper profile builds and runs (CPU, batch 1, 2 views)
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_paper_profile_forward_backward(name):
+    """Measured: 13 s for the five models on an idle 2-core machine (bf16; the LSTM's 4096-wide
+    layers take 5 s), so not marked slow; ~75 s when other jobs share the cores."""
+    paper = get_profile("paper")
+    torch.manual_seed(0)
+    model = build_model(name, paper).to(memory_format=torch.channels_last_3d)
+    b = synthetic_batch(paper, B=1, T=2)
+    t0 = time.perf_counter()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(b)
+    S = paper.data.grid_size
+    assert out["occupancy_logits"].shape == (1, 2, 1, S, S, S)
+    occupancy_loss(out["occupancy_logits"], target_for(model, b), 2.0).backward()
+    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
+    print(f"paper {name}: forward+backward {time.perf_counter() - t0:.1f} s")
