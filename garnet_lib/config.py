@@ -68,7 +68,7 @@ class TrainConfig:
     """Optimization; bf16 autocast and channels_last_3d where the CPU supports them."""
 
     batch_size: int = 4
-    iterations: int = 1500
+    iterations: int = 750  # cpu: ~30 minutes for the nine trainings of notebook 03
     lr: float = 1e-3
     pos_weight: float = 2.0  # positive weight of the occupancy cross-entropy
     iou_threshold: float = 0.4  # one fixed threshold for every table, as 3D-R2N2 (p >= 0.4)

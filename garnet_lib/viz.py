@@ -138,3 +138,39 @@ def iou_curves(results: dict, title: str = "", ylabel: str = "IoU", ax=None):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return ax
+
+
+def reconstruction_figure(batch: dict, preds: dict, items, threshold: float = 0.4, size: float = 1.9):
+    """The paper's reconstruction figure: for each sequence ``b`` of ``items``, a row of input views,
+    a row per method of its reconstruction after views 1..T, and the ground truth.
+
+    ``preds``: ``{label: (B, T, 1, S, S, S)}`` probabilities in the first view's frame.
+    """
+    plt = _plt()
+    T = batch["rgb"].shape[1]
+    rows = [("input", None)] + [(k, v) for k, v in preds.items()] + [("ground truth", None)]
+    fig = plt.figure(figsize=(T * size * len(items), len(rows) * size))
+    for c, b in enumerate(items):
+        for r, (label, pred) in enumerate(rows):
+            for t in range(T):
+                pos = r * (T * len(items)) + c * T + t + 1
+                if label == "input":
+                    ax = fig.add_subplot(len(rows), T * len(items), pos)
+                    ax.imshow(batch["rgb"][b, t].permute(1, 2, 0).numpy())
+                    ax.set_xticks([]), ax.set_yticks([])
+                    ax.set_title(f"view {t + 1}", fontsize=8)
+                    if t == 0 and c == 0:
+                        ax.set_ylabel("input", fontsize=9)
+                    continue
+                if label == "ground truth" and t < T - 1:
+                    continue
+                ax = fig.add_subplot(len(rows), T * len(items), pos, projection="3d")
+                if label == "ground truth":
+                    lab = batch["instance_grid"][b].numpy()
+                    voxel_image(lab, ax=ax, title="ground truth")
+                else:
+                    occ = pred[b, t, 0].float().numpy() >= threshold
+                    voxel_image(occ.astype(np.uint8), ax=ax, title=f"{label}, {t + 1} view" + ("s" if t else ""),
+                                colors=np.array([[0, 0, 0], [0.55, 0.6, 0.75]]))
+    fig.subplots_adjust(wspace=0.02, hspace=0.12)
+    return fig

@@ -1,0 +1,114 @@
+"""The experiments of the notebooks as functions: train, evaluate and collect results.
+
+Notebook 03 calls :func:`run_reconstruction` once per environment; it trains (or reuses the cached
+checkpoint of) every model, evaluates each on the same fixed test sequences, and returns results
+that :func:`garnet_lib.metrics.table1_rows` turns into the paper's Table 1.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .camera import rotation_world_to_camera_torch
+from .data import ViewSequenceDataset, collate, get_split
+from .metrics import evaluate, predict_probs
+
+#: Test sequences: their own seed, so that every model sees the very same walks.
+TEST_WALK_SEED = 1000
+
+
+def test_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = 2, arrays=None) -> ViewSequenceDataset:
+    """Fixed random adjacent-view test sequences of ``env`` (``walks_per_scene`` per test scene)."""
+    arrays = arrays if arrays is not None else get_split(profile, env, "test", seed=seed).load()
+    return ViewSequenceDataset(arrays, profile.data, seq_len=profile.data.seq_len,
+                               walks_per_scene=walks_per_scene, seed=TEST_WALK_SEED + seed)
+
+
+def world_to_reference(volume: torch.Tensor, angles: torch.Tensor, extent: float) -> torch.Tensor:
+    """Resample world-aligned volumes ``(B, T, C, S, S, S)`` into each sequence's first-view frame.
+
+    ``angles`` (B, T, 2): the first view's (elevation, azimuth) define the reference frame. Used to
+    *display* LSM's world-grid predictions beside the others; LSM is evaluated in its own frame.
+    """
+    from .unproject import rotate_to_reference
+
+    B, T = volume.shape[:2]
+    R_ref = rotation_world_to_camera_torch(angles[:, 0, 0], angles[:, 0, 1])  # world -> reference
+    R = R_ref.transpose(-1, -2).repeat_interleave(T, 0)  # reference -> world, per (b, t)
+    flat = volume.reshape((B * T,) + tuple(volume.shape[2:])).float()
+    return rotate_to_reference(flat, R, extent).reshape(volume.shape)
+
+
+def reference_frame_probs(model, batch: dict, extent: float) -> torch.Tensor:
+    """Occupancy probabilities ``(B, T, 1, S, S, S)`` in the first view's frame, for any model."""
+    with torch.no_grad():
+        probs = predict_probs(model, batch)
+    if getattr(getattr(model, "module", model), "output_frame", "reference") == "world":
+        probs = world_to_reference(probs, batch["angles"], extent)
+    return probs
+
+
+def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dict | int | None = None,
+                       retrain: bool = False, eval_walks: int = 2, progress: bool = True,
+                       extra_methods: dict | None = None) -> dict:
+    """Train (or reuse) and evaluate every model of ``models`` on ``env``.
+
+    ``iterations``: one count for all models, or ``{name: count}`` (missing names: the profile's).
+    ``extra_methods``: ``{label: callable batch -> probs}`` evaluated too (e.g. space carving).
+    Returns ``{"results": {name: evaluate-dict}, "histories": {name: history}, "models": {name: model},
+    "seconds": {name: wall seconds of training (0 when reused)}, "test": ViewSequenceDataset}``.
+    """
+    from .train import train_model
+
+    test = test_dataset(profile, env, seed=seed, walks_per_scene=eval_walks)
+    out = {"results": {}, "histories": {}, "models": {}, "seconds": {}, "test": test}
+    for name in models:
+        n_it = iterations.get(name) if isinstance(iterations, dict) else iterations
+        t0 = time.perf_counter()
+        model, history = train_model(name, profile, env=env, seed=seed, iterations=n_it, retrain=retrain,
+                                     progress=progress)
+        out["seconds"][name] = 0.0 if history.get("meta", {}).get("reused") else time.perf_counter() - t0
+        model.eval()
+        out["results"][name] = evaluate(model, test, batch_size=profile.train.batch_size,
+                                        threshold=profile.train.iou_threshold, progress=progress)
+        out["histories"][name] = history
+        out["models"][name] = model
+    for label, fn in (extra_methods or {}).items():
+        out["results"][label] = evaluate(fn, test, batch_size=profile.train.batch_size,
+                                         threshold=profile.train.iou_threshold, frame="reference")
+    return out
+
+
+def example_batch(test: ViewSequenceDataset, items) -> dict:
+    return collate([test[int(i)] for i in items])
+
+
+def export_mesh(prob: np.ndarray, path, threshold: float = 0.4, extent: float = 1.0) -> Path:
+    """Marching cubes of a ``(S, S, S)`` probability grid (index ``[k, j, i]`` = (z, y, x) of the
+    memory frame) at ``threshold``, written as a PLY mesh in memory-frame coordinates (relative to
+    the grid center, the reference camera's axes: x right, y down, z away from the camera)."""
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    from .utils import atomic_path
+
+    prob = np.asarray(prob, dtype=np.float32)
+    if prob.ndim != 3 or len(set(prob.shape)) != 1:
+        raise ValueError(f"prob must be a cubic (S, S, S) grid, got shape {prob.shape}")
+    if not (prob >= threshold).any():
+        raise ValueError(f"no voxel reaches the threshold {threshold}: nothing to export")
+    S = prob.shape[0]
+    padded = np.pad(prob, 1)  # close the surface at the grid's border
+    verts, faces, _, _ = marching_cubes(padded, level=threshold)
+    verts = verts - 1.0  # undo the padding: index coordinates (k, j, i)
+    xyz = (verts[:, ::-1] + 0.5) * (extent / S) - extent / 2.0
+    mesh = trimesh.Trimesh(vertices=xyz, faces=faces, process=False)
+    if mesh.volume < 0:  # keep outward normals whatever the axis permutation did
+        mesh.invert()
+    path = Path(path)
+    with atomic_path(path, suffix=".ply") as tmp:
+        mesh.export(tmp, file_type="ply")
+    return path

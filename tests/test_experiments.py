@@ -1,0 +1,51 @@
+"""Helpers of the experiments: frame changes for display, mesh export."""
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from garnet_lib.camera import ViewSphere
+from garnet_lib.experiments import export_mesh, world_to_reference
+from garnet_lib.metrics import iou
+from garnet_lib.voxels import PartOccupancy
+
+
+def test_world_to_reference_matches_direct_voxelization():
+    """A solid box voxelized in a world-aligned grid, resampled into three first-view frames,
+    against the box voxelized directly in those frames."""
+    from garnet_lib.scenes import Scene, SceneObject
+    from garnet_lib.shapes import Part, Shape
+
+    sphere = ViewSphere()
+    box = trimesh.creation.box(extents=[0.5, 0.2, 0.3])
+    box.apply_translation([0.1, 0.05, 0.0])
+    occ = PartOccupancy(Scene("single", [SceneObject(Shape("chair", [Part("b", box, np.ones(3))], {}), "chair", 1)]))
+    views = [0, 13, 40]
+    direct = torch.from_numpy((occ.labels_in_frames([sphere.rotation(v) for v in views], 32, 1.0) > 0).astype(np.float32))
+    world = occ.labels_in_frames([np.eye(3)], 32, 1.0)[0] > 0
+    vol = torch.from_numpy(np.stack([world] * len(views)).astype(np.float32))[:, None, None]  # (B,T=1,1,S,S,S)
+    angles = torch.tensor(sphere.all_angles()[views], dtype=torch.float32)[:, None]  # (B,1,2)
+    moved = world_to_reference(vol, angles, 1.0)[:, 0, 0]
+    scores = iou(moved, direct, 0.5)
+    assert scores.min() > 0.8, scores  # resampling a 32^3 grid: about a voxel of error at the boundary
+    # negative control: the inverse rotation puts the box elsewhere
+    wrong = world_to_reference(vol, torch.stack([-angles[..., 0], angles[..., 1] + 90], -1), 1.0)[:, 0, 0]
+    assert (iou(wrong, direct, 0.5) < scores - 0.2).all()
+
+
+def test_export_mesh_of_a_sphere(tmp_path):
+    S, r = 32, 0.3
+    c = (np.arange(S) + 0.5) / S - 0.5
+    z, y, x = np.meshgrid(c, c, c, indexing="ij")
+    prob = (np.sqrt(x ** 2 + y ** 2 + (z - 0.1) ** 2) < r).astype(np.float32)
+    path = export_mesh(prob, tmp_path / "s.ply", threshold=0.4, extent=1.0)
+    mesh = trimesh.load(path)
+    d = np.linalg.norm(mesh.vertices - [0, 0, 0.1], axis=1)
+    assert np.abs(d - r).max() < 1.5 / S
+    assert mesh.is_watertight
+    assert abs(mesh.volume - 4 / 3 * np.pi * r ** 3) / (4 / 3 * np.pi * r ** 3) < 0.15
+    with pytest.raises(ValueError, match="threshold"):
+        export_mesh(np.zeros((8, 8, 8)), tmp_path / "e.ply")
+    with pytest.raises(ValueError, match="cubic"):
+        export_mesh(np.zeros((8, 8)), tmp_path / "e.ply")
+    assert not (tmp_path / "e.ply").exists()
