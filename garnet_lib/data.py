@@ -277,6 +277,30 @@ class ViewSequenceDataset(Dataset):
         }
 
 
+def synthetic_batch(profile, B: int = 2, T: int = 3, seed: int = 0) -> dict:
+    """Random tensors in the batch format of :meth:`ViewSequenceDataset.sample` (with the batch
+    dimension), random-walk angles on the view sphere, a blob of depth and mask and a box of
+    occupancy: for tests and benchmarks of the models without rendering."""
+    rng = np.random.default_rng(seed)
+    g = torch.Generator().manual_seed(seed)
+    H, S, r = profile.data.image_size, profile.data.grid_size, profile.data.radius
+    sphere = ViewSphere.from_config(profile.data)
+    views = np.stack([sphere.random_walk(rng, T) for _ in range(B)])
+    angles = torch.tensor(np.array([[sphere.angles(v) for v in row] for row in views]), dtype=torch.float32)
+    # a blob in the middle of the image, so that depth/mask have structure
+    yy, xx = torch.meshgrid(torch.arange(H), torch.arange(H), indexing="ij")
+    blob = (((yy - H / 2) ** 2 + (xx - H / 2) ** 2) < (H / 4) ** 2).float()
+    mask = (blob * (torch.rand(B, T, 1, H, H, generator=g) > 0.1)).float()
+    depth = mask * (r - 0.2 + 0.2 * torch.rand(B, T, 1, H, H, generator=g))
+    occ = torch.zeros(B, 1, S, S, S)
+    occ[..., S // 4: 3 * S // 4, S // 4: 3 * S // 4, S // 3: 2 * S // 3] = 1.0
+    inst = occ[:, 0].long()
+    inst[..., : S // 2] *= 2
+    return {"rgb": torch.rand(B, T, 3, H, H, generator=g), "depth": depth, "mask": mask, "angles": angles,
+            "views": torch.as_tensor(views), "occupancy": occ, "occupancy_world": occ.flip(-1),
+            "instance_grid": inst, "object_categories": torch.tensor([[0, 1]] * B)}
+
+
 def collate(items: list[dict]) -> dict:
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
 

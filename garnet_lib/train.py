@@ -54,9 +54,10 @@ from typing import Callable
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from .config import Profile, config_hash, get_profile
+from .models import target_for
+from .models.losses import occupancy_loss
 from .utils import arrays_digest, atomic_path, autocast, cache_root, default_device, seed_everything
 
 CHECKPOINT_FORMAT = 1
@@ -137,24 +138,6 @@ class ShardedStream:
 # Losses
 # ---------------------------------------------------------------------------------------------
 
-def _occupancy_loss_fallback(logits, target, pos_weight):
-    pw = torch.tensor(float(pos_weight), device=logits.device, dtype=torch.float32)
-    target = target.float()[:, None].expand_as(logits)
-    return F.binary_cross_entropy_with_logits(logits.float(), target, pos_weight=pw)
-
-
-def occupancy_loss(logits: torch.Tensor, target: torch.Tensor, pos_weight: float) -> torch.Tensor:
-    """``garnet_lib.models.losses.occupancy_loss``: logits ``(B, T, 1, S^3)``, target ``(B, 1, S^3)``.
-
-    (A weighted BCE fallback if the models package cannot be imported.)
-    """
-    try:
-        from .models.losses import occupancy_loss as fn
-    except ImportError:
-        fn = _occupancy_loss_fallback
-    return fn(logits.float(), target.float(), pos_weight)
-
-
 def auxiliary_losses(model: nn.Module, out: dict, batch: dict) -> dict:
     """Extra loss terms of a model's output, by name (all scalars, float32).
 
@@ -184,15 +167,6 @@ def auxiliary_losses(model: nn.Module, out: dict, batch: dict) -> dict:
         terms["depthnet"] = depthnet_loss({"inv_depth": out["inv_depth"], "mask_logits": out["mask_logits"]},
                                           batch["depth"], batch["mask"]).float()
     return terms
-
-
-def target_for(model: nn.Module, batch: dict) -> torch.Tensor:
-    frame = getattr(model, "output_frame", "reference")
-    if frame == "reference":
-        return batch["occupancy"]
-    if frame == "world":
-        return batch["occupancy_world"]
-    raise ValueError(f"model.output_frame must be 'reference' or 'world', got {frame!r}")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -221,7 +221,7 @@ def rotate_to_reference(volume: torch.Tensor, R_rel: torch.Tensor, extent: float
         ``(B, C, S, S, S)`` in the reference frame.
     """
     _check(volume, "volume", "(B, C, S, S, S)", 5, {})
-    B, C, S = volume.shape[0], volume.shape[1], volume.shape[2]
+    B, S = volume.shape[0], volume.shape[2]
     if volume.shape[3] != S or volume.shape[4] != S:
         raise ValueError(f"volume must be a cube (B, C, S, S, S), got {_shape_str(volume)}")
     _check(R_rel, "R_rel", f"(B, 3, 3) with B = {B}", 3, {0: B, 1: 3, 2: 3})

@@ -9,8 +9,8 @@ import torch
 import torch.nn.functional as F
 
 from garnet_lib import camera
-from garnet_lib.camera import ViewSphere
 from garnet_lib.config import get_profile
+from garnet_lib.data import synthetic_batch
 from garnet_lib.models import (
     LSM, MODEL_NAMES, ConvGRU3d, DepthNet, GRNN, LSTMBaseline, MaxPoolMemory, MeanPoolMemory, PolicyNet, UNet2d,
     UNet3d, build_model, contrastive_embedding_loss, depthnet_loss, downsample_labels, occupancy_loss,
@@ -19,28 +19,6 @@ from garnet_lib.models import (
 
 torch.set_num_threads(2)
 SMOKE = get_profile("smoke")
-
-
-def synthetic_batch(profile, B=2, T=3, seed=0) -> dict:
-    """Random tensors in the batch format of garnet_lib.data, random-walk angles on the view sphere."""
-    rng = np.random.default_rng(seed)
-    g = torch.Generator().manual_seed(seed)
-    H, S, r = profile.data.image_size, profile.data.grid_size, profile.data.radius
-    sphere = ViewSphere.from_config(profile.data)
-    views = np.stack([sphere.random_walk(rng, T) for _ in range(B)])
-    angles = torch.tensor(np.array([[sphere.angles(v) for v in row] for row in views]), dtype=torch.float32)
-    # a blob in the middle of the image, so that depth/mask have structure
-    yy, xx = torch.meshgrid(torch.arange(H), torch.arange(H), indexing="ij")
-    blob = (((yy - H / 2) ** 2 + (xx - H / 2) ** 2) < (H / 4) ** 2).float()
-    mask = (blob * (torch.rand(B, T, 1, H, H, generator=g) > 0.1)).float()
-    depth = mask * (r - 0.2 + 0.2 * torch.rand(B, T, 1, H, H, generator=g))
-    occ = torch.zeros(B, 1, S, S, S)
-    occ[..., S // 4: 3 * S // 4, S // 4: 3 * S // 4, S // 3: 2 * S // 3] = 1.0
-    inst = occ[:, 0].long()
-    inst[..., : S // 2] *= 2
-    return {"rgb": torch.rand(B, T, 3, H, H, generator=g), "depth": depth, "mask": mask, "angles": angles,
-            "views": torch.as_tensor(views), "occupancy": occ, "occupancy_world": occ.flip(-1),
-            "instance_grid": inst, "object_categories": torch.tensor([[0, 1]] * B)}
 
 
 @pytest.fixture(scope="module")

@@ -17,25 +17,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from garnet_lib.camera import ViewSphere
 from garnet_lib.config import get_profile
+from garnet_lib.data import synthetic_batch
 from garnet_lib.models import MODEL_NAMES, build_model, occupancy_loss, target_for
-
-
-def synthetic_batch(profile, B: int, T: int, seed: int = 0) -> dict:
-    """Random tensors in the batch format of :mod:`garnet_lib.data` (random-walk view angles)."""
-    rng = np.random.default_rng(seed)
-    g = torch.Generator().manual_seed(seed)
-    H, S, r = profile.data.image_size, profile.data.grid_size, profile.data.radius
-    sphere = ViewSphere.from_config(profile.data)
-    views = np.stack([sphere.random_walk(rng, T) for _ in range(B)])
-    angles = torch.tensor(np.array([[sphere.angles(v) for v in row] for row in views]), dtype=torch.float32)
-    mask = (torch.rand(B, T, 1, H, H, generator=g) > 0.6).float()
-    depth = mask * (r + 0.5 * torch.rand(B, T, 1, H, H, generator=g) - 0.25)
-    occ = (torch.rand(B, 1, S, S, S, generator=g) > 0.9).float()
-    return {"rgb": torch.rand(B, T, 3, H, H, generator=g), "depth": depth, "mask": mask, "angles": angles,
-            "views": torch.as_tensor(views), "occupancy": occ, "occupancy_world": occ.flip(2),
-            "instance_grid": occ[:, 0].long(), "object_categories": torch.zeros(B, 2, dtype=torch.long)}
 
 
 def conv_flops(model: nn.Module, batch: dict) -> dict:

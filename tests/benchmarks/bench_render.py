@@ -16,7 +16,6 @@ import sys
 import textwrap
 import time
 
-import numpy as np
 
 
 def best_of(fn, repeat=5):
