@@ -50,7 +50,12 @@ nbtest: env
 	GARNET_PROFILE=smoke MPLBACKEND=Agg GARNET_FIGURES=$(CURDIR)/build/smoke-figures \
 		$(PY) -m pytest --nbval-lax --nbval-kernel-name $(KERNEL) -p no:cacheprovider notebooks -q
 
+# The render benchmark compares against Open3D's Filament renderer, which runs headless here only
+# on software Vulkan (Debian's mesa-vulkan-drivers); installed when missing.
 bench: env
+	@if ! dpkg -s mesa-vulkan-drivers >/dev/null 2>&1; then \
+		if [ "$$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi; \
+		$$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq mesa-vulkan-drivers; fi
 	@for b in tests/benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b; done
 
 lab: env
