@@ -17,7 +17,8 @@ env: $(STAMP)
 
 # Debian libraries that `import open3d` needs; installed only when missing.
 system-libs:
-	@if ! ldconfig -p | grep -q libusb-1.0.so.0 || ! ldconfig -p | grep -q libgomp.so.1; then \
+	@libs="$$(ldconfig -p)"; \
+	if ! grep -q libusb-1.0.so.0 <<< "$$libs" || ! grep -q libgomp.so.1 <<< "$$libs"; then \
 		echo "installing libusb-1.0-0 and libgomp1 (needed by open3d)"; \
 		if [ "$$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi; \
 		$$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0 libgomp1; \
