@@ -89,15 +89,20 @@ def run_config(name: str, profile: Profile, env: str, seed: int, walks_per_scene
     """The dict that identifies a training run (hashed into the checkpoint folder name)."""
     prof = profile.to_dict()
     prof["train"].pop("iterations", None)  # more iterations continue the same run
+    from .data import dataset_dir
+    from .models import model_version
+
     return _normalize({
         "format": CHECKPOINT_FORMAT,
         "profile": prof,
         "env": env,
         "model": name,
+        "model_version": model_version(name),
         "seed": int(seed),
         "walks_per_scene": int(walks_per_scene),
         "world_size": int(world_size),
-        "data": data_id or f"cache:seed={DATA_SEED}",
+        # the data cache's folder name: its config hash and the generating code's digest
+        "data": data_id or f"cache:{dataset_dir(profile.name, profile.data, DATA_SEED).name}",
     })
 
 

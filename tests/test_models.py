@@ -370,3 +370,17 @@ def test_paper_profile_forward_backward(name):
     occupancy_loss(out["occupancy_logits"], target_for(model, b), 2.0).backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
     print(f"paper {name}: forward+backward {time.perf_counter() - t0:.1f} s")
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_batch_elements_are_independent(name):
+    """Each sequence of a batch gives what it gives alone: images, poses and memory rows line up."""
+    torch.manual_seed(0)
+    model = build_model(name, SMOKE).eval()
+    b = synthetic_batch(SMOKE, B=3, T=3, seed=5)
+    b["rgb"] = b["rgb"] * torch.linspace(0.2, 1.0, 3)[:, None, None, None, None]  # distinct sequences
+    with torch.no_grad():
+        full = model(b)["occupancy_logits"]
+        for i in range(3):
+            one = model({k: v[i:i + 1] for k, v in b.items()})["occupancy_logits"]
+            assert torch.allclose(full[i:i + 1], one, atol=1e-4), (name, i, (full[i:i + 1] - one).abs().max())

@@ -46,7 +46,9 @@ PROFILE = os.environ.get("GARNET_PROFILE", "cpu")  # smoke | cpu | paper
 SEED = 0
 MODELS = ["grnn", "lstm", "lsm", "lsm_depth"]        # trained on both environments
 MULTI_ONLY = ["grnn_learnt_depth"]                   # the paper reports learnt depth on two-object scenes
-ITERATIONS = None       # None: the profile's train.iterations for every model; or {"grnn": 1500, ...}
+# None: the profile's train.iterations for every model. The 1D-LSTM's step is about 4x cheaper than
+# the others' (tests/benchmarks/bench_models.py), so it gets 4x the iterations: equal wall-clock budgets.
+ITERATIONS = {"lstm": 4 * get_profile(PROFILE).train.iterations}
 EVAL_WALKS = 2          # random test sequences per test scene
 RETRAIN = False         # True: ignore cached checkpoints
 """),
@@ -55,7 +57,7 @@ profile = get_profile(PROFILE)
 seed_everything(SEED)
 THRESHOLD = profile.train.iou_threshold
 print(f"{profile.name}: grid {profile.data.grid_size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
-      f"batch {profile.train.batch_size}, {ITERATIONS or profile.train.iterations} iterations, lr {profile.train.lr}, "
+      f"batch {profile.train.batch_size}, {profile.train.iterations} iterations (overrides: {ITERATIONS}), lr {profile.train.lr}, "
       f"amp {profile.train.amp}, IoU threshold p >= {THRESHOLD}")
 """),
 ("md", """

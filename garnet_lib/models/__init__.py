@@ -34,6 +34,16 @@ from .unet import Net, UNet2d, UNet3d, set_memory_format
 MODEL_NAMES = ("grnn", "grnn_learnt_depth", "lstm", "lsm", "lsm_depth")
 
 
+def model_version(name: str) -> int:
+    """The behaviour version of a model (class attribute ``version``, default 1).
+
+    Bump it when a change alters what a trained model computes: it enters the checkpoint identity,
+    so old checkpoints are never silently reused for the new code.
+    """
+    cls = {"grnn": GRNN, "grnn_learnt_depth": GRNN, "lstm": LSTMBaseline, "lsm": LSM, "lsm_depth": LSM}.get(name)
+    return int(getattr(cls, "version", 1)) if cls is not None else 1
+
+
 def build_model(name: str, profile: Profile | str | None = None, **kwargs) -> torch.nn.Module:
     """Build a reconstruction model by name (see the module docstring) for a profile (object or name).
 
@@ -66,7 +76,7 @@ def target_for(model: torch.nn.Module, batch: dict) -> torch.Tensor:
 
 
 __all__ = [
-    "MODEL_NAMES", "build_model", "target_for", "GRNN", "DepthNet", "depthnet_loss", "LSTMBaseline", "LSM",
+    "MODEL_NAMES", "build_model", "model_version", "target_for", "GRNN", "DepthNet", "depthnet_loss", "LSTMBaseline", "LSM",
     "PolicyNet", "ConvGRU3d", "MeanPoolMemory", "MaxPoolMemory", "build_memory", "run_memory", "UNet2d",
     "UNet3d", "Net", "set_memory_format", "occupancy_loss", "contrastive_embedding_loss", "downsample_labels",
     "project_world_grid", "OCCUPANCY_PRIOR",

@@ -167,6 +167,7 @@ class LSM(Net):
     """
 
     output_frame = "world"
+    version = 2  # enters the checkpoint identity (garnet_lib.train.run_config)
 
     def __init__(self, profile, use_depth: bool = False):
         super().__init__()
@@ -198,9 +199,12 @@ class LSM(Net):
     def forward(self, batch: dict) -> dict:
         rgb = batch["rgb"]
         B, T = rgb.shape[:2]
-        img = fold(rgb).float() - 0.5
+        # time-major (row t*B + b) like the angles below and the memory: images, poses and
+        # memory rows must line up (version 2 fixed images folded batch-major here)
+        img = fold_time_major(rgb).float() - 0.5
         if self.use_depth:
-            img = torch.cat([img, fold(depth_input(batch["depth"].float(), batch["mask"].float(), self.radius))], 1)
+            dm = depth_input(batch["depth"].float(), batch["mask"].float(), self.radius)
+            img = torch.cat([img, fold_time_major(dm)], 1)
         feats = self.features(self.cl(img))
         angles = batch["angles"].float()
         if batch.get("angle_noise") is not None:
