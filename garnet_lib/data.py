@@ -154,7 +154,9 @@ class SplitCache:
         n, size = self.n_scenes, self.data_cfg.shard_size
         shards = []
         bar = tqdm(total=n, desc=f"render {self.env}/{self.split}", disable=not progress)
-        ctx = get_context("fork")
+        # spawn, not fork: a forked child of a Jupyter kernel shares the kernel's ZMQ sockets and
+        # can garble its messages (seen as lost outputs under nbval)
+        ctx = get_context("spawn")
         pool = ctx.Pool(workers) if workers > 1 else None
         try:
             for s0 in range(0, n, size):
