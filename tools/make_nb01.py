@@ -125,7 +125,8 @@ seed gives the same bytes.
 """),
 ("code", """
 caches = {(env, split): data.get_split(profile, env, split, seed=SEED) for env in ENVIRONMENTS for split in data.SPLITS}
-arrays = {key: c.load() for key, c in caches.items()}
+# generation workers: separate processes; the smoke profile's few scenes are made in the kernel itself
+arrays = {key: c.load(workers=1 if PROFILE == "smoke" else 2) for key, c in caches.items()}
 stats = data.category_table(arrays)
 print(stats)
 print("cache:", caches["single", "train"].path.parent.parent)
