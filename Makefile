@@ -34,12 +34,14 @@ $(STAMP): environment.txt pyproject.toml | system-libs
 	touch $(STAMP)
 
 # The cpu profile executes the committed notebooks in place (outputs are the latest run);
-# any other profile writes executed copies to build/<profile>/ (git-ignored).
+# any other profile writes executed copies to build/<profile>/ (git-ignored). The profile reaches
+# the notebooks through GARNET_PROFILE, not `papermill -p`: an injected-parameters cell would be
+# committed and would then override the smoke profile of the nbval tests.
 reproduce: env
 	@for nb in $(NOTEBOOKS); do \
 		if [ "$(PROFILE)" = cpu ]; then out=$$nb; else mkdir -p build/$(PROFILE); out=build/$(PROFILE)/$$(basename $$nb); fi; \
 		echo "== $$nb ($(PROFILE)) -> $$out"; \
-		GARNET_PROFILE=$(PROFILE) MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) -p PROFILE $(PROFILE) $$nb $$out; \
+		GARNET_PROFILE=$(PROFILE) MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $$nb $$out; \
 	done
 
 test: env unit nbtest
