@@ -7,7 +7,9 @@ works with absolute poses). A voxel is occupied by an object when its *center* i
 object's (watertight) parts; when two objects claim a voxel, the lower instance id wins.
 
 Inside tests use ``RaycastingScene.compute_occupancy`` one part at a time (its parity test would
-be wrong for overlapping parts of one object), restricted to the voxels in the part's bounding box.
+be wrong for overlapping parts of one object), restricted to the voxels in the part's bounding box
+(:meth:`PartOccupancy.labels_in_frames`; open meshes such as ShapeNet's get a majority vote of
+several rays).
 """
 from __future__ import annotations
 
@@ -31,22 +33,6 @@ class PartOccupancy:
                 self.parts.append((obj.instance_id, np.asarray(part.mesh.bounds), rs, watertight, part.mesh))
         self._core = core
         self.n_objects = scene.n_objects
-
-    def labels(self, points: np.ndarray) -> np.ndarray:
-        """Instance label (uint8, 0 = empty) of each of ``(N, 3)`` world points."""
-        out = np.zeros(len(points), dtype=np.uint8)
-        for inst, b, rs, watertight, mesh in sorted(self.parts, key=lambda p: -p[0]):
-            sel = np.nonzero(np.all((points >= b[0]) & (points <= b[1]), axis=1))[0]
-            if sel.size == 0:
-                continue
-            q = points[sel].astype(np.float32)
-            if watertight:
-                inside = rs.compute_occupancy(self._core.Tensor(q), nsamples=1).numpy() > 0
-            else:  # open meshes (e.g. ShapeNet): majority vote of parity over several random rays
-                inside = rs.compute_occupancy(self._core.Tensor(q), nsamples=5).numpy() > 0
-            out[sel[inside]] = inst  # descending order: the lowest id is written last and wins
-        return out
-
 
     def labels_in_frames(self, rotations, grid_size: int, extent: float) -> np.ndarray:
         """``(F, S, S, S)`` labels in the grid frames of ``rotations`` (F, 3, 3), world -> grid.
