@@ -53,11 +53,17 @@ def reference_frame_probs(model, batch: dict, extent: float) -> torch.Tensor:
 
 def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dict | int | None = None,
                        retrain: bool = False, eval_walks: int = 2, progress: bool = True,
-                       extra_methods: dict | None = None) -> dict:
+                       extra_methods: dict | None = None, train_overrides: dict | None = None,
+                       pretrain_depth: int | None = None) -> dict:
     """Train (or reuse) and evaluate every model of ``models`` on ``env``.
 
     ``iterations``: one count for all models, or ``{name: count}`` (missing names: the profile's).
     ``extra_methods``: ``{label: callable batch -> probs}`` evaluated too (e.g. space carving).
+    ``train_overrides``: ``{name: {train field: value}}``, e.g. the settings :func:`tune` chose.
+    ``pretrain_depth``: for ``grnn_learnt_depth``, first pretrain the depthnet alone for this many
+    iterations (model ``depthnet``, batches of ``2 x batch_size`` sequences), then start from that
+    depthnet and from the trained ``grnn`` (which must come earlier in ``models``) and fine-tune
+    end to end for ``iterations["grnn_learnt_depth"]``. ``None``/0: train it from scratch.
     Returns ``{"results": {name: evaluate-dict}, "histories": {name: history}, "models": {name: model},
     "seconds": {name: wall seconds of training (0 when reused)}, "test": ViewSequenceDataset}``.
     """
@@ -65,11 +71,24 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
 
     test = test_dataset(profile, env, seed=seed, walks_per_scene=eval_walks)
     out = {"results": {}, "histories": {}, "models": {}, "seconds": {}, "test": test}
+    overrides = train_overrides or {}
     for name in models:
         n_it = iterations.get(name) if isinstance(iterations, dict) else iterations
+        init_from = None
         t0 = time.perf_counter()
+        if name == "grnn_learnt_depth" and pretrain_depth:
+            if "grnn" not in out["histories"]:
+                raise ValueError("pretrain_depth: list 'grnn' before 'grnn_learnt_depth' in models "
+                                 "(the fine-tuning starts from the trained grnn)")
+            dn_over = {"batch_size": 2 * profile.train.batch_size, **overrides.get("depthnet", {})}
+            _, dn_hist = train_model("depthnet", profile, env=env, seed=seed, iterations=int(pretrain_depth),
+                                     retrain=retrain, progress=progress, train=dn_over)
+            out["histories"]["depthnet"] = dn_hist
+            out["seconds"]["depthnet"] = 0.0 if dn_hist.get("meta", {}).get("reused") else time.perf_counter() - t0
+            t0 = time.perf_counter()
+            init_from = [out["histories"]["grnn"]["meta"]["checkpoint"], dn_hist["meta"]["checkpoint"]]
         model, history = train_model(name, profile, env=env, seed=seed, iterations=n_it, retrain=retrain,
-                                     progress=progress)
+                                     progress=progress, train=overrides.get(name), init_from=init_from)
         out["seconds"][name] = 0.0 if history.get("meta", {}).get("reused") else time.perf_counter() - t0
         model.eval()
         out["results"][name] = evaluate(model, test, batch_size=profile.train.batch_size,
@@ -80,6 +99,68 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
         out["results"][label] = evaluate(fn, test, batch_size=profile.train.batch_size,
                                          threshold=profile.train.iou_threshold, frame="reference")
     return out
+
+
+def holdout(arrays: dict, fraction: float = 0.2) -> tuple[dict, dict]:
+    """Split training arrays into ``(fit, validation)``: the last ``fraction`` of the scenes validate.
+
+    Tuning never looks at the test split: settings are chosen on scenes held out of training.
+    """
+    n = len(arrays["rgb"])
+    n_val = int(round(n * float(fraction)))
+    if not 0 < n_val < n:
+        raise ValueError(f"holdout fraction {fraction} of {n} scenes leaves no fit or no validation scenes")
+    return {k: v[: n - n_val] for k, v in arrays.items()}, {k: v[n - n_val:] for k, v in arrays.items()}
+
+
+#: The grid :func:`tune` searches per baseline: the occupancy loss's positive weight (occupied
+#: voxels are a few percent of the grid) and, for the 1D-LSTM, its own learning rate.
+TUNING_GRID = {
+    "lstm": [{"pos_weight": pw, "lr": lr} for pw in (2.0, 8.0) for lr in (1e-3, 2e-4)],
+    "lsm": [{"pos_weight": pw} for pw in (2.0, 5.0)],
+    "lsm_depth": [{"pos_weight": pw} for pw in (2.0, 5.0)],
+}
+
+
+def tune(profile, env: str, grid: dict | None = None, iterations: dict | int | None = None, seed: int = 0,
+         fraction: float = 0.2, val_walks: int = 1, progress: bool = True) -> dict:
+    """A fair, cached hyper-parameter search for the baselines on held-out training scenes.
+
+    Each setting of ``grid`` (``{model: [train overrides, ...]}``, default :data:`TUNING_GRID`) is
+    trained for ``iterations`` (one count or ``{model: count}``; default a third of the profile's)
+    on the first ``1 - fraction`` of the training scenes and scored by its mean IoU over views 1-4
+    on the held-out rest (:func:`holdout`). Runs are ordinary cached checkpoints (their data
+    identity is the subset's digest), so a rerun only evaluates.
+
+    Returns ``{"rows": [{model, setting, iou (per view), auc, seconds}], "best": {model: overrides}}``;
+    ties keep the earlier setting (the profile's default comes first in the default grid).
+    """
+    from .metrics import area_under_curve
+    from .train import train_model
+
+    grid = TUNING_GRID if grid is None else grid
+    fit, val = holdout(get_split(profile, env, "train", seed=0).load(progress=False), fraction)
+    val_set = ViewSequenceDataset(val, profile.data, seq_len=profile.data.seq_len, walks_per_scene=val_walks,
+                                  seed=TEST_WALK_SEED + 500 + seed)
+    rows, best = [], {}
+    for name, settings in grid.items():
+        default_it = max(1, profile.train.iterations // 3) * (4 if name == "lstm" else 1)
+        n_it = iterations.get(name, default_it) if isinstance(iterations, dict) else (iterations or default_it)
+        scored = []
+        for setting in settings:
+            t0 = time.perf_counter()
+            model, hist = train_model(name, profile, env=env, seed=seed, iterations=int(n_it), arrays=fit,
+                                      progress=progress, train=dict(setting))
+            secs = 0.0 if hist.get("meta", {}).get("reused") else time.perf_counter() - t0
+            res = evaluate(model, val_set, batch_size=profile.train.batch_size,
+                           threshold=profile.train.iou_threshold, progress=False)
+            pv = res["iou"].mean(axis=0)
+            auc = area_under_curve(pv)
+            rows.append({"model": name, "setting": dict(setting), "iterations": int(n_it),
+                         "iou": [float(x) for x in pv], "auc": float(auc), "seconds": secs})
+            scored.append((auc, setting))
+        best[name] = dict(max(scored, key=lambda t: t[0])[1]) if scored else {}
+    return {"rows": rows, "best": best, "env": env, "n_fit": len(fit["rgb"]), "n_val": len(val["rgb"])}
 
 
 def example_batch(test: ViewSequenceDataset, items) -> dict:

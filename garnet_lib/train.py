@@ -19,6 +19,9 @@ seed, the walks per scene, the world size and the data. Both files are written a
   8 uninterrupted ones (fp32).
 - A checkpoint whose stored config or hash differs from the request raises
   :class:`CheckpointMismatchError` (never a silent reuse).
+- ``init_from=[...]`` starts a run from the weights of finished checkpoints (e.g. ``grnn_learnt_depth``
+  from a trained ``grnn`` and a pretrained ``depthnet``); their hashes and iterations are part of
+  the run's identity, and an unfinished or unfitting source raises instead of training.
 - An unreadable (e.g. truncated) checkpoint is moved aside to ``checkpoint.pt.corrupt`` with a
   warning, and training restarts from scratch.
 
@@ -85,14 +88,18 @@ def _normalize(obj):
 
 
 def run_config(name: str, profile: Profile, env: str, seed: int, walks_per_scene: int,
-               world_size: int = 1, data_id: str | None = None) -> dict:
-    """The dict that identifies a training run (hashed into the checkpoint folder name)."""
+               world_size: int = 1, data_id: str | None = None, init_id: list | None = None) -> dict:
+    """The dict that identifies a training run (hashed into the checkpoint folder name).
+
+    ``init_id``: the identities of the checkpoints the run starts from (see ``init_from`` of
+    :func:`train_model`); absent from the dict when the run starts from scratch.
+    """
     prof = profile.to_dict()
     prof["train"].pop("iterations", None)  # more iterations continue the same run
     from .data import dataset_dir
     from .models import model_version
 
-    return _normalize({
+    cfg = {
         "format": CHECKPOINT_FORMAT,
         "profile": prof,
         "env": env,
@@ -103,7 +110,10 @@ def run_config(name: str, profile: Profile, env: str, seed: int, walks_per_scene
         "world_size": int(world_size),
         # the data cache's folder name: its config hash and the generating code's digest
         "data": data_id or f"cache:{dataset_dir(profile.name, profile.data, DATA_SEED).name}",
-    })
+    }
+    if init_id:
+        cfg["init"] = list(init_id)
+    return _normalize(cfg)
 
 
 def checkpoint_dir(name: str, profile, env: str, seed: int = 0, walks_per_scene: int = DEFAULT_WALKS_PER_SCENE,
@@ -292,6 +302,40 @@ def load_checkpoint(path: Path, config: dict | None = None, h: str | None = None
     return state
 
 
+def load_init(paths) -> tuple[dict, list[str]]:
+    """Merged model state dicts of finished checkpoints, and their identities ``"<hash>@<iteration>"``.
+
+    ``paths``: checkpoint files or folders, applied in order (later ones win on shared keys).
+    Raises ``FileNotFoundError`` for a missing, unreadable or unfinished checkpoint: a run is never
+    initialized from a half-trained or corrupted file.
+    """
+    merged, ids = {}, []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            p = p / "checkpoint.pt"
+        state = load_checkpoint(p) if p.exists() else None
+        if state is None or not state.get("done"):
+            raise FileNotFoundError(f"init_from: {p} is not a finished checkpoint (train that run first)")
+        merged.update(state["model"])
+        ids.append(f"{state['hash']}@{int(state['iteration'])}")
+    return merged, ids
+
+
+def apply_init(net: nn.Module, init_state: dict) -> None:
+    """Copy ``init_state`` into ``net``: every key must exist in ``net`` with the same shape."""
+    own = net.state_dict()
+    bad = [k for k in init_state if k not in own]
+    wrong = [f"{k} {tuple(v.shape)} vs {tuple(own[k].shape)}" for k, v in init_state.items()
+             if k in own and tuple(v.shape) != tuple(own[k].shape)]
+    if bad or wrong:
+        raise ValueError(f"init_from does not fit the model: unknown keys {bad[:5]}"
+                         f"{' ...' if len(bad) > 5 else ''}; shape mismatches {wrong[:5]}")
+    with torch.no_grad():
+        for k, v in init_state.items():
+            own[k].copy_(v)
+
+
 def _diff(a, b, prefix="") -> list[str]:
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
@@ -314,7 +358,8 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
                 arrays: dict | None = None, model_fn: Callable | None = None,
                 walks_per_scene: int = DEFAULT_WALKS_PER_SCENE, checkpoint_every: int | None = None,
                 ckpt_dir: str | os.PathLike | None = None, callback: Callable | None = None,
-                data: dict | None = None, model: dict | None = None, train: dict | None = None):
+                init_from=None, data: dict | None = None, model: dict | None = None,
+                train: dict | None = None):
     """Train (or resume, or reuse) model ``name`` on ``env``'s training split.
 
     Args:
@@ -333,6 +378,9 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
         checkpoint_every: iterations between checkpoints (default ``max(50, 2 * log_every)``).
         ckpt_dir: the checkpoint folder (default :func:`checkpoint_dir`).
         callback: ``callback(iteration, history)`` after each step (raise to stop).
+        init_from: finished checkpoints (files or folders) whose weights initialize the model
+            (merged in order; e.g. a trained ``grnn`` and a pretrained ``depthnet`` for
+            ``grnn_learnt_depth``); their hashes and iterations enter the run's identity.
 
     Returns ``(model, history)``: the unwrapped model in eval mode, and a dict of per-iteration
     lists ``iteration``, ``loss`` (total), ``occupancy_loss``, ``aux`` ``{term: [...]}``,
@@ -353,7 +401,7 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
     created_group = _init_distributed(device) if distributed else False
     try:
         return _train(name, prof, env, seed, iterations, retrain, device, progress and rank == 0, arrays,
-                      model_fn, walks_per_scene, checkpoint_every, ckpt_dir, callback, ws, rank)
+                      model_fn, walks_per_scene, checkpoint_every, ckpt_dir, callback, ws, rank, init_from)
     finally:
         if created_group:
             import torch.distributed as dist
@@ -362,7 +410,7 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
 
 
 def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays, model_fn, walks_per_scene,
-           checkpoint_every, ckpt_dir, callback, ws, rank):
+           checkpoint_every, ckpt_dir, callback, ws, rank, init_from=None):
     import torch.distributed as dist
     from tqdm.auto import tqdm
 
@@ -371,7 +419,8 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
     tcfg = prof.train
     distributed = ws > 1
     data_id = None if arrays is None else "arrays:" + arrays_digest(arrays)
-    cfg = run_config(name, prof, env, seed, walks_per_scene, ws, data_id)
+    init_state, init_id = load_init(init_from) if init_from else (None, None)
+    cfg = run_config(name, prof, env, seed, walks_per_scene, ws, data_id, init_id)
     h = config_hash(cfg)
     folder = Path(ckpt_dir) if ckpt_dir is not None else \
         cache_root() / "checkpoints" / f"{prof.name}-{env}-{name}-{h}"
@@ -389,6 +438,8 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
         net = build_model(name, prof)
     else:
         net = model_fn(name, prof)
+    if init_state is not None:
+        apply_init(net, init_state)
     net = net.to(device)
     if tcfg.channels_last:
         to_channels_last(net)
@@ -403,7 +454,7 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
             if start > iterations:
                 warnings.warn(f"checkpoint {ckpt_path} has {start} iterations, more than the {iterations} asked "
                               f"for; reusing it (retrain=True trains exactly {iterations})", stacklevel=3)
-            history.setdefault("meta", {}).update(reused=True)
+            history.setdefault("meta", {}).update(reused=True, checkpoint=str(ckpt_path))
             return net.eval(), history
         optimizer.load_state_dict(state["optimizer"])
         if "rng" in state:
@@ -411,7 +462,7 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
     history["meta"] = {"name": name, "profile": prof.name, "env": env, "seed": int(seed), "hash": h,
                        "checkpoint": str(ckpt_path), "resumed_from": start, "target_iterations": iterations,
                        "world_size": ws, "device": str(device), "reused": False,
-                       "amp": tcfg.amp, "channels_last": bool(tcfg.channels_last)}
+                       "amp": tcfg.amp, "channels_last": bool(tcfg.channels_last), "init": init_id}
 
     # data: rank 0 renders/caches first, the others then read the cache
     if arrays is None:
@@ -441,9 +492,15 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
             batch = {k: v.to(device, non_blocking=True) for k, v in collate([dataset[i] for i in idx]).items()}
             with autocast(device, tcfg.amp):
                 out = model_(batch)
-            occ = occupancy_loss(out["occupancy_logits"].float(), target_for(net, batch), tcfg.pos_weight)
             aux = auxiliary_losses(net, out, batch)
-            loss = occ + sum(aux.values()) if aux else occ
+            if "occupancy_logits" in out:
+                occ = occupancy_loss(out["occupancy_logits"].float(), target_for(net, batch), tcfg.pos_weight)
+                loss = occ + sum(aux.values()) if aux else occ
+            elif aux:  # a part trained on its own (the depthnet): its auxiliary losses only
+                occ = torch.zeros((), device=device)
+                loss = sum(aux.values())
+            else:
+                raise ValueError(f"model {name!r} returned neither occupancy_logits nor an auxiliary loss")
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss {loss.item()} at iteration {it} of {name}/{env}")
             optimizer.zero_grad(set_to_none=True)
@@ -523,7 +580,8 @@ def plot_history(history: dict | str | os.PathLike, ax=None, smooth: int | None 
     k = smooth or max(1, len(it) // 30)
     series = [("total", history["loss"])]
     if history.get("aux"):
-        series.append(("occupancy", history["occupancy_loss"]))
+        if any(v != 0 for v in history["occupancy_loss"]):  # a part trained alone has no occupancy term
+            series.append(("occupancy", history["occupancy_loss"]))
         series += [(k_, v) for k_, v in history["aux"].items()]
     prefix = f"{label}: " if label else ""
     for i, (nm, y) in enumerate(series):

@@ -49,3 +49,34 @@ def test_export_mesh_of_a_sphere(tmp_path):
     with pytest.raises(ValueError, match="cubic"):
         export_mesh(np.zeros((8, 8)), tmp_path / "e.ply")
     assert not (tmp_path / "e.ply").exists()
+
+
+def test_holdout_is_a_disjoint_split():
+    from garnet_lib.experiments import holdout
+
+    arrays = {"rgb": np.arange(10)[:, None], "labels": np.arange(10)[:, None] * 2}
+    fit, val = holdout(arrays, 0.2)
+    assert fit["rgb"].ravel().tolist() == list(range(8)) and val["rgb"].ravel().tolist() == [8, 9]
+    assert val["labels"].ravel().tolist() == [16, 18]
+    with pytest.raises(ValueError, match="no fit or no validation"):
+        holdout(arrays, 0.01)
+
+
+def test_tune_scores_every_setting_on_heldout_scenes(tmp_path, monkeypatch):
+    from garnet_lib.config import get_profile
+    from garnet_lib.experiments import tune
+
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    prof = get_profile("smoke").with_overrides(train={"amp": "off"})
+    grid = {"lstm": [{"pos_weight": 2.0}, {"pos_weight": 50.0}]}
+    res = tune(prof, "single", grid=grid, iterations=3, fraction=0.25, progress=False)
+    assert [r["setting"] for r in res["rows"]] == grid["lstm"]
+    assert res["n_fit"] + res["n_val"] == 12 and res["n_val"] == 3
+    for r in res["rows"]:
+        assert len(r["iou"]) == prof.data.seq_len and abs(r["auc"] - np.mean(r["iou"])) < 1e-12
+    best = max(res["rows"], key=lambda r: r["auc"])
+    assert res["best"]["lstm"] == best["setting"]
+    # a rerun reuses the cached runs and scores the same
+    again = tune(prof, "single", grid=grid, iterations=3, fraction=0.25, progress=False)
+    assert [r["auc"] for r in again["rows"]] == [r["auc"] for r in res["rows"]]
+    assert all(r["seconds"] == 0.0 for r in again["rows"])

@@ -276,3 +276,59 @@ def test_ddp_two_processes_gloo(arrays, tmp_path, cache):
     assert len(ckpts) == 1  # only rank 0 wrote
     state = torch.load(ckpts[0], weights_only=True)
     assert state["done"] and state["iteration"] == 4 and state["config"]["world_size"] == 2
+
+
+# --- initialization from finished checkpoints; the depthnet trained on its own -------------------
+
+def test_init_from_copies_weights_and_enters_identity(arrays, cache):
+    src, h_src = run(arrays, 4, train={"lr": 1e-2})
+    src_params = params(src)
+    # zero iterations of a new run that starts from the source: exactly the source's weights
+    dst, h_dst = run(arrays, 0, train={"lr": 1e-3}, init_from=[h_src["meta"]["checkpoint"]])
+    assert_same_params(params(dst), src_params)
+    assert h_dst["meta"]["init"] == [f"{h_src['meta']['hash']}@4"]
+    # the init is part of the identity: same run without it lives elsewhere
+    _, h_plain = run(arrays, 0, train={"lr": 1e-3})
+    assert h_plain["meta"]["hash"] != h_dst["meta"]["hash"]
+    # a folder works as well as the file
+    dst2, _ = run(arrays, 0, train={"lr": 1e-3}, init_from=[os.path.dirname(h_src["meta"]["checkpoint"])],
+                  retrain=True)
+    assert_same_params(params(dst2), src_params)
+
+
+def test_init_from_refuses_unfinished_or_mismatched(arrays, tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a finished checkpoint"):
+        run(arrays, 1, init_from=[tmp_path / "nowhere"])
+    # an unfinished checkpoint: interrupt a run after its first checkpoint
+    def stop(it, hist):
+        if it == 2:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        run(arrays, 4, checkpoint_every=1, callback=stop, ckpt_dir=tmp_path / "half")
+    with pytest.raises(FileNotFoundError, match="not a finished"):
+        run(arrays, 1, init_from=[tmp_path / "half"])
+    # weights of another architecture
+    _, h = run(arrays, 2)
+    with pytest.raises(ValueError, match="does not fit the model"):
+        train_model("grnn", PROFILE, "single", iterations=1, device="cpu", arrays=arrays, progress=False,
+                    train=FP32, init_from=[h["meta"]["checkpoint"]])
+
+
+def test_depthnet_pretraining_learns_and_initializes_learnt_depth(arrays):
+    from garnet_lib.models import build_model
+
+    net, hist = train_model("depthnet", PROFILE, "single", iterations=12, device="cpu", arrays=arrays,
+                            progress=False, train={"lr": 3e-3, "amp": "off"})
+    dn = np.array(hist["aux"]["depthnet"])
+    assert np.all(np.array(hist["occupancy_loss"]) == 0.0)
+    np.testing.assert_allclose(hist["loss"], dn, rtol=1e-6)
+    assert dn[-3:].mean() < dn[:3].mean(), dn
+    # its weights are exactly the depthnet of grnn_learnt_depth
+    learnt, h2 = train_model("grnn_learnt_depth", PROFILE, "single", iterations=0, device="cpu", arrays=arrays,
+                             progress=False, train=FP32, init_from=[hist["meta"]["checkpoint"]])
+    ref = build_model("grnn_learnt_depth", PROFILE).state_dict()
+    got, src = learnt.state_dict(), net.state_dict()
+    assert set(src) < set(got)
+    for k in src:
+        assert torch.equal(got[k], src[k]), k
+    assert any(not torch.equal(got[k], ref[k]) for k in src)

@@ -46,9 +46,16 @@ PROFILE = os.environ.get("GARNET_PROFILE", "cpu")  # smoke | cpu | paper
 SEED = 0
 MODELS = ["grnn", "lstm", "lsm", "lsm_depth"]        # trained on both environments
 MULTI_ONLY = ["grnn_learnt_depth"]                   # the paper reports learnt depth on two-object scenes
+_it = get_profile(PROFILE).train.iterations
 # None: the profile's train.iterations for every model. The 1D-LSTM's step is about 4x cheaper than
 # the others' (tests/benchmarks/bench_models.py), so it gets 4x the iterations: equal wall-clock budgets.
-ITERATIONS = {"lstm": 4 * get_profile(PROFILE).train.iterations}
+ITERATIONS = {"lstm": 4 * _it}
+# depthnet iterations on its own before ours + learnt depth is fine-tuned: its step (2D, 64x64) is
+# about 7x cheaper than a 3D model's, so 5x the iterations cost less than one 3D model's training
+PRETRAIN_DEPTH = 5 * _it
+TUNE = True             # search the baselines' settings on held-out training scenes first
+TUNE_ENV = "multi"      # the environment tuned on; the chosen settings apply to both
+TUNING_ITERATIONS = {"lstm": max(2, 2 * _it // 3), "lsm": max(1, _it // 4), "lsm_depth": max(1, _it // 4)}
 EVAL_WALKS = 2          # random test sequences per test scene
 RETRAIN = False         # True: ignore cached checkpoints
 """),
@@ -61,12 +68,49 @@ print(f"{profile.name}: grid {profile.data.grid_size}^3, images {profile.data.im
       f"amp {profile.train.amp}, IoU threshold p >= {THRESHOLD}")
 """),
 ("md", """
+## A fair tuning of the baselines
+Occupied voxels are a few percent of the grid, and a model that pools a whole view into one vector
+(the 1D-LSTM) can settle on predicting empty space everywhere (the table below shows what the
+profile's default positive weight of 2 gives it on two-object scenes). So before the main runs, each baseline
+gets a small search, `garnet_lib.experiments.tune`: the occupancy loss's positive weight for all
+three, and the learning rate too for the 1D-LSTM. Each setting trains on 80% of the training scenes of
+`TUNE_ENV` for a shortened budget (`TUNING_ITERATIONS`) and is scored by its mean IoU over views
+1-4 on the other 20%: the test split is never looked at. The winners train the baselines in both
+environments. Our model keeps the profile's defaults (it is not tuned).
+"""),
+("code", """
+t0 = time.perf_counter()
+if TUNE:
+    tuning = experiments.tune(profile, TUNE_ENV, iterations=TUNING_ITERATIONS, seed=SEED)
+    TRAIN_OVERRIDES = tuning["best"]
+    lines = ["| model | setting | iterations | IoU view 1 / 2 / 3 / 4 | mean | chosen |", "|---|---|---|---|---|---|"]
+    for r in tuning["rows"]:
+        chosen = "**yes**" if r["setting"] == tuning["best"][r["model"]] else ""
+        setting = ", ".join(f"{k} {v:g}" for k, v in r["setting"].items())
+        lines.append(f"| {metrics.METHOD_LABELS.get(r['model'], r['model'])} | {setting} | {r['iterations']} | "
+                     + " / ".join(f"{x:.2f}" for x in r["iou"]) + f" | {r['auc']:.3f} | {chosen} |")
+    md = (f"Tuning on `{TUNE_ENV}`: {tuning['n_fit']} fitting scenes, {tuning['n_val']} held-out scenes\n\n"
+          + "\n".join(lines))
+    (figures_dir() / "03_tuning.md").write_text(md + "\n")
+    display(Markdown(md))
+else:
+    TRAIN_OVERRIDES = {}
+print("settings used:", TRAIN_OVERRIDES, f"| tuning took {time.perf_counter() - t0:.0f} s (0 when cached)")
+"""),
+("md", """
 ## Train and evaluate
 Each model is trained on random adjacent-view sequences of the training split, with the occupancy
 cross-entropy at every view. Checkpoints are cached by config hash (a rerun reuses them; an
-interrupted run resumes). Space carving needs no training: a view frees the voxels in front of the
-observed surface along each of its rays; a voxel behind the table top is free too (the objects
-stand on the table, a prior every learned model also picks up); voxels no view has seen stay occupied.
+interrupted run resumes). *Ours + learnt depth* is trained in two stages, which the paper does not
+spell out: the depthnet first learns inverse depth and mask on its own (`PRETRAIN_DEPTH`
+iterations, the paper's L2 + cross-entropy loss), then the whole model starts from that depthnet and
+from the trained *ours + gt depth* and is fine-tuned end to end, depth loss included. Trained from
+scratch end to end on this budget instead, the 3D network spends its iterations on depth maps that
+are still noise (pass `PRETRAIN_DEPTH = 0` to see it).
+
+Space carving needs no training: a view frees the voxels in front of the observed surface along each
+of its rays; a voxel behind the table top is free too (the objects stand on the table, a prior every
+learned model also picks up); voxels no view has seen stay occupied.
 """),
 ("code", """
 runs = {}
@@ -75,10 +119,12 @@ for env in ENVIRONMENTS:
     carving = SpaceCarving(profile.data, carve_behind_table=True)
     t0 = time.perf_counter()
     runs[env] = experiments.run_reconstruction(profile, env, names, seed=SEED, iterations=ITERATIONS, retrain=RETRAIN,
-                                               eval_walks=EVAL_WALKS, extra_methods={"carving": carving})
-    secs = runs[env]["seconds"]
-    print(f"{env}: {len(runs[env]['test'])} test sequences; training wall time (s): "
-          + ", ".join(f"{k} {v:.0f}" for k, v in secs.items()) + f"; total {time.perf_counter() - t0:.0f} s")
+                                               eval_walks=EVAL_WALKS, extra_methods={"carving": carving},
+                                               train_overrides=TRAIN_OVERRIDES, pretrain_depth=PRETRAIN_DEPTH)
+    # training time as recorded step by step in each checkpoint's history (also when it was reused)
+    secs = {k: sum(h["seconds"]) for k, h in runs[env]["histories"].items()}
+    print(f"{env}: {len(runs[env]['test'])} test sequences; training time (s): "
+          + ", ".join(f"{k} {v:.0f}" for k, v in secs.items()) + f"; this cell {time.perf_counter() - t0:.0f} s")
 """),
 ("code", """
 fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))

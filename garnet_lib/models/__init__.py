@@ -13,6 +13,8 @@ frame) or ``"world"`` (compare with ``batch["occupancy_world"]``; LSM). :func:`t
 ``lstm``                    :class:`LSTMBaseline` (the paper's 1D-LSTM, RGB + depth + pose)
 ``lsm``                     :class:`LSM` from RGB (Learnt Stereo Machines, world grid)
 ``lsm_depth``               :class:`LSM` from RGB + depth + mask
+``depthnet``                :class:`DepthNetPretrain`: the depthnet alone (no occupancy output),
+                            pretrained before ``grnn_learnt_depth``
 ==========================  =================================================================
 
 Every model is a :class:`Net`: ``model.to(memory_format=torch.channels_last_3d)`` works even for
@@ -24,14 +26,16 @@ import torch
 
 from ..config import Profile, get_profile
 from .baselines import LSM, LSTMBaseline, project_world_grid
-from .depthnet import DepthNet, depthnet_loss
+from .depthnet import DepthNet, DepthNetPretrain, depthnet_loss
 from .grnn import GRNN, OCCUPANCY_PRIOR
 from .losses import contrastive_embedding_loss, downsample_labels, occupancy_loss
 from .memory import ConvGRU3d, MaxPoolMemory, MeanPoolMemory, build_memory, run_memory
 from .policy import PolicyNet
 from .unet import Net, UNet2d, UNet3d, set_memory_format
 
+#: the reconstruction models (``occupancy_logits`` out); ``PRETRAIN_NAMES``: parts trained on their own
 MODEL_NAMES = ("grnn", "grnn_learnt_depth", "lstm", "lsm", "lsm_depth")
+PRETRAIN_NAMES = ("depthnet",)
 
 
 def model_version(name: str) -> int:
@@ -40,7 +44,8 @@ def model_version(name: str) -> int:
     Bump it when a change alters what a trained model computes: it enters the checkpoint identity,
     so old checkpoints are never silently reused for the new code.
     """
-    cls = {"grnn": GRNN, "grnn_learnt_depth": GRNN, "lstm": LSTMBaseline, "lsm": LSM, "lsm_depth": LSM}.get(name)
+    cls = {"grnn": GRNN, "grnn_learnt_depth": GRNN, "lstm": LSTMBaseline, "lsm": LSM, "lsm_depth": LSM,
+           "depthnet": DepthNetPretrain}.get(name)
     return int(getattr(cls, "version", 1)) if cls is not None else 1
 
 
@@ -62,7 +67,9 @@ def build_model(name: str, profile: Profile | str | None = None, **kwargs) -> to
         return LSM(profile, use_depth=False, **kwargs)
     if name == "lsm_depth":
         return LSM(profile, use_depth=True, **kwargs)
-    raise ValueError(f"unknown model {name!r}; allowed: {', '.join(MODEL_NAMES)}")
+    if name == "depthnet":
+        return DepthNetPretrain(profile, **kwargs)
+    raise ValueError(f"unknown model {name!r}; allowed: {', '.join(MODEL_NAMES + PRETRAIN_NAMES)}")
 
 
 def target_for(model: torch.nn.Module, batch: dict) -> torch.Tensor:
@@ -76,7 +83,7 @@ def target_for(model: torch.nn.Module, batch: dict) -> torch.Tensor:
 
 
 __all__ = [
-    "MODEL_NAMES", "build_model", "model_version", "target_for", "GRNN", "DepthNet", "depthnet_loss", "LSTMBaseline", "LSM",
+    "MODEL_NAMES", "PRETRAIN_NAMES", "build_model", "model_version", "target_for", "GRNN", "DepthNet", "DepthNetPretrain", "depthnet_loss", "LSTMBaseline", "LSM",
     "PolicyNet", "ConvGRU3d", "MeanPoolMemory", "MaxPoolMemory", "build_memory", "run_memory", "UNet2d",
     "UNet3d", "Net", "set_memory_format", "occupancy_loss", "contrastive_embedding_loss", "downsample_labels",
     "project_world_grid", "OCCUPANCY_PRIOR",

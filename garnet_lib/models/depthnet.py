@@ -83,3 +83,25 @@ def depthnet_loss(pred: dict, depth: torch.Tensor, mask: torch.Tensor, depth_wei
     if return_parts:
         return {"loss": loss, "inv_depth": l_depth.detach(), "mask": l_mask.detach()}
     return loss
+
+
+class DepthNetPretrain(Net):
+    """The depthnet alone, as a sequence model for :func:`garnet_lib.train.train_model` (name ``depthnet``).
+
+    ``forward(batch) -> {"inv_depth", "mask_logits": (B, T, 1, H, W)}`` from ``batch["rgb"] (B, T, 3, H, W)``:
+    no occupancy output, so the training loop optimizes only :func:`depthnet_loss` (its auxiliary
+    loss). Its state dict keys are ``depthnet.*``, the same as in ``GRNN(learnt_depth=True)``: a
+    pretrained depthnet initializes ``grnn_learnt_depth`` (``train_model(..., init_from=[...])``).
+    """
+
+    def __init__(self, profile):
+        super().__init__()
+        self.depthnet = DepthNet(profile)
+
+    def forward(self, batch: dict) -> dict:
+        rgb = batch["rgb"]
+        if rgb.dim() != 5:
+            raise ValueError(f"DepthNetPretrain expects rgb (B, T, 3, H, W), got {tuple(rgb.shape)}")
+        B, T = rgb.shape[:2]
+        pred = self.depthnet(rgb.reshape((B * T,) + tuple(rgb.shape[2:])))
+        return {k: v.reshape((B, T) + tuple(v.shape[1:])) for k, v in pred.items()}
