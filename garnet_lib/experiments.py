@@ -132,7 +132,9 @@ def tune(profile, env: str, grid: dict | None = None, iterations: dict | int | N
     on the held-out rest (:func:`holdout`). Runs are ordinary cached checkpoints (their data
     identity is the subset's digest), so a rerun only evaluates.
 
-    Returns ``{"rows": [{model, setting, iou (per view), auc, seconds}], "best": {model: overrides}}``;
+    Returns ``{"rows": [{model, setting, iterations, iou (per view), auc, seconds (this call's
+    training, 0 when reused), train_seconds (as recorded in the checkpoint)}], "best": {model:
+    overrides}, "n_fit", "n_val"}``;
     ties keep the earlier setting (the profile's default comes first in the default grid).
     """
     from .metrics import area_under_curve
@@ -157,7 +159,8 @@ def tune(profile, env: str, grid: dict | None = None, iterations: dict | int | N
             pv = res["iou"].mean(axis=0)
             auc = area_under_curve(pv)
             rows.append({"model": name, "setting": dict(setting), "iterations": int(n_it),
-                         "iou": [float(x) for x in pv], "auc": float(auc), "seconds": secs})
+                         "iou": [float(x) for x in pv], "auc": float(auc), "seconds": secs,
+                         "train_seconds": float(sum(hist["seconds"]))})
             scored.append((auc, setting))
         best[name] = dict(max(scored, key=lambda t: t[0])[1]) if scored else {}
     return {"rows": rows, "best": best, "env": env, "n_fit": len(fit["rgb"]), "n_val": len(val["rgb"])}

@@ -89,13 +89,16 @@ if TUNE:
         setting = ", ".join(f"{k} {v:g}" for k, v in r["setting"].items())
         lines.append(f"| {metrics.METHOD_LABELS.get(r['model'], r['model'])} | {setting} | {r['iterations']} | "
                      + " / ".join(f"{x:.2f}" for x in r["iou"]) + f" | {r['auc']:.3f} | {chosen} |")
-    md = (f"Tuning on `{TUNE_ENV}`: {tuning['n_fit']} fitting scenes, {tuning['n_val']} held-out scenes\n\n"
-          + "\n".join(lines))
-    (figures_dir() / "03_tuning.md").write_text(md + "\n")
+    md = (f"Tuning on `{TUNE_ENV}`: {tuning['n_fit']} fitting scenes, {tuning['n_val']} held-out scenes\\n\\n"
+          + "\\n".join(lines))
+    (figures_dir() / "03_tuning.md").write_text(md + "\\n")
     display(Markdown(md))
 else:
     TRAIN_OVERRIDES = {}
-print("settings used:", TRAIN_OVERRIDES, f"| tuning took {time.perf_counter() - t0:.0f} s (0 when cached)")
+print("settings used:", TRAIN_OVERRIDES)
+if TUNE:
+    print(f"tuning: training time {sum(r['train_seconds'] for r in tuning['rows']):.0f} s as recorded in its checkpoints; "
+          f"this cell {time.perf_counter() - t0:.0f} s")
 """),
 ("md", """
 ## Train and evaluate

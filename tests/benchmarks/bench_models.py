@@ -19,7 +19,7 @@ import torch.nn as nn
 
 from garnet_lib.config import get_profile
 from garnet_lib.data import synthetic_batch
-from garnet_lib.models import MODEL_NAMES, build_model, occupancy_loss, target_for
+from garnet_lib.models import MODEL_NAMES, ConvGRU3d, build_model, occupancy_loss, target_for
 
 
 def conv_flops(model: nn.Module, batch: dict) -> dict:
@@ -87,6 +87,9 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--models", default=",".join(MODEL_NAMES))
+    ap.add_argument("--compile-gru", action="store_true",
+                    help="also time bf16 + CL with the ConvGRU's step compiled by torch.compile (inductor "
+                         "fuses its element-wise work); needs a C++ compiler, compile time not counted")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     profile = get_profile(args.profile)
@@ -96,7 +99,8 @@ def main(argv=None) -> None:
           f"grid {profile.data.grid_size}^3, {torch.get_num_threads()} threads, torch {torch.__version__}")
     print(f"peak: 3x3x3 conv3d 32->32 at 32^3 B=4 bf16 channels_last_3d forward: {peak / 1e12:.2f} TFLOP/s")
     header = (f"{'model':<20}{'fp32 s/it':>10}{'bf16+CL s/it':>14}{'speedup':>9}{'conv3d GFLOP/it':>17}"
-              f"{'conv3d TFLOP/s (bf16)':>23}{'% peak':>8}")
+              f"{'conv3d TFLOP/s (bf16)':>23}{'% peak':>8}" + (f"{'+compiled GRU s/it':>20}{'speedup':>9}"
+                                                               if args.compile_gru else ""))
     print(header)
     for name in args.models.split(","):
         torch.manual_seed(0)
@@ -108,8 +112,15 @@ def main(argv=None) -> None:
         t16 = time_train_step(model, batch, optimized=True, repeats=args.repeats)
         f3 = 3 * flops["conv3d"]  # forward + backward (input and weight gradients)
         rate = f3 / t16
+        extra = ""
+        if args.compile_gru:
+            grus = [m for m in model.modules() if isinstance(m, ConvGRU3d)]
+            for g in grus:
+                g.step = torch.compile(g.step, dynamic=False)
+            tc = time_train_step(model, batch, optimized=True, repeats=args.repeats) if grus else float("nan")
+            extra = f"{tc:>20.3f}{t32 / tc:>8.2f}x"
         print(f"{name:<20}{t32:>10.3f}{t16:>14.3f}{t32 / t16:>8.2f}x{f3 / 1e9:>17.1f}{rate / 1e12:>23.3f}"
-              f"{100 * rate / peak:>7.1f}%")
+              f"{100 * rate / peak:>7.1f}%" + extra, flush=True)
         del model
 
 
