@@ -81,9 +81,10 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
                 raise ValueError("pretrain_depth: list 'grnn' before 'grnn_learnt_depth' in models "
                                  "(the fine-tuning starts from the trained grnn)")
             dn_over = {"batch_size": 2 * profile.train.batch_size, **overrides.get("depthnet", {})}
-            _, dn_hist = train_model("depthnet", profile, env=env, seed=seed, iterations=int(pretrain_depth),
+            dn_model, dn_hist = train_model("depthnet", profile, env=env, seed=seed, iterations=int(pretrain_depth),
                                      retrain=retrain, progress=progress, train=dn_over)
             out["histories"]["depthnet"] = dn_hist
+            out["models"]["depthnet"] = dn_model
             out["seconds"]["depthnet"] = 0.0 if dn_hist.get("meta", {}).get("reused") else time.perf_counter() - t0
             t0 = time.perf_counter()
             init_from = [out["histories"]["grnn"]["meta"]["checkpoint"], dn_hist["meta"]["checkpoint"]]

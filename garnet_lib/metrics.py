@@ -339,3 +339,39 @@ def write_table(rows: list[dict], out_dir: Path, name: str, n_views: int = 4) ->
     with atomic_path(md_path, suffix=".md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     return csv_path, md_path
+
+
+def depth_quality(depthnet, dataset, batch_size: int = 8, max_items: int | None = None, threshold: float = 0.5) -> dict:
+    """How good a :class:`~garnet_lib.models.DepthNet`'s predictions are on the views of ``dataset``.
+
+    Over every view of every sequence (``batch["rgb"]``, ``batch["depth"]``, ``batch["mask"]``):
+
+    - ``depth_abs_error``: mean |predicted z-depth - true z-depth| over the true foreground pixels
+      (world units; the grid is 1 unit wide), and ``depth_rel_error`` the mean of that over depth;
+    - ``mask_iou``: IoU of the predicted mask (probability >= ``threshold``) with the true mask;
+    - ``n_views``: how many views were scored.
+    """
+    from .data import collate
+
+    depthnet.eval()
+    n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
+    abs_sum = rel_sum = fg_count = inter = union = 0.0
+    views = 0
+    with torch.no_grad():
+        for s0 in range(0, n, batch_size):
+            batch = collate([dataset[i] for i in range(s0, min(n, s0 + batch_size))])
+            rgb = batch["rgb"].float()
+            pred = depthnet(rgb.reshape((-1,) + tuple(rgb.shape[2:])))
+            depth = 1.0 / pred["inv_depth"].float()
+            mask = torch.sigmoid(pred["mask_logits"].float()) >= threshold
+            gt_d = batch["depth"].float().reshape(depth.shape)
+            gt_m = batch["mask"].float().reshape(depth.shape) > 0.5
+            err = (depth - gt_d).abs()[gt_m]
+            abs_sum += float(err.sum())
+            rel_sum += float((err / gt_d[gt_m]).sum())
+            fg_count += float(gt_m.sum())
+            inter += float((mask & gt_m).sum())
+            union += float((mask | gt_m).sum())
+            views += depth.shape[0]
+    return {"depth_abs_error": abs_sum / max(fg_count, 1.0), "depth_rel_error": rel_sum / max(fg_count, 1.0),
+            "mask_iou": inter / max(union, 1.0), "n_views": int(views)}

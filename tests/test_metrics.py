@@ -270,3 +270,32 @@ def test_evaluate_oracle_and_carving(cfg, tmp_path):
     with open(path) as f:
         back = list(csv.DictReader(f))
     assert len(back) == 6 and float(back[0]["iou_view_1"]) == pytest.approx(carve["iou"][0, 0], abs=1e-6)
+
+
+def test_depth_quality_against_hand_computed_errors():
+    """A depthnet stand-in whose predictions are known: errors and mask IoU computed by hand."""
+    from garnet_lib.metrics import depth_quality
+
+    H = 4
+    gt_depth = torch.full((1, 1, 1, H, H), 2.0)
+    gt_mask = torch.zeros(1, 1, 1, H, H)
+    gt_mask[..., :2, :] = 1.0  # top half foreground: 8 pixels
+
+    class Fixed(torch.nn.Module):
+        def forward(self, rgb):
+            inv = torch.full((rgb.shape[0], 1, H, H), 1.0 / 2.5)  # depth 2.5: error 0.5 everywhere
+            logits = torch.full((rgb.shape[0], 1, H, H), -10.0)
+            logits[..., :3, :] = 10.0  # predicted mask: top 3 rows (12 pixels)
+            return {"inv_depth": inv, "mask_logits": logits}
+
+    class DS:
+        def __len__(self):
+            return 3
+
+        def __getitem__(self, i):
+            return {"rgb": torch.zeros(1, 3, H, H), "depth": gt_depth[0] * gt_mask[0], "mask": gt_mask[0]}
+
+    q = depth_quality(Fixed(), DS(), batch_size=2)
+    assert q["n_views"] == 3
+    assert abs(q["depth_abs_error"] - 0.5) < 1e-6 and abs(q["depth_rel_error"] - 0.25) < 1e-6
+    assert abs(q["mask_iou"] - 8 / 12) < 1e-6

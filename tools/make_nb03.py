@@ -174,6 +174,49 @@ for env in ENVIRONMENTS:
     display(Markdown(md))
 """),
 ("md", """
+### How good is the learnt depth?
+*Ours + learnt depth* can only be as good as the depth and masks it unprojects. Below, the depthnet
+on the two-object test views, after its pretraining alone and after the end-to-end fine-tuning:
+the mean absolute z-depth error on the true foreground (world units; the grid is 1 unit wide, a
+voxel 1/S), and the IoU of its mask with the true mask.
+"""),
+("code", """
+models_multi = runs["multi"]["models"]
+if "grnn_learnt_depth" in models_multi:
+    test = runs["multi"]["test"]
+    quality = {}
+    if "depthnet" in models_multi:
+        quality["pretrained alone"] = metrics.depth_quality(models_multi["depthnet"].depthnet, test)
+    quality["after end-to-end fine-tuning"] = metrics.depth_quality(models_multi["grnn_learnt_depth"].depthnet, test)
+    lines = ["| depthnet | depth error (world units) | relative depth error | mask IoU | views |", "|---|---|---|---|---|"]
+    for k, q in quality.items():
+        lines.append(f"| {k} | {q['depth_abs_error']:.3f} | {q['depth_rel_error']:.3f} | {q['mask_iou']:.3f} | {q['n_views']} |")
+    display(Markdown("\\n".join(lines)))
+    batch = experiments.example_batch(test, [0, len(test) // 2])
+    with torch.no_grad():
+        rgb = batch["rgb"][:, 0]
+        pred = models_multi["grnn_learnt_depth"].depthnet(rgb.float())
+    fig, axes = plt.subplots(2, 5, figsize=(10, 4.2))
+    for r in range(2):
+        gt_d = batch["depth"][r, 0, 0].numpy()
+        fg = batch["mask"][r, 0, 0].numpy() > 0.5
+        pd = (1.0 / pred["inv_depth"][r, 0]).numpy()
+        pm = torch.sigmoid(pred["mask_logits"][r, 0]).numpy()
+        lo, hi = gt_d[fg].min(), gt_d[fg].max()
+        panels = [(rgb[r].permute(1, 2, 0).numpy(), None, "RGB"), (np.where(fg, gt_d, np.nan), "viridis", "true depth"),
+                  (np.where(pm >= 0.5, pd, np.nan), "viridis", "learnt depth"), (pm, "gray", "learnt mask"),
+                  (np.where(fg, np.abs(pd - gt_d), np.nan), "magma", "|depth error|")]
+        for ax, (img, cmap, title) in zip(axes[r], panels):
+            kw = {"vmin": lo, "vmax": hi} if title in ("true depth", "learnt depth") else {}
+            im = ax.imshow(img, cmap=cmap, **kw)
+            ax.set_title(title, fontsize=9)
+            ax.axis("off")
+        fig.colorbar(im, ax=axes[r, -1], fraction=0.046)
+    viz.save(fig, "03_learnt_depth.png", dpi=90)
+else:
+    print("ours + learnt depth was not trained in this run")
+"""),
+("md", """
 ## Reconstructions
 The paper's reconstruction figure: input views, then the 1D-LSTM, LSM + depth and ours after each
 view, and the ground truth (LSM's world-grid prediction is resampled into the first view's frame
