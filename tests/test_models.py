@@ -384,3 +384,30 @@ def test_batch_elements_are_independent(name):
         for i in range(3):
             one = model({k: v[i:i + 1] for k, v in b.items()})["occupancy_logits"]
             assert torch.allclose(full[i:i + 1], one, atol=1e-4), (name, i, (full[i:i + 1] - one).abs().max())
+
+
+@pytest.mark.parametrize("norm", ["none", "layer"])
+@pytest.mark.parametrize("state_dtype", ["float32", "compute"])
+def test_split_input_gru_equals_concatenated_form(norm, state_dtype):
+    """conv([x, h]) = conv_x(x) + conv_h(h): the split form gives the same states and gradients."""
+    from garnet_lib.models.memory import run_memory_folded
+
+    torch.manual_seed(0)
+    B, T = 2, 3
+    gru = ConvGRU3d(5, 4, 3, norm=norm, state_dtype=state_dtype).double()
+    xs = torch.randn(T * B, 5, 6, 6, 6, dtype=torch.float64, requires_grad=True)
+    ref, ref_state = run_memory_folded(gru, xs, B)
+    g_ref = torch.autograd.grad(ref.square().sum(), [xs] + list(gru.parameters()))
+    gru.split_input = True
+    got, got_state = run_memory_folded(gru, xs, B)
+    g_got = torch.autograd.grad(got.square().sum(), [xs] + list(gru.parameters()))
+    torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(got_state, ref_state, rtol=1e-10, atol=1e-10)
+    for a, b in zip(g_got, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+    # continuing from a given state (the active-vision loop) too
+    more = torch.randn(B, 5, 6, 6, 6, dtype=torch.float64)
+    a, _ = run_memory_folded(gru, more, B, got_state)
+    gru.split_input = False
+    b, _ = run_memory_folded(gru, more, B, ref_state)
+    torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 MEMORIES = ("gru", "mean", "max")
 GRU_NORMS = ("layer", "group", "none")
@@ -48,10 +49,22 @@ class ConvGRU3d(nn.Module):
             nonlinearity -- ``GroupNorm(1, hidden)``. ``"group"`` uses ``GroupNorm(4, hidden)``.
 
     Shapes: ``x (B, in_ch, D, H, W)``, ``h (B, hidden, D, H, W)`` -> ``(B, hidden, D, H, W)`` fp32.
+
+    ``split_input`` (opt-in, same parameters): a convolution is linear in its input channels, so
+    ``conv([x, h]) = conv_x(x) + conv_h(h)``. :func:`run_memory_folded` then convolves the inputs
+    of *all* views at once and per view only the state (skipped at the first view, where the
+    state is zero). In fp32 it matches the concatenated form to ~1e-6; under bf16 it rounds twice
+    instead of once. Measured on this 2-core CPU (tests/benchmarks/bench_models.py --gru-split,
+    cpu profile, B=4, T=4, bf16 + channels_last_3d): no consistent gain, grnn 0.307 / 0.320 s
+    against 0.302 / 0.295 s per training step, LSM 0.471 / 0.499 against 0.404 / 0.526 (two runs;
+    the machine's noise is larger than the difference). Off by default; a model switching to it
+    would need a ``version`` bump, since its checkpoints were trained with the concatenated form.
     """
 
-    def __init__(self, in_ch: int, hidden: int, kernel: int = 3, norm: str = "none", state_dtype: str = "float32"):
+    def __init__(self, in_ch: int, hidden: int, kernel: int = 3, norm: str = "none", state_dtype: str = "float32",
+                 split_input: bool = False):
         super().__init__()
+        self.split_input = bool(split_input)
         if state_dtype not in ("float32", "compute"):
             raise ValueError(f"state_dtype must be 'float32' or 'compute', got {state_dtype!r}")
         self.state_dtype = state_dtype
@@ -105,6 +118,38 @@ class ConvGRU3d(nn.Module):
     def forward(self, x: torch.Tensor, h: torch.Tensor | None = None) -> torch.Tensor:
         return self.step(x, self.init_state(x) if h is None else h)
 
+    # -- split-input form (see ``split_input``) ----------------------------------------------------
+
+    def input_terms(self, xs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The input's share of both convolutions, bias included, for any number of rows at once:
+        ``xs (N, in_ch, D, H, W) -> (gates (N, 2 hidden, ...), candidate (N, hidden, ...))``."""
+        pad, ci = self.kernel // 2, self.in_ch
+        gx = F.conv3d(xs, self.gates.weight[:, :ci], self.gates.bias, padding=pad)
+        cx = F.conv3d(xs, self.candidate.weight[:, :ci], self.candidate.bias, padding=pad)
+        return gx, cx
+
+    def step_terms(self, gx: torch.Tensor, cx: torch.Tensor, h: torch.Tensor | None) -> torch.Tensor:
+        """One update from precomputed input terms; ``h=None`` means the zero initial state."""
+        pad, ci = self.kernel // 2, self.in_ch
+        if h is None:
+            g = gx
+        else:
+            hx = h.to(gx.dtype) if h.dtype != gx.dtype else h
+            g = gx + F.conv3d(hx, self.gates.weight[:, ci:], None, padding=pad)
+        if self.norm == "none":
+            u, r = torch.sigmoid(g).chunk(2, dim=1)
+        else:
+            gu, gr = g.chunk(2, dim=1)
+            u, r = torch.sigmoid(self.norm_u(gu)), torch.sigmoid(self.norm_r(gr))
+        c = cx if h is None else cx + F.conv3d((r * hx).to(cx.dtype), self.candidate.weight[:, ci:], None, padding=pad)
+        c = torch.tanh(self.norm_c(c))
+        if h is None:  # u * 0 + (1 - u) * c
+            new = c - u.to(c.dtype) * c
+            return new if self.state_dtype == "compute" else new.to(torch.promote_types(new.dtype, torch.float32))
+        if self.state_dtype == "compute" or h.dtype == c.dtype:
+            return torch.lerp(c, hx.to(c.dtype), u.to(c.dtype))
+        return c + u * (h - c)
+
 
 class _PoolMemory(nn.Module):
     """Shared part of the pooling memories: an optional 1x1x1 projection ``in_ch -> hidden``."""
@@ -154,10 +199,11 @@ class MaxPoolMemory(_PoolMemory):
         return torch.where(torch.isinf(h), torch.zeros_like(h), h)
 
 
-def build_memory(kind: str, in_ch: int, hidden: int, norm: str = "none", state_dtype: str = "float32") -> nn.Module:
+def build_memory(kind: str, in_ch: int, hidden: int, norm: str = "none", state_dtype: str = "float32",
+                 split_input: bool = False) -> nn.Module:
     """``"gru"`` (:class:`ConvGRU3d`), ``"mean"`` or ``"max"``."""
     if kind == "gru":
-        return ConvGRU3d(in_ch, hidden, 3, norm=norm, state_dtype=state_dtype)
+        return ConvGRU3d(in_ch, hidden, 3, norm=norm, state_dtype=state_dtype, split_input=split_input)
     if kind == "mean":
         return MeanPoolMemory(in_ch, hidden)
     if kind == "max":
@@ -188,6 +234,13 @@ def run_memory_folded(memory: nn.Module, xs: torch.Tensor, batch_size: int, stat
     T = xs.shape[0] // B
     if T * B != xs.shape[0]:
         raise ValueError(f"{xs.shape[0]} rows are not a multiple of the batch size {B}")
+    if getattr(memory, "split_input", False):
+        gx, cx = memory.input_terms(xs)  # every view's input share at once; per view only the state's
+        outs = []
+        for gxt, cxt in zip(gx.split(B, dim=0), cx.split(B, dim=0)):
+            state = memory.step_terms(gxt, cxt, state)
+            outs.append(memory.read(state))
+        return torch.cat(outs, dim=0), state
     if state is None:
         state = memory.init_state(xs[:B])
     outs = []

@@ -7,6 +7,10 @@ Prints, asserts nothing. One iteration = forward + occupancy loss + backward + A
 It also counts the conv3d / conv-transpose3d FLOPs of one iteration with forward hooks (forward
 FLOPs x 3 for forward + backward) and compares the achieved rate with a "peak": a large 3x3x3
 conv3d 32 -> 32 at 32^3, batch 4, in bf16 channels_last_3d (forward only).
+
+``--compile-gru`` adds bf16 + CL with the ConvGRU's step compiled by ``torch.compile`` (measured
+here: grnn 0.271 against 0.288 s/it, 3.41x instead of 3.21x of fp32); ``--gru-split`` adds the
+split-input ConvGRU in fp32 and bf16 + CL (no consistent gain here; see ``ConvGRU3d``).
 """
 from __future__ import annotations
 
@@ -90,6 +94,9 @@ def main(argv=None) -> None:
     ap.add_argument("--compile-gru", action="store_true",
                     help="also time bf16 + CL with the ConvGRU's step compiled by torch.compile (inductor "
                          "fuses its element-wise work); needs a C++ compiler, compile time not counted")
+    ap.add_argument("--gru-split", action="store_true",
+                    help="also time bf16 + CL with the split-input ConvGRU (ConvGRU3d.split_input: the "
+                         "views' input convolutions batched, per view only the state's)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     profile = get_profile(args.profile)
@@ -100,7 +107,9 @@ def main(argv=None) -> None:
     print(f"peak: 3x3x3 conv3d 32->32 at 32^3 B=4 bf16 channels_last_3d forward: {peak / 1e12:.2f} TFLOP/s")
     header = (f"{'model':<20}{'fp32 s/it':>10}{'bf16+CL s/it':>14}{'speedup':>9}{'conv3d GFLOP/it':>17}"
               f"{'conv3d TFLOP/s (bf16)':>23}{'% peak':>8}" + (f"{'+compiled GRU s/it':>20}{'speedup':>9}"
-                                                               if args.compile_gru else ""))
+                                                               if args.compile_gru else "")
+              + (f"{'split GRU fp32':>16}{'split GRU bf16+CL':>19}{'fp32/split':>11}{'split fp32/bf16':>16}"
+                 if args.gru_split else ""))
     print(header)
     for name in args.models.split(","):
         torch.manual_seed(0)
@@ -119,6 +128,20 @@ def main(argv=None) -> None:
                 g.step = torch.compile(g.step, dynamic=False)
             tc = time_train_step(model, batch, optimized=True, repeats=args.repeats) if grus else float("nan")
             extra = f"{tc:>20.3f}{t32 / tc:>8.2f}x"
+        if args.gru_split:
+            times = []
+            for optimized in (False, True):
+                torch.manual_seed(0)
+                m2 = build_model(name, profile)
+                if optimized:
+                    m2 = m2.to(memory_format=torch.channels_last_3d)
+                grus = [g for g in m2.modules() if isinstance(g, ConvGRU3d)]
+                for g in grus:
+                    g.split_input = True
+                times.append(time_train_step(m2, batch, optimized=optimized, repeats=args.repeats)
+                             if grus else float("nan"))
+            s32, s16 = times
+            extra += f"{s32:>16.3f}{s16:>19.3f}{t32 / s16:>10.2f}x{s32 / s16:>15.2f}x"
         print(f"{name:<20}{t32:>10.3f}{t16:>14.3f}{t32 / t16:>8.2f}x{f3 / 1e9:>17.1f}{rate / 1e12:>23.3f}"
               f"{100 * rate / peak:>7.1f}%" + extra, flush=True)
         del model
