@@ -81,8 +81,9 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
                 raise ValueError("pretrain_depth: list 'grnn' before 'grnn_learnt_depth' in models "
                                  "(the fine-tuning starts from the trained grnn)")
             dn_over = {"batch_size": 2 * profile.train.batch_size, **overrides.get("depthnet", {})}
-            dn_model, dn_hist = train_model("depthnet", profile, env=env, seed=seed, iterations=int(pretrain_depth),
-                                     retrain=retrain, progress=progress, train=dn_over)
+            dn_model, dn_hist = train_model("depthnet", profile, env=env, seed=seed,
+                                            iterations=int(pretrain_depth), retrain=retrain, progress=progress,
+                                            train=dn_over)
             out["histories"]["depthnet"] = dn_hist
             out["models"]["depthnet"] = dn_model
             out["seconds"]["depthnet"] = 0.0 if dn_hist.get("meta", {}).get("reused") else time.perf_counter() - t0
@@ -128,7 +129,8 @@ def tune(profile, env: str, grid: dict | None = None, iterations: dict | int | N
     """A fair, cached hyper-parameter search for the baselines on held-out training scenes.
 
     Each setting of ``grid`` (``{model: [train overrides, ...]}``, default :data:`TUNING_GRID`) is
-    trained for ``iterations`` (one count or ``{model: count}``; default a third of the profile's)
+    trained for ``iterations`` (one count or ``{model: count}``; default a third of the profile's,
+    four times that for the 1D-LSTM, whose step is about 4x cheaper)
     on the first ``1 - fraction`` of the training scenes and scored by its mean IoU over views 1-4
     on the held-out rest (:func:`holdout`). Runs are ordinary cached checkpoints (their data
     identity is the subset's digest), so a rerun only evaluates.
