@@ -99,17 +99,21 @@ class ConvGRU3d(nn.Module):
         instead of 0.002 after 8 views at 32^3, logits unchanged).
         """
         hx = h.to(x.dtype) if x.dtype != h.dtype else h
-        g = self.gates(torch.cat([x, hx], dim=1))
+        u, r = self._gates(self.gates(torch.cat([x, hx], dim=1)))
+        c = torch.tanh(self.norm_c(self.candidate(torch.cat([x, (r * hx).to(x.dtype)], dim=1))))
+        return self._blend(c, h, hx, u)
+
+    def _gates(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gate pre-activations ``(B, 2 hidden, ...)`` -> ``(u, r)``."""
         if self.norm == "none":
-            u, r = torch.sigmoid(g).chunk(2, dim=1)  # one sigmoid over contiguous memory
-        else:
-            gu, gr = g.chunk(2, dim=1)
-            u, r = torch.sigmoid(self.norm_u(gu)), torch.sigmoid(self.norm_r(gr))
-        c = self.candidate(torch.cat([x, (r * hx).to(x.dtype)], dim=1))
-        c = torch.tanh(self.norm_c(c))
+            return torch.sigmoid(g).chunk(2, dim=1)  # one sigmoid over contiguous memory
+        gu, gr = g.chunk(2, dim=1)
+        return torch.sigmoid(self.norm_u(gu)), torch.sigmoid(self.norm_r(gr))
+
+    def _blend(self, c: torch.Tensor, h: torch.Tensor, hx: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``u h + (1 - u) c`` in the state's dtype (``hx``: ``h`` in the compute dtype)."""
         if self.state_dtype == "compute" or h.dtype == c.dtype:
-            hc = hx.to(c.dtype)
-            return torch.lerp(c, hc, u.to(c.dtype))  # c + u (h - c)
+            return torch.lerp(c, hx.to(c.dtype), u.to(c.dtype))  # c + u (h - c)
         return c + u * (h - c)
 
     def read(self, h: torch.Tensor) -> torch.Tensor:
@@ -131,24 +135,15 @@ class ConvGRU3d(nn.Module):
     def step_terms(self, gx: torch.Tensor, cx: torch.Tensor, h: torch.Tensor | None) -> torch.Tensor:
         """One update from precomputed input terms; ``h=None`` means the zero initial state."""
         pad, ci = self.kernel // 2, self.in_ch
-        if h is None:
-            g = gx
-        else:
-            hx = h.to(gx.dtype) if h.dtype != gx.dtype else h
-            g = gx + F.conv3d(hx, self.gates.weight[:, ci:], None, padding=pad)
-        if self.norm == "none":
-            u, r = torch.sigmoid(g).chunk(2, dim=1)
-        else:
-            gu, gr = g.chunk(2, dim=1)
-            u, r = torch.sigmoid(self.norm_u(gu)), torch.sigmoid(self.norm_r(gr))
-        c = cx if h is None else cx + F.conv3d((r * hx).to(cx.dtype), self.candidate.weight[:, ci:], None, padding=pad)
-        c = torch.tanh(self.norm_c(c))
-        if h is None:  # u * 0 + (1 - u) * c
+        if h is None:  # zero state: no state convolutions, and u * 0 + (1 - u) * c
+            u, _ = self._gates(gx)
+            c = torch.tanh(self.norm_c(cx))
             new = c - u.to(c.dtype) * c
             return new if self.state_dtype == "compute" else new.to(torch.promote_types(new.dtype, torch.float32))
-        if self.state_dtype == "compute" or h.dtype == c.dtype:
-            return torch.lerp(c, hx.to(c.dtype), u.to(c.dtype))
-        return c + u * (h - c)
+        hx = h.to(gx.dtype) if h.dtype != gx.dtype else h
+        u, r = self._gates(gx + F.conv3d(hx, self.gates.weight[:, ci:], None, padding=pad))
+        c = cx + F.conv3d((r * hx).to(cx.dtype), self.candidate.weight[:, ci:], None, padding=pad)
+        return self._blend(torch.tanh(self.norm_c(c)), h, hx, u)
 
 
 class _PoolMemory(nn.Module):
