@@ -19,9 +19,10 @@ Depth
 Pixels
     Image arrays are ``(H, W)`` = ``(rows v, columns u)``. Pixel ``(v, u)`` covers
     ``[u, u+1) x [v, v+1)``; its center is ``(u + 0.5, v + 0.5)``. Intrinsics
-    ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]`` with ``f = (W/2) / tan(fov/2)``. In
-    ``torch.nn.functional.grid_sample`` terms this is ``align_corners=False``:
-    ``x_norm = 2 u / W - 1``.
+    ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]`` with ``f = (W/2) / tan(fov/2)``
+    (:func:`focal_length`). In ``torch.nn.functional.grid_sample`` terms this is
+    ``align_corners=False``: ``x_norm = 2 u / W - 1``. :func:`project` (numpy, pixels) and
+    :func:`project_normalized` (batched torch, grid_sample coordinates) are the one projection.
 
 Memory (voxel) frame
     The memory grid is a cube of side ``grid_extent`` with ``S^3`` voxels, centered at the world
@@ -30,7 +31,7 @@ Memory (voxel) frame
     camera coordinates ``x = -E/2 + (i + 0.5) E / S``, ``y`` likewise with ``j``, and
     ``z = radius - E/2 + (k + 0.5) E / S``. So ``D`` runs away from the reference camera,
     ``H`` runs down its image and ``W`` runs right. Ground truth for a sequence is voxelized in
-    this frame, so that losses and IoU compare like with like.
+    this frame, so that losses and IoU compare like with like. :class:`Grid` holds ``(S, E)``.
 
 Moves
     The 8 actions step to an adjacent view: ``(d_elev, d_azim)`` in ``{-1, 0, 1}^2`` minus
@@ -41,6 +42,8 @@ Moves
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import math
 
 import numpy as np
 import torch
@@ -128,6 +131,10 @@ class ViewSphere:
     def intrinsics(self, image_size: int) -> np.ndarray:
         return intrinsics(image_size, self.fov_deg)
 
+    def focal(self, image_size: int) -> float:
+        """Focal length in pixels of a square ``image_size`` image (:func:`focal_length`)."""
+        return focal_length(image_size, self.fov_deg)
+
     def rotation(self, view: int) -> np.ndarray:
         return rotation_world_to_camera(*self.angles(view))
 
@@ -138,9 +145,46 @@ class ViewSphere:
         return camera_center(*self.angles(view), self.radius)
 
 
+@dataclass(frozen=True)
+class Grid:
+    """The memory grid: ``size`` voxels ``S`` per side of a cube of side ``extent`` ``E`` (world
+    units), centered ``radius`` in front of the reference camera (see the module docstring)."""
+
+    size: int = 32
+    extent: float = 1.0
+
+    def __post_init__(self):
+        if not isinstance(self.size, (int, np.integer)) or self.size < 1:
+            raise ValueError(f"grid size must be a positive int, got {self.size!r}")
+        if not self.extent > 0:
+            raise ValueError(f"grid extent must be positive (world units), got {self.extent!r}")
+
+    @classmethod
+    def from_config(cls, data_cfg) -> "Grid":
+        return cls(int(data_cfg.grid_size), float(data_cfg.grid_extent))
+
+    @property
+    def voxel(self) -> float:
+        """Side of one voxel, ``E / S`` world units."""
+        return self.extent / self.size
+
+    def centers(self) -> np.ndarray:
+        """``(S, S, S, 3)`` voxel centers relative to the grid center (:func:`voxel_centers`)."""
+        return voxel_centers(self.size, self.extent)
+
+    def centers_torch(self, dtype=torch.float32, device=None) -> torch.Tensor:
+        """:meth:`centers` as a tensor."""
+        return torch.as_tensor(self.centers(), dtype=dtype, device=device)
+
+
+def focal_length(image_size: int, fov_deg: float) -> float:
+    """Focal length in pixels, ``f = (W/2) / tan(fov/2)``, of a square image with full field of view ``fov_deg``."""
+    return (image_size / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
+
+
 def intrinsics(image_size: int, fov_deg: float) -> np.ndarray:
     """``(3, 3)`` pinhole intrinsics of a square image, principal point at the image center."""
-    f = (image_size / 2.0) / np.tan(np.deg2rad(fov_deg) / 2.0)
+    f = focal_length(image_size, fov_deg)
     return np.array([[f, 0.0, image_size / 2.0], [0.0, f, image_size / 2.0], [0.0, 0.0, 1.0]])
 
 
@@ -172,6 +216,24 @@ def project(points_world: np.ndarray, K: np.ndarray, T_wc: np.ndarray) -> tuple[
     cam = pts @ T_wc[:3, :3].T + T_wc[:3, 3]
     uvw = cam @ K.T
     return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
+
+
+def project_normalized(X: torch.Tensor, H: int, W: int, fov_deg: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera-frame points ``(..., 3)`` to grid_sample coordinates ``(..., 2)`` and an in-frustum mask ``(...)``.
+
+    ``u = f X / Z + W/2``, ``u_norm = 2 u / W - 1 = 2 f X / (W Z)`` (``align_corners=False``), and
+    ``v_norm = 2 f Y / (H Z)``. Square pixels: ``f`` is :func:`focal_length` of the width. A point
+    is in the frustum when ``Z > 0`` and ``|u_norm|, |v_norm| <= 1``. Points outside it are sent
+    to ``(-2, -2)``, far outside the image, so that ``grid_sample`` with zero padding reads exact
+    zeros there (points behind the camera get a clamped ``Z`` before that).
+    """
+    f = focal_length(W, fov_deg)
+    Z = X[..., 2:3]
+    scale = torch.tensor([2.0 * f / W, 2.0 * f / H], dtype=X.dtype, device=X.device)
+    uv = X[..., :2] * scale / Z.clamp_min(1e-6)
+    valid = (Z[..., 0] > 1e-6) & (uv.abs().amax(-1) <= 1.0)
+    uv = uv.masked_fill(~valid[..., None], -2.0)
+    return uv, valid
 
 
 def voxel_centers(grid_size: int, extent: float) -> np.ndarray:

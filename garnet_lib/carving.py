@@ -2,9 +2,9 @@
 
 Every voxel of the reference (first-view) memory grid is projected into each view (the
 conventions of :mod:`garnet_lib.camera`: ``X_cur - t = R_rel (X_ref - t)``, ``t = (0, 0, radius)``,
-pinhole ``K`` with ``f = (W/2) / tan(fov/2)``; a voxel center reads the pixel its projection
-falls in, ``floor(u), floor(v)``). A view *frees* (carves) a voxel when the voxel center lies
-inside the view's frustum (``0 <= u < W``, ``0 <= v < H``, ``z > 0``) and
+the projection :func:`garnet_lib.camera.project_normalized`; a voxel center reads the pixel its
+projection falls in, ``floor(u), floor(v)`` with ``u = (u_norm + 1) W / 2``). A view *frees*
+(carves) a voxel when the voxel center lies inside the view's frustum and
 
 - the pixel is background (depth ``0``: the ray hits nothing): the whole ray is free;
 - the pixel sees the table or another non-object surface (mask ``0``, depth ``d > 0``): free in
@@ -24,16 +24,9 @@ ray differing from the depth at the voxel center's own ray.
 """
 from __future__ import annotations
 
-import math
-
 import torch
 
-from .camera import relative_rotation_torch, voxel_centers
-
-
-def reference_voxel_centers(grid_size: int, extent: float, device=None) -> torch.Tensor:
-    """``(S^3, 3)`` voxel centers relative to the grid center, in ``[k, j, i]`` order, float32."""
-    return torch.as_tensor(voxel_centers(grid_size, extent).reshape(-1, 3), dtype=torch.float32, device=device)
+from .camera import Grid, ViewSphere, project_normalized, relative_rotation_torch
 
 
 def carve_views(depth: torch.Tensor, mask: torch.Tensor, angles: torch.Tensor, data_cfg,
@@ -46,19 +39,18 @@ def carve_views(depth: torch.Tensor, mask: torch.Tensor, angles: torch.Tensor, d
     B, T, _, H, W = depth.shape
     if H != W:
         raise ValueError(f"square images expected, got {H}x{W}")
-    S, E, r = int(data_cfg.grid_size), float(data_cfg.grid_extent), float(data_cfg.radius)
-    margin = 0.5 * E / S if margin is None else float(margin)
+    sphere, grid = ViewSphere.from_config(data_cfg), Grid.from_config(data_cfg)
+    margin = 0.5 * grid.voxel if margin is None else float(margin)
     dev = depth.device
-    f = (W / 2.0) / math.tan(math.radians(float(data_cfg.fov_deg)) / 2.0)
-    pts = reference_voxel_centers(S, E, dev)  # (N, 3) relative to the grid center
+    pts = grid.centers_torch(torch.float32, dev).reshape(-1, 3)  # (N, 3) relative to the grid center
     ang = angles.to(dev, torch.float32)
     R = relative_rotation_torch(ang[:, :1].expand(B, T, 2), ang).to(dev)  # (B, T, 3, 3) ref -> cur
     cam = torch.einsum("btij,nj->btni", R, pts)  # (B, T, N, 3)
-    x, y, z = cam[..., 0], cam[..., 1], cam[..., 2] + r
-    zs = z.clamp(min=1e-6)
-    u = f * x / zs + W / 2.0
-    v = f * y / zs + H / 2.0
-    seen = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    cam = cam + torch.tensor([0.0, 0.0, sphere.radius], device=dev)
+    z = cam[..., 2]
+    uv, seen = project_normalized(cam, H, W, sphere.fov_deg)
+    u = (uv[..., 0] + 1.0) * (W / 2.0)  # pixel coordinates (pixel centers at +0.5)
+    v = (uv[..., 1] + 1.0) * (H / 2.0)
     col = u.floor().clamp(0, W - 1).long()
     row = v.floor().clamp(0, H - 1).long()
     flat = (row * W + col)  # (B, T, N)
@@ -95,7 +87,7 @@ def carve_sequence(batch: dict, data_cfg, margin: float | None = None, unseen: s
 
 
 class SpaceCarving(torch.nn.Module):
-    """:func:`carve_sequence` as a parameter-free model for :func:`garnet_lib.metrics.evaluate`.
+    """:func:`carve_sequence` as a parameter-free model for :func:`garnet_lib.evaluation.evaluate`.
 
     Returns ``{"occupancy_probs": ...}`` in the reference frame.
     """

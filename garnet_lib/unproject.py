@@ -57,13 +57,11 @@ the second interpolation (less blur, exact silhouettes and shell edges) and the 
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .camera import relative_rotation_torch, voxel_centers
+from .camera import Grid, ViewSphere, focal_length, project_normalized, relative_rotation_torch
 
 CHANNELS = ("r", "g", "b", "depth", "mask", "surface", "grid_depth")
 N_CHANNELS = len(CHANNELS)
@@ -88,36 +86,14 @@ def _check(t, name: str, expected: str, ndim: int, checks: dict) -> None:
         raise ValueError(f"{name} must be {expected}, got {_shape_str(t)}")
 
 
-def grid_points(grid_size: int, extent: float, dtype=torch.float32, device=None) -> torch.Tensor:
+def grid_points(grid: Grid, dtype=torch.float32, device=None) -> torch.Tensor:
     """``(S, S, S, 3)`` voxel centers ``[k, j, i] -> (x, y, z)`` relative to the grid center."""
-    return torch.as_tensor(voxel_centers(grid_size, extent), dtype=dtype, device=device)
+    return grid.centers_torch(dtype, device)
 
 
-def default_thickness(grid_size: int, extent: float) -> float:
+def default_thickness(grid: Grid) -> float:
     """Default shell thickness, ``1.5`` voxel sizes (see the module docstring)."""
-    return 1.5 * extent / grid_size
-
-
-def _focal(image_size: int, fov_deg: float) -> float:
-    return (image_size / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
-
-
-def _project_normalized(X: torch.Tensor, H: int, W: int, fov_deg: float):
-    """Camera-frame points ``(..., 3)`` to grid_sample coordinates ``(..., 2)`` and an in-frustum mask.
-
-    ``u = f X / Z + W/2``, ``u_norm = 2 u / W - 1 = 2 f X / (W Z)`` (align_corners=False), and
-    ``v_norm = 2 f Y / (H Z)``. Square pixels: ``f`` is computed from the width, as
-    :func:`garnet_lib.camera.intrinsics`. Points behind the camera get a clamped ``Z``; they are
-    outside the frustum and every caller multiplies by ``valid``.
-    """
-    f = _focal(W, fov_deg)
-    Z = X[..., 2:3]
-    scale = torch.tensor([2.0 * f / W, 2.0 * f / H], dtype=X.dtype, device=X.device)
-    uv = X[..., :2] * scale / Z.clamp_min(1e-6)
-    valid = (Z[..., 0] > 1e-6) & (uv.abs().amax(-1) <= 1.0)
-    # out-of-frustum points go far outside the image: zero padding then gives exact zeros there
-    uv = uv.masked_fill(~valid[..., None], -2.0)
-    return uv, valid
+    return 1.5 * grid.voxel
 
 
 def _image_stack(rgb, depth, mask, radius):
@@ -125,15 +101,15 @@ def _image_stack(rgb, depth, mask, radius):
     return torch.cat([rgb - 0.5, (depth - radius) * mask, mask], dim=1)
 
 
-def _features(samples, Z, valid, radius, grid_size, extent, shell_thickness, soft, sharpness):
+def _features(samples, Z, valid, radius, grid: Grid, shell_thickness, soft, sharpness):
     """Build the 7 channels from sampled images and per-voxel camera depth.
 
     samples: (N, 5, S, S, S) sampled [rgb-0.5, (depth-radius)*mask, mask]
     Z: (N, S, S, S) voxel z in the current camera frame; valid: (N, S, S, S) bool in-frustum.
     Returns (N, 7, S, S, S).
     """
-    voxel = extent / grid_size
-    th = default_thickness(grid_size, extent) if shell_thickness is None else float(shell_thickness)
+    voxel = grid.voxel
+    th = default_thickness(grid) if shell_thickness is None else float(shell_thickness)
     dm, m = samples[:, 3], samples[:, 4]
     # mask-normalized depth; where m <= eps the shell is ~0 anyway (it is multiplied by m)
     d_rel = dm / m.clamp_min(_MASK_EPS)
@@ -145,8 +121,8 @@ def _features(samples, Z, valid, radius, grid_size, extent, shell_thickness, sof
     else:
         a = z_rel - d_rel
         shell = ((a >= 0) & (a < th) & (m >= 0.5)).to(samples.dtype)  # m = 0 outside the frustum
-    gd = z_rel * (2.0 / extent) * valid.to(samples.dtype)
-    # samples (hence shell, a multiple of m) are exactly 0 outside the frustum: see _project_normalized
+    gd = z_rel * (2.0 / grid.extent) * valid.to(samples.dtype)
+    # samples (hence shell, a multiple of m) are exactly 0 outside the frustum: see camera.project_normalized
     return torch.cat([samples, shell[:, None], gd[:, None]], dim=1)
 
 
@@ -157,7 +133,7 @@ def _sample_images(images, X, fov_deg):
     """
     N, C, H, W = images.shape
     S = X.shape[1]
-    uv, valid = _project_normalized(X, H, W, fov_deg)
+    uv, valid = project_normalized(X, H, W, fov_deg)
     grid = uv.reshape(N, S, S * S, 2).to(images.dtype)
     out = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     return out.reshape(N, C, S, S, S), valid
@@ -176,16 +152,16 @@ def _check_images(rgb, depth, mask):
         raise ValueError(f"images must be square (H == W, as camera.intrinsics), got {H}x{W}")
 
 
-def unproject_camera_frame(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, fov_deg: float,
-                           radius: float, grid_size: int, extent: float, shell_thickness: float | None = None,
-                           soft: bool = True, sharpness: float = 0.1) -> torch.Tensor:
+def unproject_camera_frame(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, sphere: ViewSphere,
+                           grid: Grid, shell_thickness: float | None = None, soft: bool = True,
+                           sharpness: float = 0.1) -> torch.Tensor:
     """Unproject into a memory grid axis-aligned with the *current* camera.
 
     Args:
         rgb: ``(B, 3, H, W)`` in [0, 1]; depth: ``(B, 1, H, W)`` metric z-depth, 0 on background;
         mask: ``(B, 1, H, W)`` in [0, 1]. ``H == W``.
-        fov_deg, radius: the camera; grid_size ``S`` and extent ``E``: the memory grid.
-        shell_thickness: metric thickness of the surface shell (default ``1.5 E / S``).
+        sphere: the cameras (its ``fov_deg`` and ``radius`` are used); grid: the memory grid ``(S, E)``.
+        shell_thickness: metric thickness of the surface shell (world units; default ``1.5 E / S``).
         soft: smooth (differentiable) shell window; ``False`` gives a binary shell.
         sharpness: width ``tau`` of the soft window's sigmoids, in voxel sizes.
 
@@ -195,28 +171,26 @@ def unproject_camera_frame(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.T
     """
     _check_images(rgb, depth, mask)
     dtype, device = rgb.dtype, rgb.device
-    B = rgb.shape[0]
-    S = int(grid_size)
-    X = grid_points(S, extent, dtype, device).clone()
+    B, S, radius = rgb.shape[0], grid.size, sphere.radius
+    X = grid_points(grid, dtype, device).clone()
     X[..., 2] += radius
     X = X.expand(B, S, S, S, 3)
-    samples, valid = _sample_images(_image_stack(rgb, depth, mask, radius), X, fov_deg)
-    return _features(samples, X[..., 2], valid, radius, S, extent, shell_thickness, soft, sharpness)
+    samples, valid = _sample_images(_image_stack(rgb, depth, mask, radius), X, sphere.fov_deg)
+    return _features(samples, X[..., 2], valid, radius, grid, shell_thickness, soft, sharpness)
 
 
-def rotate_to_reference(volume: torch.Tensor, R_rel: torch.Tensor, extent: float, radius: float | None = None,
-                        mode: str = "bilinear") -> torch.Tensor:
+def rotate_to_reference(volume: torch.Tensor, R_rel: torch.Tensor, grid: Grid, mode: str = "bilinear") -> torch.Tensor:
     """Resample a current-camera-frame volume into the reference camera's grid.
 
     For each reference voxel center ``p`` (relative to the grid center) its position in the current
     camera's grid is ``R_rel p`` (``X_cur - t = R_rel (X_ref - t)``, see
     :func:`garnet_lib.camera.relative_rotation_torch`); the volume is sampled there trilinearly
-    (``mode="bilinear"`` on a 5-D input; ``"nearest"`` for label grids), zeros outside.
-    ``radius`` is accepted for symmetry with the other functions; the rotation is about the grid
-    center, so it is not needed.
+    (``mode="bilinear"`` on a 5-D input; ``"nearest"`` for label grids), zeros outside. The
+    rotation is about the grid center, so the camera distance is not needed.
 
     Args:
-        volume: ``(B, C, S, S, S)``; R_rel: ``(B, 3, 3)`` reference-to-current rotation.
+        volume: ``(B, C, S, S, S)``; R_rel: ``(B, 3, 3)`` reference-to-current rotation;
+        grid: the memory grid (``grid.size`` must be ``S``).
     Returns:
         ``(B, C, S, S, S)`` in the reference frame.
     """
@@ -225,10 +199,12 @@ def rotate_to_reference(volume: torch.Tensor, R_rel: torch.Tensor, extent: float
     if volume.shape[3] != S or volume.shape[4] != S:
         raise ValueError(f"volume must be a cube (B, C, S, S, S), got {_shape_str(volume)}")
     _check(R_rel, "R_rel", f"(B, 3, 3) with B = {B}", 3, {0: B, 1: 3, 2: 3})
-    p = grid_points(S, extent, volume.dtype, volume.device)  # (S, S, S, 3) reference
+    if grid.size != S:
+        raise ValueError(f"volume has S = {S} voxels per side but the grid has {grid.size}")
+    p = grid_points(grid, volume.dtype, volume.device)  # (S, S, S, 3) reference
     q = torch.einsum("bij,kyxj->bkyxi", R_rel.to(volume.dtype), p)  # current frame, rel. center
-    grid = q / (extent / 2.0)  # align_corners=False: center of voxel i <-> 2 (i + .5) / S - 1
-    return F.grid_sample(volume, grid, mode=mode, padding_mode="zeros", align_corners=False)
+    coords = q / (grid.extent / 2.0)  # align_corners=False: center of voxel i <-> 2 (i + .5) / S - 1
+    return F.grid_sample(volume, coords, mode=mode, padding_mode="zeros", align_corners=False)
 
 
 def _angles_check(a, name, B):
@@ -236,7 +212,7 @@ def _angles_check(a, name, B):
 
 
 def unproject_to_reference(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, ref_angles: torch.Tensor,
-                           cur_angles: torch.Tensor, fov_deg: float, radius: float, grid_size: int, extent: float,
+                           cur_angles: torch.Tensor, sphere: ViewSphere, grid: Grid,
                            angle_noise: torch.Tensor | None = None, shell_thickness: float | None = None,
                            soft: bool = True, sharpness: float = 0.1) -> torch.Tensor:
     """Fused unprojection: fill the *reference* grid directly with one sampling.
@@ -261,21 +237,21 @@ def unproject_to_reference(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.T
         _angles_check(angle_noise, "angle_noise", B)
         cur_angles = cur_angles + angle_noise
     R_rel = relative_rotation_torch(ref_angles, cur_angles)
-    return _fused(rgb, depth, mask, R_rel, fov_deg, radius, grid_size, extent, shell_thickness, soft, sharpness)
+    return _fused(rgb, depth, mask, R_rel, sphere, grid, shell_thickness, soft, sharpness)
 
 
-def _fused(rgb, depth, mask, R_rel, fov_deg, radius, grid_size, extent, shell_thickness, soft, sharpness):
+def _fused(rgb, depth, mask, R_rel, sphere: ViewSphere, grid: Grid, shell_thickness, soft, sharpness):
     dtype, device = rgb.dtype, rgb.device
-    S = int(grid_size)
-    p = grid_points(S, extent, dtype, device)
+    radius = sphere.radius
+    p = grid_points(grid, dtype, device)
     X = torch.einsum("bij,kyxj->bkyxi", R_rel.to(dtype), p)
     X = X + torch.tensor([0.0, 0.0, radius], dtype=dtype, device=device)
-    samples, valid = _sample_images(_image_stack(rgb, depth, mask, radius), X, fov_deg)
-    return _features(samples, X[..., 2], valid, radius, S, extent, shell_thickness, soft, sharpness)
+    samples, valid = _sample_images(_image_stack(rgb, depth, mask, radius), X, sphere.fov_deg)
+    return _features(samples, X[..., 2], valid, radius, grid, shell_thickness, soft, sharpness)
 
 
 def unproject_sequence(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, angles: torch.Tensor,
-                       fov_deg: float, radius: float, grid_size: int, extent: float, method: str = "fused",
+                       sphere: ViewSphere, grid: Grid, method: str = "fused",
                        noise: torch.Tensor | None = None, shell_thickness: float | None = None,
                        soft: bool = True, sharpness: float = 0.1) -> torch.Tensor:
     """Unproject every view of a sequence into the frame of its first view (vectorized over B*T).
@@ -284,6 +260,7 @@ def unproject_sequence(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tenso
         rgb: ``(B, T, 3, H, W)``; depth, mask: ``(B, T, 1, H, W)``.
         angles: ``(B, T, 2)`` true (elevation, azimuth) degrees of each view; ``angles[:, 0]`` is the
             reference.
+        sphere: the cameras (``fov_deg``, ``radius``); grid: the memory grid ``(S, E)``.
         method: ``"fused"`` (:func:`unproject_to_reference`) or ``"two_step"``
             (:func:`unproject_camera_frame` then :func:`rotate_to_reference`).
         noise: ``(B, T, 2)`` degrees added to the angles of each view when computing its relative
@@ -306,11 +283,21 @@ def unproject_sequence(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tenso
     flat = lambda x: x.reshape((B * T,) + tuple(x.shape[2:]))  # noqa: E731
     kw = dict(shell_thickness=shell_thickness, soft=soft, sharpness=sharpness)
     if method == "fused":
-        out = _fused(flat(rgb), flat(depth), flat(mask), R_rel, fov_deg, radius, grid_size, extent, **kw)
+        out = _fused(flat(rgb), flat(depth), flat(mask), R_rel, sphere, grid, **kw)
     else:
-        cam = unproject_camera_frame(flat(rgb), flat(depth), flat(mask), fov_deg, radius, grid_size, extent, **kw)
-        out = rotate_to_reference(cam, R_rel, extent, radius)
+        cam = unproject_camera_frame(flat(rgb), flat(depth), flat(mask), sphere, grid, **kw)
+        out = rotate_to_reference(cam, R_rel, grid)
     return out.reshape((B, T) + tuple(out.shape[1:]))
+
+
+def views_as_tensors(views: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rendered views (:func:`garnet_lib.render.render_views`: ``rgb (T, H, W, 3)`` in [0, 1],
+    ``depth (T, H, W)``, ``mask (T, H, W)``) as one sequence ``rgb (1, T, 3, H, W)``,
+    ``depth (1, T, 1, H, W)``, ``mask (1, T, 1, H, W)`` (float), the inputs of :func:`unproject_sequence`."""
+    rgb = torch.as_tensor(np.asarray(views["rgb"])).permute(0, 3, 1, 2)[None]
+    depth = torch.as_tensor(np.asarray(views["depth"]))[None, :, None]
+    mask = torch.as_tensor(np.asarray(views["mask"])).float()[None, :, None]
+    return rgb, depth, mask
 
 
 def _noise_checked(noise, B, T):
@@ -342,7 +329,7 @@ def noise_angles(rng, B: int, T: int, sigma_deg: float, mode: str = "independent
 
 
 def project_volume_to_image(volume: torch.Tensor, depth: torch.Tensor, ref_angles: torch.Tensor,
-                            cur_angles: torch.Tensor, fov_deg: float, radius: float, extent: float) -> torch.Tensor:
+                            cur_angles: torch.Tensor, sphere: ViewSphere, grid: Grid) -> torch.Tensor:
     """Read a reference-frame volume back into a view, at the view's observed surface.
 
     Each pixel's 3D surface point ``X = depth * K^-1 (u + .5, v + .5, 1)`` (current camera) is
@@ -352,7 +339,8 @@ def project_volume_to_image(volume: torch.Tensor, depth: torch.Tensor, ref_angle
     inside the mask up to interpolation.
 
     Args:
-        volume: ``(B, C, S, S, S)`` reference frame; depth: ``(B, 1, H, W)``; angles ``(B, 2)``.
+        volume: ``(B, C, S, S, S)`` reference frame; depth: ``(B, 1, H, W)``; angles ``(B, 2)``;
+        sphere: the cameras; grid: the memory grid.
     Returns:
         ``(B, C, H, W)``.
     """
@@ -363,7 +351,8 @@ def project_volume_to_image(volume: torch.Tensor, depth: torch.Tensor, ref_angle
     _angles_check(cur_angles, "cur_angles", B)
     H, W = depth.shape[2:]
     dtype, device = volume.dtype, volume.device
-    f = _focal(W, fov_deg)
+    radius, extent = sphere.radius, grid.extent
+    f = focal_length(W, sphere.fov_deg)
     u = (torch.arange(W, dtype=dtype, device=device) + 0.5 - W / 2.0) / f
     v = (torch.arange(H, dtype=dtype, device=device) + 0.5 - H / 2.0) / f
     vv, uu = torch.meshgrid(v, u, indexing="ij")
@@ -373,62 +362,6 @@ def project_volume_to_image(volume: torch.Tensor, depth: torch.Tensor, ref_angle
     X = X - torch.tensor([0.0, 0.0, radius], dtype=dtype, device=device)
     R_rel = relative_rotation_torch(ref_angles, cur_angles).to(dtype)
     p = torch.einsum("bji,bhwj->bhwi", R_rel, X)  # R_rel^T (X - t)
-    grid = (p / (extent / 2.0))[:, None]  # (B, 1, H, W, 3)
-    out = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[:, :, 0]
+    coords = (p / (extent / 2.0))[:, None]  # (B, 1, H, W, 3)
+    out = F.grid_sample(volume, coords, mode="bilinear", padding_mode="zeros", align_corners=False)[:, :, 0]
     return out * (d > 0)[:, None].to(dtype)
-
-
-# ---------------------------------------------------------------------------------------------
-# An analytic scene (for tests, benchmarks and the walkthrough): a textured sphere
-# ---------------------------------------------------------------------------------------------
-
-def sphere_texture(points_world: np.ndarray) -> np.ndarray:
-    """Smooth RGB in [0.1, 0.9] of world points ``(..., 3)``: a fixed pattern painted on space."""
-    p = np.asarray(points_world, dtype=np.float64)
-    phase = np.array([0.0, 2.0, 4.0])
-    return 0.5 + 0.4 * np.sin(6.0 * p[..., [0, 1, 2]] + 3.0 * p[..., [1, 2, 0]] + phase)
-
-
-def sphere_ray_hits(points_cam: np.ndarray, rotation: np.ndarray, center, r: float, radius: float):
-    """Exact first hit of camera rays through ``points_cam (..., 3)`` with a sphere.
-
-    ``rotation`` is the camera's world-to-camera ``R``; the sphere has world ``center`` and radius
-    ``r``. Returns ``(depth, hit, rgb)``: z-depth ``(...)`` (0 where missed), bool ``(...)``,
-    ``(..., 3)`` texture color (0 where missed).
-    """
-    R = np.asarray(rotation, dtype=np.float64)
-    c_cam = R @ np.asarray(center, dtype=np.float64) + np.array([0.0, 0.0, radius])
-    P = np.asarray(points_cam, dtype=np.float64)
-    d = P / P[..., 2:3]  # z = 1, so the ray parameter is the z-depth
-    dd = np.sum(d * d, -1)
-    dc = d @ c_cam
-    disc = dc ** 2 - dd * (c_cam @ c_cam - r * r)
-    hit = disc > 0
-    s = np.where(hit, (dc - np.sqrt(np.maximum(disc, 0.0))) / dd, 0.0)
-    hit &= s > 0
-    s = np.where(hit, s, 0.0)
-    X_world = (d * s[..., None] - np.array([0.0, 0.0, radius])) @ R  # R^T (X - t)
-    rgb = np.where(hit[..., None], sphere_texture(X_world), 0.0)
-    return s, hit, rgb
-
-
-def analytic_sphere_views(angles, image_size: int, fov_deg: float, radius: float, center=(0.0, 0.0, 0.0),
-                          r: float = 0.3) -> dict:
-    """Exact views of a textured sphere from cameras at ``angles (V, 2)`` (elevation, azimuth) deg.
-
-    Returns float32 numpy ``rgb (V, 3, H, W)``, ``depth (V, 1, H, W)`` z-depth (0 on background),
-    ``mask (V, 1, H, W)`` in {0, 1}; pixel rays through pixel centers, as the renderer.
-    """
-    from .camera import rotation_world_to_camera
-
-    f = _focal(image_size, fov_deg)
-    c = (np.arange(image_size) + 0.5 - image_size / 2.0) / f
-    v, u = np.meshgrid(c, c, indexing="ij")
-    P = np.stack([u, v, np.ones_like(u)], -1)
-    out = {"rgb": [], "depth": [], "mask": []}
-    for e, a in np.asarray(angles, dtype=np.float64):
-        s, hit, rgb = sphere_ray_hits(P, rotation_world_to_camera(e, a), center, r, radius)
-        out["rgb"].append(rgb.transpose(2, 0, 1))
-        out["depth"].append(s[None])
-        out["mask"].append(hit[None].astype(np.float64))
-    return {k: np.stack(vs).astype(np.float32) for k, vs in out.items()}

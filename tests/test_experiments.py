@@ -4,7 +4,7 @@ import pytest
 import torch
 import trimesh
 
-from garnet_lib.camera import ViewSphere
+from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.experiments import export_mesh, world_to_reference
 from garnet_lib.metrics import iou
 from garnet_lib.voxels import PartOccupancy
@@ -25,11 +25,11 @@ def test_world_to_reference_matches_direct_voxelization():
     world = occ.labels_in_frames([np.eye(3)], 32, 1.0)[0] > 0
     vol = torch.from_numpy(np.stack([world] * len(views)).astype(np.float32))[:, None, None]  # (B,T=1,1,S,S,S)
     angles = torch.tensor(sphere.all_angles()[views], dtype=torch.float32)[:, None]  # (B,1,2)
-    moved = world_to_reference(vol, angles, 1.0)[:, 0, 0]
+    moved = world_to_reference(vol, angles, Grid(32, 1.0))[:, 0, 0]
     scores = iou(moved, direct, 0.5)
     assert scores.min() > 0.8, scores  # resampling a 32^3 grid: about a voxel of error at the boundary
     # negative control: the inverse rotation puts the box elsewhere
-    wrong = world_to_reference(vol, torch.stack([-angles[..., 0], angles[..., 1] + 90], -1), 1.0)[:, 0, 0]
+    wrong = world_to_reference(vol, torch.stack([-angles[..., 0], angles[..., 1] + 90], -1), Grid(32, 1.0))[:, 0, 0]
     assert (iou(wrong, direct, 0.5) < scores - 0.2).all()
 
 
@@ -45,9 +45,9 @@ def test_export_mesh_of_a_sphere(tmp_path):
     assert mesh.is_watertight
     assert abs(mesh.volume - 4 / 3 * np.pi * r ** 3) / (4 / 3 * np.pi * r ** 3) < 0.15
     with pytest.raises(ValueError, match="threshold"):
-        export_mesh(np.zeros((8, 8, 8)), tmp_path / "e.ply")
+        export_mesh(np.zeros((8, 8, 8)), tmp_path / "e.ply", threshold=0.4)
     with pytest.raises(ValueError, match="cubic"):
-        export_mesh(np.zeros((8, 8)), tmp_path / "e.ply")
+        export_mesh(np.zeros((8, 8)), tmp_path / "e.ply", threshold=0.4)
     assert not (tmp_path / "e.ply").exists()
 
 

@@ -9,8 +9,9 @@ import torch
 import torch.nn.functional as F
 
 from garnet_lib import camera
+from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.config import get_profile
-from garnet_lib.data import synthetic_batch
+from garnet_lib.testing import synthetic_batch
 from garnet_lib.models import (
     LSM, MODEL_NAMES, ConvGRU3d, DepthNet, GRNN, LSTMBaseline, MaxPoolMemory, MeanPoolMemory, PolicyNet, UNet2d,
     UNet3d, build_model, contrastive_embedding_loss, depthnet_loss, downsample_labels, occupancy_loss,
@@ -191,7 +192,7 @@ def test_lsm_projection_matches_camera_project():
         np.testing.assert_allclose(vol[0, 0].numpy(), want, atol=1e-5)
         want_z = ((z_all - prof.data.radius) / (E / 2) * inside).reshape(S, S, S)
         np.testing.assert_allclose(vol[0, 1].numpy(), want_z, atol=1e-5)
-    grid, Z, valid = project_world_grid(torch.tensor([[20.0, 0.0]]), S, E, 2.0, 30.0, H)
+    grid, Z, valid = project_world_grid(torch.tensor([[20.0, 0.0]]), ViewSphere(radius=2.0, fov_deg=30.0), Grid(S, E), H)
     assert grid.shape == (1, S, S * S, 2) and Z.shape == valid.shape == (1, S, S, S)
 
 

@@ -11,79 +11,27 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from garnet_lib.camera import ViewSphere, relative_rotation_torch, rotation_world_to_camera, voxel_centers
+from garnet_lib.camera import Grid, ViewSphere, relative_rotation_torch, rotation_world_to_camera, voxel_centers
+from garnet_lib.testing import (
+    SPHERE_CENTER,
+    SPHERE_RADIUS,
+    analytic_sphere_views,
+    exact_sphere_reference_channels,
+    naive_unproject,
+)
 from garnet_lib.unproject import (
     CHANNELS,
-    analytic_sphere_views,
     noise_angles,
     project_volume_to_image,
     rotate_to_reference,
-    sphere_ray_hits,
     unproject_camera_frame,
     unproject_sequence,
     unproject_to_reference,
 )
 
 FOV, RADIUS, EXTENT = 30.0, 2.0, 1.0
-SPHERE_C, SPHERE_R = np.array([0.1, -0.05, 0.05]), 0.3  # off-center, so rotations matter
-
-
-# ---------------------------------------------------------------------------------------------
-# naive reference: plain numpy loops, own projection and bilinear interpolation
-# ---------------------------------------------------------------------------------------------
-
-def _bilinear(img, x, y):
-    """img (C, H, W); x, y continuous pixel coordinates (pixel centers at +0.5); zero padding."""
-    C, H, W = img.shape
-    x, y = x - 0.5, y - 0.5
-    x0, y0 = math.floor(x), math.floor(y)
-    out = np.zeros(C)
-    for dy in (0, 1):
-        for dx in (0, 1):
-            xi, yi = x0 + dx, y0 + dy
-            w = (1 - abs(x - xi)) * (1 - abs(y - yi))
-            if 0 <= xi < W and 0 <= yi < H:
-                out += w * img[:, yi, xi]
-    return out
-
-
-def naive_unproject(rgb, depth, mask, R_rel, fov, radius, S, E, thickness=None, tau=None):
-    """(7, S, S, S) float64 for one view; R_rel (3, 3) reference -> current (identity: camera frame).
-
-    Returns (volume with the hard shell, soft shell (S, S, S) with sigmoid width ``tau``).
-    """
-    H, W = depth.shape[1:]
-    f = (W / 2) / math.tan(math.radians(fov) / 2)
-    vox = E / S
-    th = 1.5 * vox if thickness is None else thickness
-    tau = 0.1 * vox if tau is None else tau
-    img = np.concatenate([rgb, depth, mask]).astype(np.float64)
-    out = np.zeros((7, S, S, S))
-    soft = np.zeros((S, S, S))
-    sig = lambda a: 1 / (1 + math.exp(-a))  # noqa: E731
-    for k in range(S):
-        for j in range(S):
-            for i in range(S):
-                p = np.array([-E / 2 + (i + .5) * vox, -E / 2 + (j + .5) * vox, -E / 2 + (k + .5) * vox])
-                X, Y, Z = R_rel @ p + np.array([0, 0, radius])
-                if Z <= 0:
-                    continue
-                u, v = f * X / Z + W / 2, f * Y / Z + H / 2
-                if not (0 <= u <= W and 0 <= v <= H):
-                    continue
-                pre = np.concatenate([img[:3] - 0.5, (img[3:4] - radius) * img[4:5], img[4:5]])
-                s = _bilinear(pre, u, v)
-                m = s[4]
-                zr = Z - radius
-                out[:3, k, j, i] = s[:3]
-                out[3, k, j, i] = s[3]
-                out[4, k, j, i] = m
-                out[6, k, j, i] = zr / (E / 2)
-                if m > 1e-6:
-                    d = s[3] / m
-                    out[5, k, j, i] = float(d <= zr < d + th and m >= 0.5)
-                    soft[k, j, i] = sig((zr - d) / tau) * sig((d + th - zr) / tau) * m
-    return out, soft
+SPH = ViewSphere(radius=RADIUS, fov_deg=FOV)  # the cameras
+SPHERE_C, SPHERE_R = np.array(SPHERE_CENTER), SPHERE_RADIUS  # off-center, so rotations matter
 
 
 def _random_inputs(B, H, seed):
@@ -101,11 +49,11 @@ def test_naive_reference_matches_camera_frame_and_fused():
     g = np.random.default_rng(1)
     ref = np.stack([g.uniform(10, 70, B), g.uniform(0, 360, B)], 1)
     cur = np.stack([g.uniform(10, 70, B), g.uniform(0, 360, B)], 1)
-    cam_h = unproject_camera_frame(rgb, depth, mask, FOV, RADIUS, S, EXTENT, soft=False).double().numpy()
-    cam_s = unproject_camera_frame(rgb, depth, mask, FOV, RADIUS, S, EXTENT).double().numpy()
+    cam_h = unproject_camera_frame(rgb, depth, mask, SPH, Grid(S, EXTENT), soft=False).double().numpy()
+    cam_s = unproject_camera_frame(rgb, depth, mask, SPH, Grid(S, EXTENT)).double().numpy()
     ta, tc = torch.tensor(ref, dtype=torch.float32), torch.tensor(cur, dtype=torch.float32)
-    fus_h = unproject_to_reference(rgb, depth, mask, ta, tc, FOV, RADIUS, S, EXTENT, soft=False).double().numpy()
-    fus_s = unproject_to_reference(rgb, depth, mask, ta, tc, FOV, RADIUS, S, EXTENT).double().numpy()
+    fus_h = unproject_to_reference(rgb, depth, mask, ta, tc, SPH, Grid(S, EXTENT), soft=False).double().numpy()
+    fus_s = unproject_to_reference(rgb, depth, mask, ta, tc, SPH, Grid(S, EXTENT)).double().numpy()
     n_in, n_shell = 0, 0
     for b in range(B):
         args = (rgb[b].numpy(), depth[b].numpy(), mask[b].numpy())
@@ -129,22 +77,22 @@ def test_sequence_matches_single_view_functions():
     g = np.random.default_rng(3)
     ang = torch.tensor(np.stack([g.uniform(10, 70, (B, T)), g.uniform(0, 360, (B, T))], -1), dtype=torch.float32)
     seq = lambda x: x.reshape(B, T, *x.shape[1:])  # noqa: E731
-    fused = unproject_sequence(seq(rgb), seq(depth), seq(mask), ang, FOV, RADIUS, S, EXTENT, method="fused")
-    two = unproject_sequence(seq(rgb), seq(depth), seq(mask), ang, FOV, RADIUS, S, EXTENT, method="two_step")
+    fused = unproject_sequence(seq(rgb), seq(depth), seq(mask), ang, SPH, Grid(S, EXTENT), method="fused")
+    two = unproject_sequence(seq(rgb), seq(depth), seq(mask), ang, SPH, Grid(S, EXTENT), method="two_step")
     assert fused.shape == (B, T, len(CHANNELS), S, S, S)
     for b in range(B):
         for t in range(T):
             n = b * T + t
             one = unproject_to_reference(rgb[n:n + 1], depth[n:n + 1], mask[n:n + 1], ang[b, :1], ang[b, t:t + 1],
-                                         FOV, RADIUS, S, EXTENT)
+                                         SPH, Grid(S, EXTENT))
             torch.testing.assert_close(fused[b, t], one[0], atol=1e-6, rtol=0)
     # the first view is the reference: fused == two-step == camera frame there
-    cam0 = unproject_camera_frame(seq(rgb)[:, 0], seq(depth)[:, 0], seq(mask)[:, 0], FOV, RADIUS, S, EXTENT)
+    cam0 = unproject_camera_frame(seq(rgb)[:, 0], seq(depth)[:, 0], seq(mask)[:, 0], SPH, Grid(S, EXTENT))
     torch.testing.assert_close(fused[:, 0], cam0, atol=1e-5, rtol=0)
     torch.testing.assert_close(two[:, 0], cam0, atol=1e-5, rtol=0)
     # noise shifts later views only when it is nonzero
     z = torch.zeros(B, T, 2)
-    torch.testing.assert_close(unproject_sequence(seq(rgb), seq(depth), seq(mask), ang, FOV, RADIUS, S, EXTENT,
+    torch.testing.assert_close(unproject_sequence(seq(rgb), seq(depth), seq(mask), ang, SPH, Grid(S, EXTENT),
                                                   noise=z), fused)
 
 
@@ -152,10 +100,10 @@ def test_rotate_to_reference_conventions():
     S = 6
     vol = torch.rand(2, 3, S, S, S)
     eye = torch.eye(3).expand(2, 3, 3)
-    torch.testing.assert_close(rotate_to_reference(vol, eye, EXTENT, RADIUS), vol, atol=1e-5, rtol=0)
+    torch.testing.assert_close(rotate_to_reference(vol, eye, Grid(S, EXTENT)), vol, atol=1e-5, rtol=0)
     # 90 degrees about the optical axis: (x, y) -> (-y, x); out[j, i] = vol[i', j'] with i' = S-1-j, j' = i
     Rz = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
-    out = rotate_to_reference(vol, Rz, EXTENT, RADIUS)
+    out = rotate_to_reference(vol, Rz, Grid(S, EXTENT))
     expected = vol.flip(-1).transpose(-1, -2)  # expected[j, i] = vol[i, S-1-j]
     torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
 
@@ -165,27 +113,8 @@ def test_rotate_to_reference_conventions():
 # ---------------------------------------------------------------------------------------------
 
 def _sphere_sequence(angles, image_size):
-    v = analytic_sphere_views(angles, image_size, FOV, RADIUS, SPHERE_C, SPHERE_R)
+    v = analytic_sphere_views(angles, image_size, SPH, SPHERE_C, SPHERE_R)
     return [torch.from_numpy(v[k])[None] for k in ("rgb", "depth", "mask")]
-
-
-def _exact_reference_channels(angles, S):
-    """(T, 3, S, S, S) exact [rgb - .5, (depth - radius) * mask, mask] at each reference voxel's ray
-    into each view (no pixel interpolation) and the in-frustum mask (T, S, S, S)."""
-    p = voxel_centers(S, EXTENT)
-    R0 = rotation_world_to_camera(*angles[0])
-    f = (0.5) / math.tan(math.radians(FOV) / 2)  # in units of the image width
-    out, inside = [], []
-    for e, a in angles:
-        R = rotation_world_to_camera(e, a)
-        X = p @ (R @ R0.T).T + np.array([0, 0, RADIUS])
-        s, hit, rgb = sphere_ray_hits(X, R, SPHERE_C, SPHERE_R, RADIUS)
-        un, vn = 2 * f * X[..., 0] / X[..., 2], 2 * f * X[..., 1] / X[..., 2]
-        inside.append((np.abs(un) <= 1) & (np.abs(vn) <= 1))
-        ch = np.concatenate([rgb - 0.5, ((s - RADIUS) * hit)[..., None],
-                             hit[..., None].astype(float)], -1)
-        out.append(np.moveaxis(ch, -1, 0))
-    return np.stack(out), np.stack(inside)
 
 
 def test_fused_vs_two_step_against_exact_sphere():
@@ -195,9 +124,9 @@ def test_fused_vs_two_step_against_exact_sphere():
     S, img = 32, 64
     rgb, depth, mask = _sphere_sequence(angles, img)
     ang = torch.tensor(angles, dtype=torch.float32)[None]
-    fused = unproject_sequence(rgb, depth, mask, ang, FOV, RADIUS, S, EXTENT, method="fused")[0].numpy()
-    two = unproject_sequence(rgb, depth, mask, ang, FOV, RADIUS, S, EXTENT, method="two_step")[0].numpy()
-    exact, inside = _exact_reference_channels(angles, S)
+    fused = unproject_sequence(rgb, depth, mask, ang, SPH, Grid(S, EXTENT), method="fused")[0].numpy()
+    two = unproject_sequence(rgb, depth, mask, ang, SPH, Grid(S, EXTENT), method="two_step")[0].numpy()
+    exact, inside = exact_sphere_reference_channels(angles, S, SPH, EXTENT)
     sel = np.broadcast_to(inside[:, None], exact.shape[:1] + (5,) + exact.shape[2:])
     smooth = [0, 1, 2, 3, 4]  # r, g, b, depth, mask
     diff = np.abs(fused[:, smooth] - two[:, smooth])[sel].mean()
@@ -243,7 +172,7 @@ def test_sphere_shells_lie_on_surface_and_cover_it():
     surface = np.abs(dist) < 0.5
     inner = (dist < 0) & (dist >= -1)  # the inner layer, what shells (behind the depth) can reach
     for method in ("fused", "two_step"):
-        vol = unproject_sequence(rgb, depth, mask, ang, FOV, RADIUS, S, EXTENT, method=method)[0]
+        vol = unproject_sequence(rgb, depth, mask, ang, SPH, Grid(S, EXTENT), method=method)[0]
         shells = vol[:, 5].numpy() > 0.5
         frac = np.array([np.mean(np.abs(dist[s]) < 1.5) for s in shells])
         union = shells.any(0)
@@ -258,7 +187,7 @@ def test_sphere_shells_lie_on_surface_and_cover_it():
         assert cov > 0.8
         assert cov_inner > 0.8
     # the test can fail: a wrong egomotion (identity) puts the shells off the sphere
-    wrong = unproject_sequence(rgb, depth, mask, ang[:, :1].expand_as(ang), FOV, RADIUS, S, EXTENT)[0]
+    wrong = unproject_sequence(rgb, depth, mask, ang[:, :1].expand_as(ang), SPH, Grid(S, EXTENT))[0]
     frac_wrong = np.mean([np.mean(np.abs(dist[s]) < 1.5) for s in (wrong[:, 5].numpy() > 0.5)[1:]])
     print(f"with identity egomotion instead: mean fraction {frac_wrong:.3f}")
     assert frac_wrong < 0.6
@@ -277,14 +206,14 @@ def test_unproject_then_project_back_reproduces_the_image():
     interior = -F.max_pool2d(-mask[0], 5, stride=1, padding=2)[:, 0] > 0.5  # 2 px from the silhouette
 
     def errors(vol):
-        back = project_volume_to_image(vol, depth[0], ref, ang[0], FOV, RADIUS, EXTENT)
+        back = project_volume_to_image(vol, depth[0], ref, ang[0], SPH, Grid(S, EXTENT))
         e = (back[:, :3] + 0.5 - rgb[0]).abs().mean(1)  # (T, H, W)
         return e[m].mean().item(), e[interior].mean().item(), e[1:][interior[1:]].mean().item()
 
-    errs = {method: errors(unproject_sequence(rgb, depth, mask, ang, FOV, RADIUS, S, EXTENT, method=method)[0])
+    errs = {method: errors(unproject_sequence(rgb, depth, mask, ang, SPH, Grid(S, EXTENT), method=method)[0])
             for method in ("fused", "two_step")}
     noise = noise_angles(np.random.default_rng(0), 1, T, 5.0)
-    noisy = errors(unproject_sequence(rgb, depth, mask, ang, FOV, RADIUS, S, EXTENT, noise=noise)[0])
+    noisy = errors(unproject_sequence(rgb, depth, mask, ang, SPH, Grid(S, EXTENT), noise=noise)[0])
     spread = (rgb[0] - 0.5).abs().permute(0, 2, 3, 1)[m].mean().item()
     print("\nread-back mean |RGB error| (whole mask / 2 px inside the silhouette): "
           + ", ".join(f"{k} {v[0]:.4f} / {v[1]:.4f}" for k, v in errs.items())
@@ -303,8 +232,8 @@ def test_gradcheck_depth_and_mask():
     mask = (0.2 + 0.7 * torch.rand(B, 1, H, H, generator=g, dtype=torch.float64)).requires_grad_()
     ref, cur = torch.tensor([[30.0, 10.0]]), torch.tensor([[45.0, 40.0]])
     # a sharpness of half a voxel keeps finite differences meaningful on a 4^3 grid
-    cam = lambda d, m: unproject_camera_frame(rgb, d, m, FOV, RADIUS, S, EXTENT, sharpness=0.5)  # noqa: E731
-    fus = lambda d, m: unproject_to_reference(rgb, d, m, ref, cur, FOV, RADIUS, S, EXTENT, sharpness=0.5)  # noqa: E731
+    cam = lambda d, m: unproject_camera_frame(rgb, d, m, SPH, Grid(S, EXTENT), sharpness=0.5)  # noqa: E731
+    fus = lambda d, m: unproject_to_reference(rgb, d, m, ref, cur, SPH, Grid(S, EXTENT), sharpness=0.5)  # noqa: E731
     assert torch.autograd.gradcheck(cam, (depth, mask), eps=1e-6, atol=1e-5)
     assert torch.autograd.gradcheck(fus, (depth, mask), eps=1e-6, atol=1e-5)
     # the shell really depends on depth (not only through the depth channel)
@@ -317,23 +246,23 @@ def test_bad_shapes_raise_clear_errors():
     rgb, depth, mask = torch.rand(B, T, 3, H, H), torch.rand(B, T, 1, H, H), torch.rand(B, T, 1, H, H)
     ang = torch.zeros(B, T, 2)
     with pytest.raises(ValueError, match=r"rgb must be \(B, T, 3, H, W\), got \(2, 3, 4, 8, 8\)"):
-        unproject_sequence(torch.rand(B, T, 4, H, H), depth, mask, ang, FOV, RADIUS, S, EXTENT)
+        unproject_sequence(torch.rand(B, T, 4, H, H), depth, mask, ang, SPH, Grid(S, EXTENT))
     with pytest.raises(ValueError, match=r"depth must be \(B, T, 1, H, W\)"):
-        unproject_sequence(rgb, depth[:, :, :, :4], mask, ang, FOV, RADIUS, S, EXTENT)
+        unproject_sequence(rgb, depth[:, :, :, :4], mask, ang, SPH, Grid(S, EXTENT))
     with pytest.raises(ValueError, match=r"mask must be \(B, T, 1, H, W\)"):
-        unproject_sequence(rgb, depth, mask[:1], ang, FOV, RADIUS, S, EXTENT)
+        unproject_sequence(rgb, depth, mask[:1], ang, SPH, Grid(S, EXTENT))
     with pytest.raises(ValueError, match=r"angles must be \(B, T, 2\)"):
-        unproject_sequence(rgb, depth, mask, ang[..., :1], FOV, RADIUS, S, EXTENT)
+        unproject_sequence(rgb, depth, mask, ang[..., :1], SPH, Grid(S, EXTENT))
     with pytest.raises(ValueError, match=r"noise must be \(B, T, 2\)"):
-        unproject_sequence(rgb, depth, mask, ang, FOV, RADIUS, S, EXTENT, noise=torch.zeros(B, 2))
+        unproject_sequence(rgb, depth, mask, ang, SPH, Grid(S, EXTENT), noise=torch.zeros(B, 2))
     with pytest.raises(ValueError, match=r"method must be one of"):
-        unproject_sequence(rgb, depth, mask, ang, FOV, RADIUS, S, EXTENT, method="three_step")
+        unproject_sequence(rgb, depth, mask, ang, SPH, Grid(S, EXTENT), method="three_step")
     with pytest.raises(ValueError, match=r"rgb must be \(B, 3, H, W\)"):
-        unproject_camera_frame(rgb, depth, mask, FOV, RADIUS, S, EXTENT)
+        unproject_camera_frame(rgb, depth, mask, SPH, Grid(S, EXTENT))
     with pytest.raises(ValueError, match=r"cur_angles must be \(B, 2\)"):
-        unproject_to_reference(rgb[:, 0], depth[:, 0], mask[:, 0], ang[:, 0], ang, FOV, RADIUS, S, EXTENT)
+        unproject_to_reference(rgb[:, 0], depth[:, 0], mask[:, 0], ang[:, 0], ang, SPH, Grid(S, EXTENT))
     with pytest.raises(ValueError, match=r"R_rel must be \(B, 3, 3\)"):
-        rotate_to_reference(torch.rand(B, 7, S, S, S), torch.eye(3), EXTENT, RADIUS)
+        rotate_to_reference(torch.rand(B, 7, S, S, S), torch.eye(3), Grid(S, EXTENT))
 
 
 def test_noise_angles():
@@ -393,8 +322,7 @@ def test_rendered_scene_shells_land_on_ground_truth(kind):
     rgb = torch.from_numpy(out["rgb"]).permute(0, 3, 1, 2)[None]
     depth = torch.from_numpy(out["depth"])[None, :, None]
     mask = torch.from_numpy(out["mask"]).float()[None, :, None]
-    vol = unproject_sequence(rgb, depth, mask, torch.tensor(angles, dtype=torch.float32)[None], FOV, RADIUS, S,
-                             EXTENT)[0]
+    vol = unproject_sequence(rgb, depth, mask, torch.tensor(angles, dtype=torch.float32)[None], SPH, Grid(S, EXTENT))[0]
     occ = voxelize(scene, sph.rotation(0), S, EXTENT) > 0
     shells = vol[:, 5].numpy() > 0.5
     near = _dilate(occ)

@@ -18,13 +18,11 @@ LSM
 """
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..camera import rotation_world_to_camera_torch, voxel_centers
+from ..camera import Grid, ViewSphere, project_normalized, rotation_world_to_camera_torch
 from .grnn import fold, fold_time_major, prior_logit, unfold, unfold_time_major
 from .memory import ConvGRU3d, run_memory_folded
 from .unet import LEAK, ConvBlock, Net, UNet2d, UNet3d
@@ -123,34 +121,26 @@ class LSTMBaseline(Net):
         return {"occupancy_logits": unfold(logits.float(), B), "hidden": h.float()}
 
 
-def project_world_grid(angles: torch.Tensor, grid_size: int, extent: float, radius: float, fov_deg: float,
-                       image_size: int):
-    """Project the world-aligned grid's voxel centers into views.
+def project_world_grid(angles: torch.Tensor, sphere: ViewSphere, grid: Grid, image_size: int):
+    """Project the world-aligned grid's voxel centers into views (:func:`garnet_lib.camera.project_normalized`).
 
     Args:
-        angles: ``(N, 2)`` absolute (elevation, azimuth) degrees.
+        angles: ``(N, 2)`` absolute (elevation, azimuth) degrees; sphere: the cameras (``fov_deg``,
+        ``radius``); grid: the world-aligned grid ``(S, E)``; image_size: ``W = H`` of the views.
     Returns:
-        ``grid (N, S, S*S, 2)`` grid_sample coordinates (align_corners=False: ``u_norm = 2 u / W - 1``
+        ``coords (N, S, S*S, 2)`` grid_sample coordinates (align_corners=False: ``u_norm = 2 u / W - 1``
         with ``u = f x / z + W / 2``), ``depth (N, S, S, S)`` camera z-depth of each voxel center and
         ``valid (N, S, S, S)`` bool (in front of the camera and inside the image). Voxel ``[k, j, i]``
         is the world point ``(x_i, y_j, z_k)`` of :func:`garnet_lib.camera.voxel_centers`.
     """
     angles = angles.float()
-    N, S = angles.shape[0], int(grid_size)
-    P = torch.as_tensor(voxel_centers(S, extent), dtype=torch.float32, device=angles.device)  # (S,S,S,3)
+    N, S = angles.shape[0], grid.size
+    P = grid.centers_torch(torch.float32, angles.device)  # (S, S, S, 3)
     R = rotation_world_to_camera_torch(angles[:, 0], angles[:, 1]).to(angles.device)  # (N, 3, 3)
     X = torch.einsum("nij,kyxj->nkyxi", R, P)
-    X = X + torch.tensor([0.0, 0.0, radius], device=angles.device)
-    f = (image_size / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
-    Z = X[..., 2]
-    front = Z > 1e-6
-    Zs = torch.where(front, Z, torch.ones_like(Z))
-    un = 2.0 * f * X[..., 0] / (image_size * Zs)  # = 2 u / W - 1
-    vn = 2.0 * f * X[..., 1] / (image_size * Zs)
-    valid = front & (un.abs() <= 1.0) & (vn.abs() <= 1.0)
-    uv = torch.stack([un, vn], dim=-1)
-    uv = torch.where(valid[..., None], uv, torch.full_like(uv, -2.0))
-    return uv.reshape(N, S, S * S, 2), Z, valid
+    X = X + torch.tensor([0.0, 0.0, sphere.radius], device=angles.device)
+    uv, valid = project_normalized(X, image_size, image_size, sphere.fov_deg)
+    return uv.reshape(N, S, S * S, 2), X[..., 2], valid
 
 
 class LSM(Net):
@@ -172,8 +162,8 @@ class LSM(Net):
     def __init__(self, profile, use_depth: bool = False):
         super().__init__()
         m, d = profile.model, profile.data
-        self.grid_size, self.extent = int(d.grid_size), float(d.grid_extent)
-        self.fov_deg, self.radius, self.use_depth = float(d.fov_deg), float(d.radius), bool(use_depth)
+        self.sphere, self.grid = ViewSphere.from_config(d), Grid.from_config(d)  # cameras, world-aligned grid
+        self.radius, self.use_depth = float(d.radius), bool(use_depth)
         Fc = int(m.lsm_feature_channels)
         self.features = UNet2d(3 + (2 if use_depth else 0), Fc, m.depthnet_channels, norm=m.norm)
         # 1x1x1 conv F+1 -> F before the GRU (as GRNN's 7 -> C): the GRU's convolutions then see
@@ -189,11 +179,11 @@ class LSM(Net):
             N, Fc, H, W = feats.shape
             if H != W:
                 raise ValueError(f"LSM expects square images, got {H}x{W}")
-            grid, Z, valid = project_world_grid(angles, self.grid_size, self.extent, self.radius, self.fov_deg, W)
-            S = self.grid_size
-            v = F.grid_sample(feats, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            coords, Z, valid = project_world_grid(angles, self.sphere, self.grid, W)
+            S = self.grid.size
+            v = F.grid_sample(feats, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
             v = v.reshape(N, Fc, S, S, S)
-            z = ((Z - self.radius) / (self.extent / 2.0))[:, None]
+            z = ((Z - self.radius) / (self.grid.extent / 2.0))[:, None]
             return torch.cat([v, z], dim=1) * valid[:, None].float()
 
     def forward(self, batch: dict) -> dict:

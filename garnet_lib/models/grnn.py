@@ -17,6 +17,7 @@ import math
 import torch
 import torch.nn as nn
 
+from ..camera import Grid, ViewSphere
 from ..unproject import N_CHANNELS, unproject_sequence
 from .depthnet import DepthNet
 from .memory import build_memory, run_memory_folded
@@ -89,8 +90,7 @@ class GRNN(Net):
         super().__init__()
         m, d = profile.model, profile.data
         self.profile = profile
-        self.grid_size, self.extent = int(d.grid_size), float(d.grid_extent)
-        self.fov_deg, self.radius = float(d.fov_deg), float(d.radius)
+        self.sphere, self.grid = ViewSphere.from_config(d), Grid.from_config(d)  # cameras, memory grid
         self.learnt_depth, self.with_segmentation = bool(learnt_depth), bool(with_segmentation)
         self.unproject_method = unproject_method
         self.depthnet = DepthNet(profile) if learnt_depth else None
@@ -121,8 +121,7 @@ class GRNN(Net):
         with torch.autocast("cpu", enabled=False), torch.autocast("cuda", enabled=False):
             noise = batch.get("angle_noise")
             return unproject_sequence(batch["rgb"].float(), depth.float(), mask.float(), batch["angles"].float(),
-                                      self.fov_deg, self.radius, self.grid_size, self.extent,
-                                      method=self.unproject_method,
+                                      self.sphere, self.grid, method=self.unproject_method,
                                       noise=None if noise is None else noise.float())
 
     def aggregate(self, x: torch.Tensor, state=None):
