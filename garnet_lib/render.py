@@ -17,33 +17,10 @@ import numpy as np
 import trimesh
 
 from .camera import ViewSphere
+from .utils import import_open3d, to_o3d_mesh
 
-# Open3D is imported lazily so that a missing system library gives a clear message.
-_O3D = None
-
-
-def o3d():
-    """Import open3d, with a clear error if the Debian libraries it needs are missing."""
-    global _O3D
-    if _O3D is None:
-        try:
-            import open3d
-        except OSError as e:  # pragma: no cover - depends on the machine
-            raise ImportError(
-                f"import open3d failed ({e}); it needs Debian's libusb-1.0-0 and libgomp1: "
-                "run `make env` (or apt-get install libusb-1.0-0 libgomp1)"
-            ) from e
-        _O3D = open3d
-    return _O3D
-
-
-def to_o3d_mesh(mesh):
-    """A trimesh.Trimesh as an ``open3d.t.geometry.TriangleMesh`` (float32 / int32)."""
-    core = o3d().core
-    t = o3d().t.geometry.TriangleMesh()
-    t.vertex.positions = core.Tensor(np.asarray(mesh.vertices, dtype=np.float32))
-    t.triangle.indices = core.Tensor(np.asarray(mesh.faces, dtype=np.int32))
-    return t
+# Open3D is imported lazily (and quietly) by garnet_lib.utils; the short name keeps the code below.
+o3d = import_open3d
 
 
 @dataclass

@@ -214,16 +214,15 @@ def load_shapenet(root, synset: str, model_id: str, color=None) -> Shape:
     and then normalized (AABB centered, largest side 1). ShapeNet meshes are often not
     watertight; they are kept as they are and ``params["watertight"]`` tells the voxelizer
     whether it may trust inside/outside tests.
-    Raises FileNotFoundError (naming the expected layout) when the file is missing.
+    Raises FileNotFoundError (naming the expected layout) when the file is missing, ValueError
+    (naming the file) when it holds no usable triangle mesh: empty, unparsable, no faces, or all
+    vertices in one point.
     """
     synset_id = _synset_id(synset)
     path = os.path.join(os.fspath(root), synset_id, model_id, "models", "model_normalized.obj")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no ShapeNet model at {path!r}; expected layout {SHAPENET_LAYOUT}")
-    loaded = trimesh.load(path, force="mesh", process=True)
-    if isinstance(loaded, trimesh.Scene):  # defensive: older trimesh may still give a scene
-        loaded = trimesh.util.concatenate(list(loaded.dump()))
-    mesh = trimesh.Trimesh(vertices=np.asarray(loaded.vertices), faces=np.asarray(loaded.faces))
+    mesh = _read_obj_mesh(path)
     mesh.apply_transform(SHAPENET_TO_WORLD)
     rgb = np.array([0.6, 0.6, 0.6] if color is None else color, dtype=np.float64)
     category = next((name for name, sid in SHAPENET_SYNSETS.items() if sid == synset_id), synset_id)
@@ -234,6 +233,32 @@ def load_shapenet(root, synset: str, model_id: str, color=None) -> Shape:
         "watertight": bool(mesh.is_watertight),
     }
     return normalize_to_unit_cube(Shape(category, [Part("model", mesh, rgb)], params))
+
+
+def _read_obj_mesh(path: str) -> trimesh.Trimesh:
+    """The triangle mesh of an OBJ file (vertices and faces only), or a ValueError naming ``path``.
+
+    trimesh reads an empty or garbage OBJ as a mesh with no vertices (and a malformed ``v``/``f``
+    line as a numpy ValueError); both end here instead of in a numpy reduction further on.
+    """
+    expected = "an OBJ triangle mesh ('v x y z' vertex lines and 'f i j k' face lines)"
+    try:
+        loaded = trimesh.load(path, force="mesh", process=True)
+    except (ValueError, IndexError, KeyError, TypeError) as e:  # UnicodeDecodeError is a ValueError
+        raise ValueError(f"cannot read the ShapeNet model {path!r} ({type(e).__name__}: {e}); "
+                         f"expected {expected}") from e
+    if isinstance(loaded, trimesh.Scene):  # defensive: older trimesh may still give a scene
+        geometry = list(loaded.dump())
+        loaded = trimesh.util.concatenate(geometry) if geometry else None
+    vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
+    if len(vertices) == 0 or len(faces) == 0:
+        raise ValueError(f"the ShapeNet model {path!r} holds no mesh ({len(vertices)} vertices, "
+                         f"{len(faces)} faces); expected {expected}")
+    if not np.ptp(vertices[np.unique(faces)], axis=0).max() > 0:
+        raise ValueError(f"the ShapeNet model {path!r} holds no mesh with an extent (all its faces' "
+                         f"vertices are one point); expected {expected}")
+    return trimesh.Trimesh(vertices=vertices, faces=faces)
 
 
 def _synset_id(synset: str) -> str:

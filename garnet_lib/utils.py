@@ -1,10 +1,13 @@
-"""Small shared helpers: seeding, paths, atomic writes, devices and mixed precision."""
+"""Small shared helpers: seeding, paths, atomic writes, devices and mixed precision, Open3D."""
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import os
 import random
+import re
+import sys
 import tempfile
 from pathlib import Path
 
@@ -90,3 +93,67 @@ def autocast(device: torch.device | str, mode: str = "auto"):
     if mode == "off" or (mode == "auto" and not bf16_supported(device)):
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+# ---------------------------------------------------------------------------------------------
+# Open3D: one lazy, quiet import for the whole package
+# ---------------------------------------------------------------------------------------------
+
+_OPEN3D = None  # the module, once imported
+
+#: What ``import open3d`` prints inside a Jupyter kernel (open3d/__init__.py enables its WebRTC
+#: visualizer there): informational only, so :func:`import_open3d` drops exactly these lines.
+OPEN3D_BANNER = frozenset({
+    "Jupyter environment detected. Enabling Open3D WebVisualizer.",
+    "[Open3D INFO] WebRTC GUI backend enabled.",
+    "[Open3D INFO] WebRTCWindowSystem: HTTP handshake server disabled.",
+})
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _replay_without_banner(text: str, stream) -> None:
+    """Write ``text`` to ``stream`` minus the lines of :data:`OPEN3D_BANNER`."""
+    kept = [line for line in text.splitlines(keepends=True)
+            if _ANSI.sub("", line).strip() not in OPEN3D_BANNER]
+    if kept:
+        stream.write("".join(kept))
+        stream.flush()
+
+
+def import_open3d():
+    """``open3d``, imported once (module-level cache), quietly and with a clear error.
+
+    - Missing Debian libraries (``OSError`` from the shared library) give an ``ImportError`` that
+      says what to install.
+    - Inside a Jupyter kernel ``import open3d`` prints a banner ("Jupyter environment detected.
+      Enabling Open3D WebVisualizer." and two ``[Open3D INFO] WebRTC...`` lines, all through
+      Python's ``sys.stdout``). Everything the import writes to ``sys.stdout``/``sys.stderr`` is
+      captured and written back afterwards *without those lines*: warnings and anything else
+      still reach the user. The WebVisualizer itself is still enabled as Open3D intends.
+    If ``open3d`` was already imported elsewhere this just returns it (nothing is printed again).
+    """
+    global _OPEN3D
+    if _OPEN3D is None:
+        out, err = io.StringIO(), io.StringIO()
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                import open3d
+        except OSError as e:  # pragma: no cover - depends on the machine
+            raise ImportError(
+                f"import open3d failed ({e}); it needs Debian's libusb-1.0-0 and libgomp1: "
+                "run `make env` (or apt-get install libusb-1.0-0 libgomp1)"
+            ) from e
+        finally:
+            _replay_without_banner(out.getvalue(), sys.stdout)
+            _replay_without_banner(err.getvalue(), sys.stderr)
+        _OPEN3D = open3d
+    return _OPEN3D
+
+
+def to_o3d_mesh(mesh):
+    """A trimesh.Trimesh as an ``open3d.t.geometry.TriangleMesh`` (float32 / int32)."""
+    o3d = import_open3d()
+    t = o3d.t.geometry.TriangleMesh()
+    t.vertex.positions = o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32))
+    t.triangle.indices = o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.int32))
+    return t

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import voxel_centers
-from .render import o3d, to_o3d_mesh
+from .utils import import_open3d as o3d, to_o3d_mesh
 
 
 class PartOccupancy:

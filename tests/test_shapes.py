@@ -332,6 +332,32 @@ def test_load_shapenet_missing_raises(tmp_path):
         list_shapenet(tmp_path, "mug")
 
 
+def _write_obj_text(root, synset, model_id, text) -> str:
+    """An OBJ file with raw ``text`` at the ShapeNet layout; returns its path."""
+    folder = root / synset / model_id / "models"
+    folder.mkdir(parents=True)
+    path = folder / "model_normalized.obj"
+    path.write_bytes(text.encode("latin-1") if isinstance(text, str) else text)
+    return str(path)
+
+
+@pytest.mark.parametrize("text", [
+    pytest.param("", id="empty"),
+    pytest.param("this is not an OBJ file\n\x00\x01 garbage 12 ab\nhello world\n", id="garbage"),
+    pytest.param("v 1 2\nv a b c\nf 1 2 3 4\n", id="malformed-lines"),
+    pytest.param("# only vertices\nv 0 0 0\nv 1 0 0\nv 0 1 0\n", id="no-faces"),
+    pytest.param("v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n", id="one-point"),
+])
+def test_load_shapenet_bad_obj_raises_naming_the_file(tmp_path, text):
+    path = _write_obj_text(tmp_path, "03001627", "bad", text)
+    with pytest.raises(ValueError) as info:
+        load_shapenet(tmp_path, "chair", "bad")
+    message = str(info.value)
+    assert path in message, message
+    assert "expected" in message and "OBJ triangle mesh" in message, message
+    assert "zero-size array" not in message, message
+
+
 def test_list_shapenet(tmp_path):
     for model_id in ("m2", "m1"):
         _write_model(tmp_path, "03797390", model_id, _tetrahedron())

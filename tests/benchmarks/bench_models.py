@@ -3,6 +3,8 @@
 Run: ``python tests/benchmarks/bench_models.py [--profile cpu] [--batch 4] [--views 4] [--repeats 3]``.
 Prints, asserts nothing. One iteration = forward + occupancy loss + backward + Adam step, at
 ``B x T`` views of the profile's image size and grid (default ``cpu``: 64x64 images, 32^3 grid).
+Times are the median (and spread, half the interquartile range) of ``--repeats`` iterations after
+one warm-up (:func:`garnet_lib.testing.time_call`); ratios are of medians measured side by side.
 
 It also counts the conv3d / conv-transpose3d FLOPs of one iteration with forward hooks (forward
 FLOPs x 3 for forward + backward) and compares the achieved rate with a "peak": a large 3x3x3
@@ -15,15 +17,14 @@ split-input ConvGRU in fp32 and bf16 + CL (no consistent gain here; see ``ConvGR
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 import torch
 import torch.nn as nn
 
 from garnet_lib.config import get_profile
-from garnet_lib.data import synthetic_batch
 from garnet_lib.models import MODEL_NAMES, ConvGRU3d, build_model, occupancy_loss, target_for
+from garnet_lib.testing import Timing, synthetic_batch, time_call
 
 
 def conv_flops(model: nn.Module, batch: dict) -> dict:
@@ -47,7 +48,7 @@ def conv_flops(model: nn.Module, batch: dict) -> dict:
     return counts
 
 
-def time_train_step(model, batch, optimized: bool, repeats: int, pos_weight: float = 2.0) -> float:
+def time_train_step(model, batch, optimized: bool, repeats: int, pos_weight: float = 2.0) -> Timing:
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     target = target_for(model, batch)
 
@@ -59,13 +60,7 @@ def time_train_step(model, batch, optimized: bool, repeats: int, pos_weight: flo
         loss.backward()
         opt.step()
 
-    step()  # warm-up (oneDNN primitive creation)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t)
-    return min(times)
+    return time_call(step, repeats=repeats, warmup=1)  # warm-up: oneDNN primitive creation
 
 
 def peak_conv3d(repeats: int = 5) -> float:
@@ -74,13 +69,8 @@ def peak_conv3d(repeats: int = 5) -> float:
     x = torch.randn(4, 32, 32, 32, 32).to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
     flops = 2 * 4 * 32 * 32 ** 3 * 32 * 27
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        conv(x)
-        times = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            conv(x)
-            times.append(time.perf_counter() - t)
-    return flops / min(times)
+        t = time_call(lambda: conv(x), repeats=repeats, warmup=1)
+    return flops / t.median
 
 
 def main(argv=None) -> None:
@@ -101,16 +91,25 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     profile = get_profile(args.profile)
     batch = synthetic_batch(profile, args.batch, args.views)
-    peak = peak_conv3d()
+    peak = peak_conv3d(max(args.repeats, 1))
     print(f"profile {profile.name}: B={args.batch} T={args.views} images {profile.data.image_size}^2 "
           f"grid {profile.data.grid_size}^3, {torch.get_num_threads()} threads, torch {torch.__version__}")
     print(f"peak: 3x3x3 conv3d 32->32 at 32^3 B=4 bf16 channels_last_3d forward: {peak / 1e12:.2f} TFLOP/s")
-    header = (f"{'model':<20}{'fp32 s/it':>10}{'bf16+CL s/it':>14}{'speedup':>9}{'conv3d GFLOP/it':>17}"
-              f"{'conv3d TFLOP/s (bf16)':>23}{'% peak':>8}" + (f"{'+compiled GRU s/it':>20}{'speedup':>9}"
-                                                               if args.compile_gru else "")
-              + (f"{'split GRU fp32':>16}{'split GRU bf16+CL':>19}{'fp32/split':>11}{'split fp32/bf16':>16}"
+    print("s/it: median +- spread (half the interquartile range); speedups and rates from the medians")
+    w = 16  # "0.271 +- 0.003" columns
+    header = (f"{'model':<20}{'fp32 s/it':>{w}}{'bf16+CL s/it':>{w}}{'speedup':>9}{'conv3d GFLOP/it':>17}"
+              f"{'conv3d TFLOP/s (bf16)':>23}{'% peak':>8}"
+              + (f"{'+compiled GRU s/it':>{w + 4}}{'speedup':>9}" if args.compile_gru else "")
+              + (f"{'split GRU fp32':>{w}}{'split GRU bf16+CL':>{w + 3}}{'fp32/split':>11}{'split fp32/bf16':>16}"
                  if args.gru_split else ""))
     print(header)
+
+    def sit(t: Timing | None, width: int = w) -> str:  # seconds per iteration, median +- spread
+        return ("n/a" if t is None else f"{t.median:.3f} +- {t.spread:.3f}").rjust(width)
+
+    def ratio(a: Timing | None, b: Timing | None, width: int) -> str:
+        return ("n/a" if a is None or b is None else f"{a.median / b.median:.2f}x").rjust(width)
+
     for name in args.models.split(","):
         torch.manual_seed(0)
         model = build_model(name, profile)
@@ -120,14 +119,14 @@ def main(argv=None) -> None:
         model = build_model(name, profile).to(memory_format=torch.channels_last_3d)
         t16 = time_train_step(model, batch, optimized=True, repeats=args.repeats)
         f3 = 3 * flops["conv3d"]  # forward + backward (input and weight gradients)
-        rate = f3 / t16
+        rate = f3 / t16.median
         extra = ""
         if args.compile_gru:
             grus = [m for m in model.modules() if isinstance(m, ConvGRU3d)]
             for g in grus:
                 g.step = torch.compile(g.step, dynamic=False)
-            tc = time_train_step(model, batch, optimized=True, repeats=args.repeats) if grus else float("nan")
-            extra = f"{tc:>20.3f}{t32 / tc:>8.2f}x"
+            tc = time_train_step(model, batch, optimized=True, repeats=args.repeats) if grus else None
+            extra = f"{sit(tc, w + 4)}{ratio(t32, tc, 9)}"
         if args.gru_split:
             times = []
             for optimized in (False, True):
@@ -139,10 +138,10 @@ def main(argv=None) -> None:
                 for g in grus:
                     g.split_input = True
                 times.append(time_train_step(m2, batch, optimized=optimized, repeats=args.repeats)
-                             if grus else float("nan"))
+                             if grus else None)
             s32, s16 = times
-            extra += f"{s32:>16.3f}{s16:>19.3f}{t32 / s16:>10.2f}x{s32 / s16:>15.2f}x"
-        print(f"{name:<20}{t32:>10.3f}{t16:>14.3f}{t32 / t16:>8.2f}x{f3 / 1e9:>17.1f}{rate / 1e12:>23.3f}"
+            extra += f"{sit(s32)}{sit(s16, w + 3)}{ratio(t32, s16, 11)}{ratio(s32, s16, 16)}"
+        print(f"{name:<20}{sit(t32)}{sit(t16)}{ratio(t32, t16, 9)}{f3 / 1e9:>17.1f}{rate / 1e12:>23.3f}"
               f"{100 * rate / peak:>7.1f}%" + extra, flush=True)
         del model
 
