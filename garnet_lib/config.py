@@ -76,6 +76,24 @@ class TrainConfig:
     channels_last: bool = True
     log_every: int = 25
 
+    def __post_init__(self):
+        def positive_int(name, minimum=1):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+                raise ValueError(f"train.{name} must be an integer >= {minimum}, got {v!r}")
+
+        positive_int("batch_size")
+        positive_int("iterations", 0)
+        positive_int("log_every")
+        for name in ("lr", "pos_weight"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < float("inf"):
+                raise ValueError(f"train.{name} must be a positive number, got {v!r}")
+        if not isinstance(self.iou_threshold, (int, float)) or not 0 < self.iou_threshold < 1:
+            raise ValueError(f"train.iou_threshold must be in (0, 1), got {self.iou_threshold!r}")
+        if self.amp not in ("auto", "off", "bf16"):
+            raise ValueError(f"train.amp must be one of auto, off, bf16; got {self.amp!r}")
+
 
 @dataclass(frozen=True)
 class Profile:

@@ -2,7 +2,7 @@
 
 Notebook 03 calls :func:`run_reconstruction` once per environment; it trains (or reuses the cached
 checkpoint of) every model, evaluates each on the same fixed test sequences, and returns results
-that :func:`garnet_lib.metrics.table1_rows` turns into the paper's Table 1.
+that :func:`garnet_lib.reports.table1_rows` turns into the paper's Table 1.
 """
 from __future__ import annotations
 
@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .camera import rotation_world_to_camera_torch
 from .data import ViewSequenceDataset, collate, get_split
-from .metrics import evaluate, predict_probs
+from .evaluation import evaluate, reference_frame_probs, world_to_reference  # noqa: F401
 
 #: Test sequences: their own seed, so that every model sees the very same walks.
 TEST_WALK_SEED = 1000
@@ -25,30 +24,6 @@ def test_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = 2, arr
     arrays = arrays if arrays is not None else get_split(profile, env, "test", seed=seed).load()
     return ViewSequenceDataset(arrays, profile.data, seq_len=profile.data.seq_len,
                                walks_per_scene=walks_per_scene, seed=TEST_WALK_SEED + seed)
-
-
-def world_to_reference(volume: torch.Tensor, angles: torch.Tensor, extent: float) -> torch.Tensor:
-    """Resample world-aligned volumes ``(B, T, C, S, S, S)`` into each sequence's first-view frame.
-
-    ``angles`` (B, T, 2): the first view's (elevation, azimuth) define the reference frame. Used to
-    *display* LSM's world-grid predictions beside the others; LSM is evaluated in its own frame.
-    """
-    from .unproject import rotate_to_reference
-
-    B, T = volume.shape[:2]
-    R_ref = rotation_world_to_camera_torch(angles[:, 0, 0], angles[:, 0, 1])  # world -> reference
-    R = R_ref.transpose(-1, -2).repeat_interleave(T, 0)  # reference -> world, per (b, t)
-    flat = volume.reshape((B * T,) + tuple(volume.shape[2:])).float()
-    return rotate_to_reference(flat, R, extent).reshape(volume.shape)
-
-
-def reference_frame_probs(model, batch: dict, extent: float) -> torch.Tensor:
-    """Occupancy probabilities ``(B, T, 1, S, S, S)`` in the first view's frame, for any model."""
-    with torch.no_grad():
-        probs = predict_probs(model, batch)
-    if getattr(getattr(model, "module", model), "output_frame", "reference") == "world":
-        probs = world_to_reference(probs, batch["angles"], extent)
-    return probs
 
 
 def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dict | int | None = None,
@@ -83,14 +58,16 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
             dn_over = {"batch_size": 2 * profile.train.batch_size, **overrides.get("depthnet", {})}
             dn_model, dn_hist = train_model("depthnet", profile, env=env, seed=seed,
                                             iterations=int(pretrain_depth), retrain=retrain, progress=progress,
-                                            train=dn_over)
+                                            overrides={"train": dn_over})
             out["histories"]["depthnet"] = dn_hist
             out["models"]["depthnet"] = dn_model
             out["seconds"]["depthnet"] = 0.0 if dn_hist.get("meta", {}).get("reused") else time.perf_counter() - t0
             t0 = time.perf_counter()
             init_from = [out["histories"]["grnn"]["meta"]["checkpoint"], dn_hist["meta"]["checkpoint"]]
+        over = overrides.get(name)
         model, history = train_model(name, profile, env=env, seed=seed, iterations=n_it, retrain=retrain,
-                                     progress=progress, train=overrides.get(name), init_from=init_from)
+                                     progress=progress, overrides={"train": over} if over else None,
+                                     init_from=init_from)
         out["seconds"][name] = 0.0 if history.get("meta", {}).get("reused") else time.perf_counter() - t0
         model.eval()
         out["results"][name] = evaluate(model, test, batch_size=profile.train.batch_size,
@@ -155,7 +132,7 @@ def tune(profile, env: str, grid: dict | None = None, iterations: dict | int | N
         for setting in settings:
             t0 = time.perf_counter()
             model, hist = train_model(name, profile, env=env, seed=seed, iterations=int(n_it), arrays=fit,
-                                      progress=progress, train=dict(setting))
+                                      progress=progress, overrides={"train": dict(setting)})
             secs = 0.0 if hist.get("meta", {}).get("reused") else time.perf_counter() - t0
             res = evaluate(model, val_set, batch_size=profile.train.batch_size,
                            threshold=profile.train.iou_threshold, progress=False)
@@ -173,7 +150,7 @@ def example_batch(test: ViewSequenceDataset, items) -> dict:
     return collate([test[int(i)] for i in items])
 
 
-def export_mesh(prob: np.ndarray, path, threshold: float = 0.4, extent: float = 1.0) -> Path:
+def export_mesh(prob: np.ndarray, path, threshold: float, extent: float = 1.0) -> Path:
     """Marching cubes of a ``(S, S, S)`` probability grid (index ``[k, j, i]`` = (z, y, x) of the
     memory frame) at ``threshold``, written as a PLY mesh in memory-frame coordinates (relative to
     the grid center, the reference camera's axes: x right, y down, z away from the camera)."""

@@ -14,8 +14,10 @@ import torch.nn as nn
 
 from garnet_lib.config import get_profile
 from garnet_lib.utils import arrays_digest
-from garnet_lib.train import (CheckpointMismatchError, ShardedStream, checkpoint_dir, parameter_digest,
-                              plot_history, train_model)
+from garnet_lib.checkpoints import (CheckpointMismatchError, checkpoint_dir, parameter_digest, resolve_profile,
+                                    run_config)
+from garnet_lib.train import ShardedStream, main, train_model
+from garnet_lib.viz import plot_history
 
 PROFILE = get_profile("smoke")
 FP32 = {"amp": "off"}
@@ -94,7 +96,7 @@ def cache(tmp_path, monkeypatch):
 def run(arrays, iterations, name="tiny", seed=0, train=None, **kw):
     kw.setdefault("progress", False)
     return train_model(name, PROFILE, "single", seed=seed, iterations=iterations, device="cpu", arrays=arrays,
-                       model_fn=tiny_fn, train=dict(FP32, **(train or {})), **kw)
+                       model_fn=tiny_fn, overrides={"train": dict(FP32, **(train or {}))}, **kw)
 
 
 def params(model):
@@ -132,8 +134,9 @@ def test_loss_decreases(arrays, cache):
     assert model.prior.abs().max() > 0.01 and not model.training
     (folder,) = list((cache / "checkpoints").iterdir())
     assert folder.name.startswith("smoke-single-tiny_aux-")
-    assert folder == checkpoint_dir("tiny_aux", PROFILE, "single", seed=0, data_id="arrays:" + arrays_digest(arrays),
-                                    train={"lr": 1e-2, "amp": "off"})
+    cfg = run_config("tiny_aux", resolve_profile(PROFILE, {"train": {"lr": 1e-2, "amp": "off"}}), "single", seed=0,
+                     data_id="arrays:" + arrays_digest(arrays))
+    assert folder == checkpoint_dir(cfg)
     assert json.loads((folder / "history.json").read_text())["loss"] == hist["loss"]
     ax = plot_history(folder / "history.json")
     assert len(ax.lines) >= 2
@@ -240,7 +243,7 @@ def _ddp_worker(rank, world_size, port, cache, arrays, out_dir):
                       WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank), GARNET_CACHE=cache)
     torch.set_num_threads(1)
     model, hist = train_model("tiny", PROFILE, "single", seed=0, iterations=4, device="cpu", progress=False,
-                              arrays=arrays, model_fn=tiny_fn, train={"amp": "off", "lr": 1e-2})
+                              arrays=arrays, model_fn=tiny_fn, overrides={"train": {"amp": "off", "lr": 1e-2}})
     with open(os.path.join(out_dir, f"rank{rank}.json"), "w") as f:
         json.dump({"items": hist["items"], "loss": hist["loss"], "params": parameter_digest(model),
                    "pid": os.getpid(), "meta": hist["meta"]}, f)
@@ -311,24 +314,88 @@ def test_init_from_refuses_unfinished_or_mismatched(arrays, tmp_path):
     _, h = run(arrays, 2)
     with pytest.raises(ValueError, match="does not fit the model"):
         train_model("grnn", PROFILE, "single", iterations=1, device="cpu", arrays=arrays, progress=False,
-                    train=FP32, init_from=[h["meta"]["checkpoint"]])
+                    overrides={"train": FP32}, init_from=[h["meta"]["checkpoint"]])
 
 
 def test_depthnet_pretraining_learns_and_initializes_learnt_depth(arrays):
     from garnet_lib.models import build_model
 
     net, hist = train_model("depthnet", PROFILE, "single", iterations=12, device="cpu", arrays=arrays,
-                            progress=False, train={"lr": 3e-3, "amp": "off"})
+                            progress=False, overrides={"train": {"lr": 3e-3, "amp": "off"}})
     dn = np.array(hist["aux"]["depthnet"])
     assert np.all(np.array(hist["occupancy_loss"]) == 0.0)
     np.testing.assert_allclose(hist["loss"], dn, rtol=1e-6)
     assert dn[-3:].mean() < dn[:3].mean(), dn
     # its weights are exactly the depthnet of grnn_learnt_depth
     learnt, h2 = train_model("grnn_learnt_depth", PROFILE, "single", iterations=0, device="cpu", arrays=arrays,
-                             progress=False, train=FP32, init_from=[hist["meta"]["checkpoint"]])
+                             progress=False, overrides={"train": FP32}, init_from=[hist["meta"]["checkpoint"]])
     ref = build_model("grnn_learnt_depth", PROFILE).state_dict()
     got, src = learnt.state_dict(), net.state_dict()
     assert set(src) < set(got)
     for k in src:
         assert torch.equal(got[k], src[k]), k
     assert any(not torch.equal(got[k], ref[k]) for k in src)
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input: clear errors, nothing written
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("argv, match", [
+    (["--model", "grnn", "--iterations", "-5"], "--iterations: expected a positive integer"),
+    (["--model", "grnn", "--iterations", "0"], "--iterations: expected a positive integer"),
+    (["--model", "grnn", "--batch-size", "0"], "--batch-size: expected a positive integer"),
+    (["--model", "grnn", "--lr", "abc"], "--lr: expected a positive number"),
+    (["--model", "grnn", "--lr", "-1"], "--lr: expected a positive finite number"),
+    (["--model", "nope"], "--model: invalid choice"),
+    (["--model", "grnn", "--env", "rooms"], "--env: invalid choice"),
+    (["--model", "grnn", "--seed", "-1"], "--seed: expected an integer >= 0"),
+])
+def test_cli_rejects_bad_arguments_as_argparse_does(argv, match, capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    with pytest.raises(SystemExit) as e:
+        main(argv + ["--profile", "smoke", "--no-progress"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err, err
+    assert not (tmp_path / "checkpoints").exists()
+
+
+def test_cli_bad_argument_exit_status_in_a_real_process(tmp_path):
+    import subprocess
+    import sys
+
+    env = dict(os.environ, GARNET_CACHE=str(tmp_path))
+    r = subprocess.run([sys.executable, "-m", "garnet_lib.train", "--model", "grnn", "--profile", "smoke",
+                        "--iterations", "-5"], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1].startswith("python -m garnet_lib.train: error: argument --iterations")
+    assert "Traceback" not in r.stderr and not (tmp_path / "checkpoints").exists()
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"iterations": -5}, "iterations must be an integer >= 0"),
+    ({"iterations": 2.5}, "iterations must be an integer"),
+    ({"seed": -1}, "seed must be an integer >= 0"),
+    ({"env": "rooms"}, "unknown environment 'rooms'"),
+    ({"walks_per_scene": 0}, "walks_per_scene must be an integer >= 1"),
+    ({"checkpoint_every": 0}, "checkpoint_every must be an integer >= 1"),
+    ({"overrides": {"train": {"batch_size": 0}}}, "train.batch_size must be an integer >= 1"),
+    ({"overrides": {"train": {"lr": -1.0}}}, "train.lr must be a positive number"),
+    ({"overrides": {"trian": {"lr": 1.0}}}, "unknown config section 'trian'"),
+    ({"overrides": {"train": {"learning_rate": 1.0}}}, "unknown train fields"),
+    ({"init_from": "some/checkpoint.pt"}, "init_from must be a list"),
+])
+def test_train_model_rejects_bad_arguments(kwargs, match, tmp_path, monkeypatch):
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    args = dict(env="single", iterations=2, device="cpu", progress=False)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        train_model("grnn", PROFILE, **args)
+    assert not (tmp_path / "checkpoints").exists()
+
+
+def test_train_model_rejects_unknown_model_name(tmp_path, monkeypatch):
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    with pytest.raises(ValueError, match="unknown model 'gru'; allowed: grnn"):
+        train_model("gru", PROFILE, "single", iterations=1, device="cpu", progress=False)
