@@ -1,9 +1,19 @@
-"""Pictures: galleries, contact sheets, view panels, voxel renderings and curves (matplotlib)."""
+"""Pictures: galleries, contact sheets, view panels, voxel renderings, curves and data-set figures.
+
+Every figure a notebook makes goes through :func:`save`: it is written under ``figures/`` and, in
+a notebook, shown inline as that same PNG (so the executed notebook and the file agree).
+Unprojection pictures are :mod:`garnet_lib.viz_unproject`.
+"""
 from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
 
 import numpy as np
 
 from .camera import ViewSphere
+from .config import CATEGORIES
 
 INSTANCE_COLORS = np.array([[0.85, 0.85, 0.85], [0.90, 0.35, 0.20], [0.20, 0.50, 0.90],
                             [0.30, 0.75, 0.35], [0.80, 0.70, 0.20]])
@@ -15,13 +25,27 @@ def _plt():
     return plt
 
 
-def save(fig, name: str, dpi: int = 110):
-    """Save ``fig`` as ``figures/<name>`` (see ``utils.figures_dir``) and return the path."""
-    from .utils import figures_dir
+def save(fig, name: str, dpi: int = 110, show: bool | None = None) -> None:
+    """Save ``fig`` as ``figures/<name>`` (:func:`garnet_lib.utils.figures_dir`; written to a
+    temporary file, then renamed) and, in a notebook, show that same picture inline.
+
+    ``show``: display it (default: when running in a Jupyter kernel). The figure is closed
+    afterwards, so that the notebook backend does not show it a second time.
+    """
+    from .progress import in_notebook
+    from .utils import atomic_path, figures_dir
 
     path = figures_dir() / name
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
-    return path
+    suffix = Path(name).suffix or ".png"
+    with atomic_path(path, suffix=suffix) as tmp:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format=suffix.lstrip("."))
+    if show is None:
+        show = in_notebook()
+    if show:
+        from IPython.display import Image, SVG, display
+
+        display(SVG(filename=str(path)) if suffix == ".svg" else Image(filename=str(path)))
+    _plt().close(fig)
 
 
 def image_grid(images, titles=None, ncols: int = 6, size: float = 1.6, cmap=None, suptitle=None):
@@ -140,7 +164,7 @@ def iou_curves(results: dict, title: str = "", ylabel: str = "IoU", ax=None):
     return ax
 
 
-def reconstruction_figure(batch: dict, preds: dict, items, threshold: float = 0.4, size: float = 1.9):
+def reconstruction_figure(batch: dict, preds: dict, items, threshold: float, size: float = 1.9):
     """The paper's reconstruction figure: for each sequence ``b`` of ``items``, a row of input views,
     a row per method of its reconstruction after views 1..T, and the ground truth.
 
@@ -173,4 +197,168 @@ def reconstruction_figure(batch: dict, preds: dict, items, threshold: float = 0.
                     voxel_image(occ.astype(np.uint8), ax=ax, title=f"{label}, {t + 1} view" + ("s" if t else ""),
                                 colors=np.array([[0, 0, 0], [0.55, 0.6, 0.75]]))
     fig.subplots_adjust(wspace=0.02, hspace=0.12)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# Training curves
+# ---------------------------------------------------------------------------------------------
+
+def _smooth(y, k: int) -> np.ndarray:
+    y = np.asarray(y, dtype=np.float64)
+    if k <= 1 or len(y) < k:
+        return y
+    c = np.cumsum(np.insert(y, 0, 0.0))
+    out = (c[k:] - c[:-k]) / k
+    return np.concatenate([np.cumsum(y[:k - 1]) / np.arange(1, k), out])
+
+
+def plot_history(history: dict | str | os.PathLike, ax=None, smooth: int | None = None, label: str | None = None,
+                 log: bool = True):
+    """Training loss against iteration (raw, faint; moving average of ``smooth`` steps, solid).
+
+    ``history`` is a history dict or the path of a ``history.json``. Returns the axes.
+    """
+    plt = _plt()
+    if not isinstance(history, dict):
+        history = json.loads(Path(history).read_text())
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5, 3.2))
+    it = np.asarray(history["iteration"])
+    k = smooth or max(1, len(it) // 30)
+    series = [("total", history["loss"])]
+    if history.get("aux"):
+        if any(v != 0 for v in history["occupancy_loss"]):  # a part trained alone has no occupancy term
+            series.append(("occupancy", history["occupancy_loss"]))
+        series += [(k_, v) for k_, v in history["aux"].items()]
+    prefix = f"{label}: " if label else ""
+    for i, (nm, y) in enumerate(series):
+        line, = ax.plot(it, _smooth(y, k), label=prefix + nm, lw=1.5 if i == 0 else 1.0)
+        ax.plot(it, y, color=line.get_color(), alpha=0.2, lw=0.6)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    if log:
+        ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def loss_curves(histories: dict, title: str = "training loss"):
+    """One panel per environment, ``histories = {env: {model name: history}}``: each model's loss."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(histories), figsize=(5.5 * len(histories), 3.6), squeeze=False)
+    for ax, (env, hs) in zip(axes[0], histories.items()):
+        for name, hist in hs.items():
+            plot_history(hist, ax=ax, label=name)
+        ax.set_title(f"{title}, {env}")
+    return fig
+
+
+def iou_per_view_figure(per_view: dict, threshold: float, size=(5.0, 3.6)):
+    """One panel per environment, ``per_view = {env: {label: (T,) IoU}}``, on a shared y axis."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(per_view), figsize=(size[0] * len(per_view), size[1]), sharey=True,
+                             squeeze=False)
+    for ax, (env, curves) in zip(axes[0], per_view.items()):
+        iou_curves(curves, title=f"{env}: IoU after t views (p >= {threshold})", ax=ax)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# Data sets (notebook 01)
+# ---------------------------------------------------------------------------------------------
+
+def plot_category_counts(arrays: dict, ax=None):
+    """Objects per category for ``{(env, split): arrays}`` (arrays as :meth:`SplitCache.load` returns)."""
+    plt = _plt()
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5, 3))
+    keys = list(arrays)
+    width = 0.8 / len(keys)
+    for k, key in enumerate(keys):
+        counts = [int((arrays[key]["categories"] == ci).sum()) for ci in range(len(CATEGORIES))]
+        ax.bar(np.arange(len(CATEGORIES)) + k * width, counts, width, label="/".join(key))
+    ax.set_xticks(np.arange(len(CATEGORIES)) + 0.4 - width / 2, CATEGORIES, rotation=30, fontsize=8)
+    ax.set(ylabel="objects", title="objects per category and split")
+    ax.legend(fontsize=7)
+    return ax
+
+
+def dataset_figure(arrays: dict, n_images: int = 8):
+    """Objects per category, ground-truth occupancy per split, and a strip of first views."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.2))
+    plot_category_counts(arrays, ax=axes[0])
+    occ_frac = {f"{e}/{s}": (a["labels"][:, 0] > 0).mean(axis=(1, 2, 3)) for (e, s), a in arrays.items()}
+    axes[1].boxplot(list(occ_frac.values()), tick_labels=list(occ_frac.keys()))
+    axes[1].set(ylabel="occupied fraction of the grid", title="ground-truth occupancy")
+    key = ("multi", "train") if ("multi", "train") in arrays else next(iter(arrays))
+    first = arrays[key]["rgb"][: min(n_images, len(arrays[key]["rgb"])), 0]
+    axes[2].imshow(np.concatenate(list(first), axis=1))
+    axes[2].axis("off")
+    axes[2].set_title(f"{key[0]}/{key[1]}, view 0")
+    return fig
+
+
+def ground_truth_frames(scene, frames: dict, grid_size: int, extent: float):
+    """The scene's ground-truth voxels in several frames, ``frames = {title: world-to-frame R (3, 3)}``."""
+    from .voxels import PartOccupancy, voxelize
+
+    plt = _plt()
+    occ = PartOccupancy(scene)
+    fig = plt.figure(figsize=(4 * len(frames), 4))
+    for k, (title, R) in enumerate(frames.items()):
+        lab = voxelize(scene, R, grid_size, extent, occupancy=occ)
+        voxel_image(lab, ax=fig.add_subplot(1, len(frames), k + 1, projection="3d"),
+                    title=f"{title}: {int((lab > 0).sum())} voxels")
+    return fig
+
+
+def visibility_figure(vis: dict):
+    """Surface coverage along walks per environment, and the inter-object occlusion histogram
+    (``vis`` as :func:`garnet_lib.data.visibility_study` returns)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+    for env, r in vis.items():
+        axes[0].plot(range(1, len(r["coverage"]) + 1), 100 * r["coverage"], marker="o", label=env)
+    axes[0].set(xlabel="views along a random walk", ylabel="% of surface seen", title="surface coverage")
+    axes[0].legend()
+    if "multi" in vis:
+        hidden = 100 * (vis["multi"]["visible_alone"] - vis["multi"]["visible"])
+        axes[1].hist(hidden.ravel(), bins=25)
+    axes[1].set(xlabel="% of an object's surface hidden by the other object", ylabel="(object, view) pairs",
+                title="two-object scenes: inter-object occlusion")
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# Learnt depth (notebook 03)
+# ---------------------------------------------------------------------------------------------
+
+def learnt_depth_figure(depthnet, batch: dict, rows=(0, 1)):
+    """For the first view of sequences ``rows`` of ``batch``: RGB, true and learnt depth (same
+    colour scale), the learnt mask and the depth error on the true foreground."""
+    import torch
+
+    plt = _plt()
+    with torch.no_grad():
+        rgb = batch["rgb"][:, 0].float()
+        pred = depthnet(rgb)
+    fig, axes = plt.subplots(len(rows), 5, figsize=(10, 2.1 * len(rows)), squeeze=False)
+    for r, b in enumerate(rows):
+        gt_d = batch["depth"][b, 0, 0].numpy()
+        fg = batch["mask"][b, 0, 0].numpy() > 0.5
+        pd = (1.0 / pred["inv_depth"][b, 0]).numpy()
+        pm = torch.sigmoid(pred["mask_logits"][b, 0]).numpy()
+        lo, hi = (gt_d[fg].min(), gt_d[fg].max()) if fg.any() else (None, None)
+        panels = [(rgb[b].permute(1, 2, 0).numpy(), None, "RGB"), (np.where(fg, gt_d, np.nan), "viridis", "true depth"),
+                  (np.where(pm >= 0.5, pd, np.nan), "viridis", "learnt depth"), (pm, "gray", "learnt mask"),
+                  (np.where(fg, np.abs(pd - gt_d), np.nan), "magma", "|depth error|")]
+        for ax, (img, cmap, title) in zip(axes[r], panels):
+            kw = {"vmin": lo, "vmax": hi} if title in ("true depth", "learnt depth") else {}
+            im = ax.imshow(img, cmap=cmap, **kw)
+            ax.set_title(title, fontsize=9)
+            ax.axis("off")
+        fig.colorbar(im, ax=axes[r, -1], fraction=0.046)
     return fig

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
+from .metrics import dilate
 from .unproject import CHANNELS
 
 
@@ -33,35 +33,6 @@ def best_slice(occupancy) -> int:
     """The ``y`` index whose horizontal slice holds the most occupied voxels."""
     occ = _np(occupancy) > 0.5
     return int(np.argmax(occ.sum(axis=(0, 2))))
-
-
-def dilate(x, r: int = 1) -> np.ndarray:
-    """Binary dilation of an ``(S, S, S)`` grid by a ``(2r+1)^3`` cube."""
-    t = torch.from_numpy(np.asarray(_np(x) > 0.5, dtype=np.float32))[None, None]
-    return F.max_pool3d(t, 2 * r + 1, stride=1, padding=r)[0, 0].numpy() > 0.5
-
-
-def shell_stats(shells, occupancy) -> dict:
-    """Precision and coverage of surface shells ``(T, S, S, S)`` (> 0.5) against a GT occupancy.
-
-    - ``on_gt[t]``: fraction of view ``t``'s shell voxels that are occupied in the GT;
-    - ``near_gt[t]``: the same on the GT dilated by one voxel;
-    - ``coverage[t]``: fraction of GT voxels in the union of shells ``0..t``;
-    - ``coverage_near[t]``: fraction of GT voxels within one voxel of that union.
-    """
-    sh = _np(shells) > 0.5
-    occ = _np(occupancy) > 0.5
-    near = dilate(occ)
-    frac = lambda m, s: float(m[s].mean()) if s.any() else float("nan")  # noqa: E731
-    union = np.zeros_like(occ)
-    out = {"on_gt": [], "near_gt": [], "coverage": [], "coverage_near": []}
-    for s in sh:
-        union |= s
-        out["on_gt"].append(frac(occ, s))
-        out["near_gt"].append(frac(near, s))
-        out["coverage"].append(float((union & occ).sum() / max(occ.sum(), 1)))
-        out["coverage_near"].append(float((dilate(union) & occ).sum() / max(occ.sum(), 1)))
-    return {k: np.array(v) for k, v in out.items()}
 
 
 def plot_inputs(rgb, depth, mask, row: int | None = None, title: str = ""):
@@ -208,3 +179,12 @@ def plot_warp_comparison(fused, two_step, j: int, channels=("r", "depth", "mask"
     fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def shell_table(stats: dict, angles) -> str:
+    """A text table of :func:`garnet_lib.metrics.shell_stats` per view (``angles (T, 2)`` degrees)."""
+    lines = ["view (elev, azim) | shell voxels occupied in GT (within 1 voxel) | GT covered by shells 0..t (within 1 voxel)"]
+    for t, (e, a) in enumerate(np.asarray(angles)):
+        lines.append(f"{t} ({e:.0f}, {a:3.0f})      | {100 * stats['on_gt'][t]:5.1f}% ({100 * stats['near_gt'][t]:5.1f}%)"
+                     f"                    | {100 * stats['coverage'][t]:5.1f}% ({100 * stats['coverage_near'][t]:5.1f}%)")
+    return "\n".join(lines)

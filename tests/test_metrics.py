@@ -1,4 +1,4 @@
-"""IoU, evaluation, Table 1 and space carving (analytic sphere scenes with exact depth maps)."""
+"""IoU (metrics), evaluation, Table 1 (reports) and space carving (analytic sphere scenes with exact depth maps)."""
 from __future__ import annotations
 
 import csv
@@ -12,8 +12,9 @@ from garnet_lib.camera import ViewSphere, voxel_centers
 from garnet_lib.carving import SpaceCarving, carve_sequence
 from garnet_lib.config import CATEGORIES, get_profile
 from garnet_lib.data import ViewSequenceDataset, collate
-from garnet_lib.metrics import (area_under_curve, evaluate, iou, mean_per_view, paper_table1, paper_tables_path,
-                                per_category, per_view_iou, save_results_csv, summary_rows, table1_rows)
+from garnet_lib.evaluation import depth_quality, evaluate
+from garnet_lib.metrics import area_under_curve, iou, mean_per_view, per_category, per_view_iou, summary_rows
+from garnet_lib.reports import paper_table1, paper_tables_path, save_results_csv, table1_rows
 
 # ---------------------------------------------------------------------------------------------
 # Analytic scenes: a sphere (optionally above a table plane), exact z-depth from camera.py
@@ -185,7 +186,7 @@ def test_carving_sphere_many_views_approaches_sphere(cfg):
     assert occ.shape == (1, 54, 1, S, S, S)
     assert set(torch.unique(occ).tolist()) <= {0.0, 1.0}
     gt = torch.from_numpy(sphere_gt(S, E, rad)).float()[None, None]
-    pv = per_view_iou(occ, gt)[0]
+    pv = per_view_iou(occ, gt, 0.5)[0]
     assert pv[-1] > 0.93, pv[-1]
     assert pv[-1] > pv[0] + 0.4  # one view leaves everything behind the sphere
     # occupancy only shrinks with more views
@@ -208,7 +209,7 @@ def test_carving_four_views_and_unseen_choice(cfg):
     assert torch.all(free_unseen <= occ)  # unseen="free" only removes voxels no view has seen
     # the first view cannot see the grid's near corners: they stay occupied by default
     assert occ[0, 0, 0, 0, 0, 0] == 1 and free_unseen[0, 0, 0, 0, 0, 0] == 0
-    pv = per_view_iou(occ, gt)[0].numpy()
+    pv = per_view_iou(occ, gt, 0.5)[0].numpy()
     assert np.all(np.diff(pv) >= -1e-9) and pv[-1] > pv[0]
     assert 0.1 < pv[0] < 0.8
 
@@ -257,9 +258,9 @@ def test_evaluate_oracle_and_carving(cfg, tmp_path):
     # with threshold 0.7 the oracle predicts nothing: IoU 0
     np.testing.assert_allclose(evaluate(oracle, ds, batch_size=4, threshold=0.7)["iou"], 0.0)
 
-    carve = evaluate(SpaceCarving(cfg), ds, batch_size=3)
+    carve = evaluate(SpaceCarving(cfg), ds, batch_size=3, threshold=0.4)
     direct = per_view_iou(carve_sequence(collate([ds[i] for i in range(6)]), cfg),
-                          collate([ds[i] for i in range(6)])["occupancy"])
+                          collate([ds[i] for i in range(6)])["occupancy"], 0.4)
     np.testing.assert_allclose(carve["iou"], direct.numpy())
     pv = mean_per_view(carve)
     assert np.all(np.diff(pv) >= -1e-9)
@@ -274,7 +275,6 @@ def test_evaluate_oracle_and_carving(cfg, tmp_path):
 
 def test_depth_quality_against_hand_computed_errors():
     """A depthnet stand-in whose predictions are known: errors and mask IoU computed by hand."""
-    from garnet_lib.metrics import depth_quality
 
     H = 4
     gt_depth = torch.full((1, 1, 1, H, H), 2.0)

@@ -1,0 +1,149 @@
+"""Evaluation drivers: run a model (or any callable) over a data set and score it.
+
+:func:`evaluate` scores occupancy IoU after each view of every test sequence (against the ground
+truth of the model's ``output_frame``); :func:`depth_quality` scores a depthnet's depth and mask;
+:func:`reference_frame_probs` gives any model's probabilities in the first view's frame (LSM's
+world-grid output resampled, :func:`world_to_reference`). The IoU maths is :mod:`garnet_lib.metrics`.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .camera import Grid, rotation_world_to_camera_torch
+from .data import collate
+from .metrics import category_names, per_view_iou
+from .progress import progress_bar
+from .unproject import rotate_to_reference
+from .utils import autocast
+
+
+def predict_probs(model, batch: dict) -> torch.Tensor:
+    """Occupancy probabilities ``(B, T, 1, S, S, S)`` from a model or a callable.
+
+    A callable may return a dict with ``occupancy_probs`` or ``occupancy_logits``, or a tensor of
+    probabilities (e.g. :func:`garnet_lib.carving.carve_sequence`).
+    """
+    out = model(batch)
+    if isinstance(out, dict):
+        if "occupancy_probs" in out:
+            return out["occupancy_probs"].float()
+        return torch.sigmoid(out["occupancy_logits"].float())
+    return out.float()
+
+
+def _frame_of(model, frame: str | None) -> str:
+    if frame is None:
+        m = getattr(model, "module", model)
+        frame = getattr(m, "output_frame", "reference")
+    if frame not in ("reference", "world"):
+        raise ValueError(f"frame must be 'reference' or 'world', got {frame!r}")
+    return frame
+
+
+def evaluate(model, dataset, threshold: float, batch_size: int = 4,
+             device=None, frame: str | None = None, amp: str = "off", progress: bool = False,
+             max_items: int | None = None) -> dict:
+    """Per-sequence, per-view IoU of ``model`` over ``dataset`` (a :class:`ViewSequenceDataset`).
+
+    ``model`` is an ``nn.Module`` (put in eval mode) or any callable ``batch -> out`` (see
+    :func:`predict_probs`). ``frame`` (default: ``model.output_frame`` or ``"reference"``) picks the
+    ground truth: ``batch["occupancy"]`` (first-view frame) or ``batch["occupancy_world"]``.
+    Evaluation runs in fp32 unless ``amp`` says otherwise.
+
+    Returns a dict: ``iou`` (N, T) float64, ``scene`` (N,), ``item`` (N,) dataset indices,
+    ``views`` (N, T), ``categories`` (N, 2) category indices (-1: none), ``category`` list of
+    names joined by ``+``, and ``threshold``, ``frame``.
+    """
+    frame = _frame_of(model, frame)
+    if device is None:
+        p = next(model.parameters(), None) if isinstance(model, torch.nn.Module) else None
+        device = p.device if p is not None else torch.device("cpu")
+    device = torch.device(device)
+    was_training = isinstance(model, torch.nn.Module) and model.training
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
+    ious, scenes, views, cats = [], [], [], []
+    key = "occupancy" if frame == "reference" else "occupancy_world"
+    try:
+        with torch.no_grad():
+            for s0 in progress_bar(range(0, n, batch_size), desc="evaluate", disable=not progress):
+                items = [dataset[i] for i in range(s0, min(n, s0 + batch_size))]
+                batch = {k: v.to(device) for k, v in collate(items).items()}
+                with autocast(device, amp):
+                    probs = predict_probs(model, batch)
+                ious.append(per_view_iou(probs.float(), batch[key], threshold).numpy())
+                scenes.append(batch["scene"].cpu().numpy())
+                views.append(batch["views"].cpu().numpy())
+                cats.append(batch["object_categories"].cpu().numpy())
+    finally:
+        if was_training:
+            model.train()
+    categories = np.concatenate(cats)
+    return {
+        "iou": np.concatenate(ious).astype(np.float64),
+        "scene": np.concatenate(scenes),
+        "item": np.arange(n),
+        "views": np.concatenate(views),
+        "categories": categories,
+        "category": ["+".join(category_names(c)) for c in categories],
+        "threshold": float(threshold),
+        "frame": frame,
+    }
+
+
+def depth_quality(depthnet, dataset, batch_size: int = 8, max_items: int | None = None, threshold: float = 0.5) -> dict:
+    """How good a :class:`~garnet_lib.models.DepthNet`'s predictions are on the views of ``dataset``.
+
+    Over every view of every sequence (``batch["rgb"]``, ``batch["depth"]``, ``batch["mask"]``):
+
+    - ``depth_abs_error``: mean |predicted z-depth - true z-depth| over the true foreground pixels
+      (world units; the grid is 1 unit wide), and ``depth_rel_error`` the mean of that over depth;
+    - ``mask_iou``: IoU of the predicted mask (probability >= ``threshold``) with the true mask;
+    - ``n_views``: how many views were scored.
+    """
+    depthnet.eval()
+    n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
+    abs_sum = rel_sum = fg_count = inter = union = 0.0
+    views = 0
+    with torch.no_grad():
+        for s0 in range(0, n, batch_size):
+            batch = collate([dataset[i] for i in range(s0, min(n, s0 + batch_size))])
+            rgb = batch["rgb"].float()
+            pred = depthnet(rgb.reshape((-1,) + tuple(rgb.shape[2:])))
+            depth = 1.0 / pred["inv_depth"].float()
+            mask = torch.sigmoid(pred["mask_logits"].float()) >= threshold
+            gt_d = batch["depth"].float().reshape(depth.shape)
+            gt_m = batch["mask"].float().reshape(depth.shape) > 0.5
+            err = (depth - gt_d).abs()[gt_m]
+            abs_sum += float(err.sum())
+            rel_sum += float((err / gt_d[gt_m]).sum())
+            fg_count += float(gt_m.sum())
+            inter += float((mask & gt_m).sum())
+            union += float((mask | gt_m).sum())
+            views += depth.shape[0]
+    return {"depth_abs_error": abs_sum / max(fg_count, 1.0), "depth_rel_error": rel_sum / max(fg_count, 1.0),
+            "mask_iou": inter / max(union, 1.0), "n_views": int(views)}
+
+
+def world_to_reference(volume: torch.Tensor, angles: torch.Tensor, grid: Grid) -> torch.Tensor:
+    """Resample world-aligned volumes ``(B, T, C, S, S, S)`` into each sequence's first-view frame.
+
+    ``angles`` (B, T, 2): the first view's (elevation, azimuth) define the reference frame. Used to
+    *display* LSM's world-grid predictions beside the others.
+    """
+    B, T = volume.shape[:2]
+    R_ref = rotation_world_to_camera_torch(angles[:, 0, 0], angles[:, 0, 1])  # world -> reference
+    R = R_ref.transpose(-1, -2).repeat_interleave(T, 0)  # reference -> world, per (b, t)
+    flat = volume.reshape((B * T,) + tuple(volume.shape[2:])).float()
+    return rotate_to_reference(flat, R, grid).reshape(volume.shape)
+
+
+def reference_frame_probs(model, batch: dict, grid: Grid) -> torch.Tensor:
+    """Occupancy probabilities ``(B, T, 1, S, S, S)`` in the first view's frame, for any model."""
+    with torch.no_grad():
+        probs = predict_probs(model, batch)
+    if getattr(getattr(model, "module", model), "output_frame", "reference") == "world":
+        probs = world_to_reference(probs, batch["angles"], grid)
+    return probs

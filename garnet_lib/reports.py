@@ -1,0 +1,319 @@
+"""Reports: every table the notebooks write, as CSV and Markdown, with the paper's numbers beside ours.
+
+- :func:`write_table`: rows of dicts -> ``<name>.csv`` (full precision) and ``<name>.md``
+  (formatted), both written atomically (temporary file, then rename);
+- :func:`table1_rows`: the paper's Table 1 layout (ours beside the paper's, ``paper_tables.csv``);
+- :func:`tuning_table`, :func:`per_category_table`, :func:`depth_quality_table`: the other
+  tables of notebook 03;
+- :func:`save_results_csv`: one row per evaluated sequence;
+- :class:`RunCost`: each notebook's wall time and peak memory, recorded by the run itself in
+  ``figures/run_costs.csv`` (one row per notebook and profile).
+
+The paper's numbers ship as package data (``garnet_lib/data_files/paper_tables.csv``).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import resource
+import time
+from datetime import datetime, timezone
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from .metrics import area_under_curve, mean_per_view, per_category
+from .utils import atomic_path
+
+#: model name -> the paper's row label in Table 1 (``carving`` has no paper row).
+METHOD_LABELS = {
+    "lstm": "1D-LSTM",
+    "lsm": "LSM",
+    "lsm_depth": "LSM+gt depth",
+    "grnn": "ours+gt depth",
+    "grnn_learnt_depth": "ours+learnt depth",
+    "carving": "space carving (no learning)",
+}
+#: environment -> the ``setting`` column of ``paper_tables.csv``.
+ENV_SETTINGS = {"single": "single_object", "multi": "multi_object"}
+
+
+def label(method: str) -> str:
+    """The paper's row label of a model name (the name itself when the paper has none)."""
+    return METHOD_LABELS.get(method, method)
+
+
+# ---------------------------------------------------------------------------------------------
+# Files
+# ---------------------------------------------------------------------------------------------
+
+def fmt(x, digits: int = 2) -> str:
+    """A number for a Markdown cell: ``-`` for None/NaN, ints as they are, floats with ``digits``."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    if isinstance(x, (bool, np.bool_)):
+        return "yes" if x else ""
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    if isinstance(x, (float, np.floating)):
+        return f"{float(x):.{digits}f}"
+    return str(x)
+
+
+def markdown_table(rows: list[dict], columns: list[str], headers: list[str] | None = None,
+                   digits: int | dict = 2, title: str | None = None) -> str:
+    """A Markdown table of ``rows`` (dicts) over ``columns``; ``digits`` per column or for all."""
+    headers = headers or columns
+    if len(headers) != len(columns):
+        raise ValueError(f"{len(headers)} headers for {len(columns)} columns")
+    dg = (lambda c: digits.get(c, 2)) if isinstance(digits, dict) else (lambda c: digits)
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    for r in rows:
+        lines.append("| " + " | ".join(fmt(r.get(c), dg(c)) for c in columns) + " |")
+    return ((f"{title}\n\n" if title else "") + "\n".join(lines)) + "\n"
+
+
+def write_table(rows: list[dict], columns: list[str], out_dir, name: str, headers: list[str] | None = None,
+                digits: int | dict = 2, title: str | None = None) -> tuple[Path, Path]:
+    """Write ``<out_dir>/<name>.csv`` (full precision, NaN as empty) and ``<name>.md``, atomically.
+
+    Returns the two paths. A column missing from a row is written empty.
+    """
+    out_dir = Path(out_dir)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None or (isinstance(r.get(k), float) and math.isnan(r[k])) else r[k])
+                    for k in columns})
+    csv_path, md_path = out_dir / f"{name}.csv", out_dir / f"{name}.md"
+    with atomic_path(csv_path, suffix=".csv") as tmp:
+        tmp.write_text(buf.getvalue())
+    with atomic_path(md_path, suffix=".md") as tmp:
+        tmp.write_text(markdown_table(rows, columns, headers, digits, title))
+    return csv_path, md_path
+
+
+def save_results_csv(results: dict, path) -> Path:
+    """One row per evaluated sequence: item, scene, category, views, iou per view, auc."""
+    path = Path(path)
+    T = results["iou"].shape[1]
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["item", "scene", "category", "views"] + [f"iou_view_{t + 1}" for t in range(T)] + ["auc"])
+    for i in range(len(results["iou"])):
+        w.writerow([int(results["item"][i]), int(results["scene"][i]), results["category"][i],
+                    " ".join(str(int(v)) for v in results["views"][i])]
+                   + [f"{x:.6f}" for x in results["iou"][i]] + [f"{results['iou'][i].mean():.6f}"])
+    with atomic_path(path, suffix=".csv") as tmp:
+        tmp.write_text(buf.getvalue())
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's numbers and Table 1
+# ---------------------------------------------------------------------------------------------
+
+def paper_tables_path() -> Path:
+    """The paper's numbers, shipped as package data (``garnet_lib/data_files/paper_tables.csv``)."""
+    return Path(str(resources.files("garnet_lib") / "data_files" / "paper_tables.csv"))
+
+
+def load_paper_tables(path=None) -> list[dict]:
+    with open(path or paper_tables_path(), newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r["value"] = float(r["value"]) if r["value"] != "" else math.nan
+        r["std"] = float(r["std"]) if r.get("std") not in (None, "") else math.nan
+        r["view"] = int(r["view"]) if r["view"] != "" else None
+    return rows
+
+
+def paper_table1(path=None) -> dict:
+    """``{env: {paper method label: (4,) IoU}}`` of Table 1 (``T1_iou_random_views``)."""
+    out: dict = {}
+    inv = {v: k for k, v in ENV_SETTINGS.items()}
+    for r in load_paper_tables(path):
+        if r["table"] != "T1_iou_random_views":
+            continue
+        env = inv[r["setting"]]
+        out.setdefault(env, {}).setdefault(r["method"], [math.nan] * 4)[r["view"] - 1] = r["value"]
+    return {e: {m: np.array(v) for m, v in d.items()} for e, d in out.items()}
+
+
+def table1_rows(results: dict, out_dir=None, name: str = "table1", n_views: int = 4,
+                paper_csv=None, include_paper: bool = True) -> list[dict]:
+    """Table 1 of the paper with our numbers beside the paper's.
+
+    ``results`` is ``{env: {method: evaluate-results or (T,) per-view IoU}}`` with ``env`` in
+    ``single``/``multi`` and ``method`` a model name (``grnn``, ``lsm``, ... , ``carving``) or a
+    free label. Rows: one per (method, source) with ``source`` ``paper`` or ``ours``, in the
+    paper's row order, then methods the paper does not have. Columns ``single_view_1..4``,
+    ``single_auc``, ``multi_view_1..4``, ``multi_auc`` (AUC: mean over views; for the paper rows
+    it is computed from the paper's per-view numbers). Missing entries are NaN (``-`` in Markdown).
+    If ``out_dir`` is given, writes ``<name>.csv`` and ``<name>.md`` there.
+    """
+    paper = paper_table1(paper_csv) if include_paper else {}
+    envs = ("single", "multi")
+    ours: dict = {}
+    for env, methods in results.items():
+        if env not in envs:
+            raise ValueError(f"unknown environment {env!r}; allowed: {envs}")
+        for method, res in methods.items():
+            label = METHOD_LABELS.get(method, method)
+            pv = mean_per_view(res) if isinstance(res, dict) else np.asarray(res, dtype=np.float64)
+            ours.setdefault(label, {})[env] = pv
+    order = list(dict.fromkeys(list(paper.get("single", {})) + list(paper.get("multi", {}))))
+    order += [m for m in ours if m not in order]
+    rows = []
+    for label in order:
+        for source, src in (("paper", paper), ("ours", None)):
+            if source == "paper":
+                vals = {env: src.get(env, {}).get(label) for env in envs}
+            else:
+                vals = {env: ours.get(label, {}).get(env) for env in envs}
+            if all(v is None for v in vals.values()):
+                continue
+            row = {"method": label, "source": source}
+            for env in envs:
+                pv = vals[env]
+                pv = np.full(n_views, np.nan) if pv is None else np.asarray(pv, dtype=np.float64)
+                for t in range(n_views):
+                    row[f"{env}_view_{t + 1}"] = float(pv[t]) if t < len(pv) else math.nan
+                row[f"{env}_auc"] = float(np.mean(pv[:n_views])) if len(pv) >= n_views else math.nan
+            rows.append(row)
+    if out_dir is not None:
+        write_table1(rows, out_dir, name, n_views)
+    return rows
+
+
+def table1_columns(n_views: int = 4) -> tuple[list[str], list[str]]:
+    """Column keys and Markdown headers of :func:`table1_rows`."""
+    cols = ["method", "source"] + [f"single_view_{t + 1}" for t in range(n_views)] + ["single_auc"] \
+        + [f"multi_view_{t + 1}" for t in range(n_views)] + ["multi_auc"]
+    head = ["method", "source"] + [f"single view-{t + 1}" for t in range(n_views)] + ["single AUC"] \
+        + [f"multi view-{t + 1}" for t in range(n_views)] + ["multi AUC"]
+    return cols, head
+
+
+def write_table1(rows: list[dict], out_dir, name: str = "table1", n_views: int = 4) -> tuple[Path, Path]:
+    """Write Table-1 rows as ``<name>.csv`` (full precision) and ``<name>.md`` (2 decimals)."""
+    cols, head = table1_columns(n_views)
+    return write_table(rows, cols, out_dir, name, head)
+
+# ---------------------------------------------------------------------------------------------
+# Notebook 03's other tables
+# ---------------------------------------------------------------------------------------------
+
+def tuning_table(tuning: dict, out_dir=None, name: str = "03_tuning") -> str:
+    """The baselines' tuning (:func:`garnet_lib.experiments.tune`) as Markdown (and files if ``out_dir``)."""
+    rows = []
+    for r in tuning["rows"]:
+        rows.append({"model": label(r["model"]),
+                     "setting": ", ".join(f"{k} {v:g}" for k, v in r["setting"].items()),
+                     "iterations": int(r["iterations"]),
+                     "iou": " / ".join(f"{x:.2f}" for x in r["iou"]),
+                     "auc": r["auc"],
+                     "chosen": "**yes**" if r["setting"] == tuning["best"][r["model"]] else ""})
+    cols = ["model", "setting", "iterations", "iou", "auc", "chosen"]
+    heads = ["model", "setting", "iterations", "IoU view 1 / 2 / 3 / 4", "mean", "chosen"]
+    title = (f"Tuning on `{tuning['env']}`: {tuning['n_fit']} fitting scenes, {tuning['n_val']} held-out scenes")
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads, digits={"auc": 3}, title=title)
+    return markdown_table(rows, cols, heads, digits={"auc": 3}, title=title)
+
+
+def per_category_table(results: dict, env: str, out_dir=None, name: str | None = None) -> str:
+    """IoU after each view per category and method, ``results = {method: evaluate-results}``."""
+    per = {k: per_category(v) for k, v in results.items()}
+    cats = sorted({c for p in per.values() for c in p})
+    rows = [{"method": label(k), **{c: " / ".join(f"{x:.2f}" for x in p[c]) if c in p else None for c in cats}}
+            for k, p in per.items()]
+    title = f"**{env}** (IoU after views 1 / 2 / 3 / 4)"
+    if out_dir is not None:
+        write_table(rows, ["method"] + cats, out_dir, name or f"table1_per_category_{env}", title=title)
+    return markdown_table(rows, ["method"] + cats, title=title)
+
+
+def depth_quality_table(quality: dict, out_dir=None, name: str = "03_depth_quality") -> str:
+    """``{stage: metrics dict of garnet_lib.evaluation.depth_quality}`` as Markdown (and files)."""
+    rows = [dict(q, stage=k) for k, q in quality.items()]
+    cols = ["stage", "depth_abs_error", "depth_rel_error", "mask_iou", "n_views"]
+    heads = ["depthnet", "depth error (world units)", "relative depth error", "mask IoU", "views"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads, digits=3)
+    return markdown_table(rows, cols, heads, digits=3)
+
+
+# ---------------------------------------------------------------------------------------------
+# What a notebook run cost
+# ---------------------------------------------------------------------------------------------
+
+RUN_COST_COLUMNS = ["notebook", "profile", "wall_s", "peak_rss_mb", "peak_child_rss_mb", "cores", "finished_utc",
+                    "details"]
+
+
+def _max_rss_mb(who) -> float:
+    return resource.getrusage(who).ru_maxrss / 1024.0  # Linux: kilobytes
+
+
+class RunCost:
+    """Wall time and peak resident memory of one notebook run.
+
+    ``cost = RunCost("03_recurrent_training", PROFILE)`` in a notebook's first cells, then
+    ``cost.finish(details=...)`` in its last: the row ``(notebook, profile)`` of
+    ``figures/run_costs.csv`` is replaced (written atomically). ``peak_rss_mb`` is the kernel's
+    own peak (``getrusage``: the whole process lifetime, so start it in a fresh kernel), and
+    ``peak_child_rss_mb`` the largest peak of its finished child processes (data workers).
+    """
+
+    def __init__(self, notebook: str, profile: str):
+        if not notebook or not isinstance(notebook, str):
+            raise ValueError(f"notebook must be a non-empty name, got {notebook!r}")
+        self.notebook, self.profile = notebook, str(profile)
+        self.t0 = time.perf_counter()
+
+    def finish(self, details: str = "", out_dir=None) -> dict:
+        """Record the run; returns its row. ``out_dir`` defaults to :func:`garnet_lib.utils.figures_dir`."""
+        from .utils import figures_dir
+
+        row = {"notebook": self.notebook, "profile": self.profile,
+               "wall_s": round(time.perf_counter() - self.t0, 1),
+               "peak_rss_mb": round(_max_rss_mb(resource.RUSAGE_SELF), 1),
+               "peak_child_rss_mb": round(_max_rss_mb(resource.RUSAGE_CHILDREN), 1),
+               "cores": os.cpu_count(), "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
+               "details": details}
+        path = Path(out_dir or figures_dir()) / "run_costs.csv"
+        rows = read_run_costs(path)
+        rows = [r for r in rows if (r["notebook"], r["profile"]) != (row["notebook"], row["profile"])] + [row]
+        rows.sort(key=lambda r: (r["profile"], r["notebook"]))
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=RUN_COST_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+        with atomic_path(path, suffix=".csv") as tmp:
+            tmp.write_text(buf.getvalue())
+        self.row = row
+        return row
+
+    def __str__(self) -> str:
+        r = getattr(self, "row", None)
+        if r is None:
+            return f"{self.notebook} ({self.profile}): {time.perf_counter() - self.t0:.0f} s so far"
+        return (f"{r['notebook']} ({r['profile']}): {r['wall_s']:.0f} s wall time, peak memory {r['peak_rss_mb']:.0f} MB "
+                f"(kernel), {r['peak_child_rss_mb']:.0f} MB (largest worker); recorded in run_costs.csv"
+                + (f"; {r['details']}" if r["details"] else ""))
+
+
+def read_run_costs(path=None) -> list[dict]:
+    """The rows of ``run_costs.csv`` (``[]`` if absent)."""
+    from .utils import figures_dir
+
+    path = Path(path or figures_dir() / "run_costs.csv")
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))

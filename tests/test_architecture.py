@@ -1,0 +1,84 @@
+"""The library's shape: data flows one way (no import cycles), and a concept lives in one place."""
+import ast
+import re
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parents[1] / "garnet_lib"
+
+
+def _imports() -> dict[str, set[str]]:
+    """``{module: {garnet_lib modules it imports}}`` from the source (relative and absolute imports)."""
+    graph = {}
+    for path in PKG.rglob("*.py"):
+        rel = path.relative_to(PKG.parent).with_suffix("")
+        name = ".".join(rel.parts).removesuffix(".__init__")
+        pkg = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = pkg.split(".")
+                    base = base[: len(base) - (node.level - 1)]
+                    mod = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    mod = node.module or ""
+                if mod.startswith("garnet_lib"):
+                    deps.add(mod)
+                    deps.update(f"{mod}.{a.name}" for a in node.names)
+            elif isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names if a.name.startswith("garnet_lib"))
+        graph[name] = deps
+    modules = set(graph)
+    return {m: {d for d in deps if d in modules and d != m} for m, deps in graph.items()}
+
+
+def test_no_import_cycles():
+    graph = _imports()
+    state: dict[str, int] = {}
+
+    def visit(m, stack):
+        state[m] = 1
+        for d in graph[m]:
+            if state.get(d) == 1:
+                raise AssertionError("import cycle: " + " -> ".join(stack + [m, d]))
+            if d not in state:
+                visit(d, stack + [m])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [])
+
+
+def test_layers_import_downward_only():
+    """config -> camera -> shapes/scenes -> render -> voxels -> data -> unproject -> models -> train
+    -> metrics/evaluation -> reports and viz: a module never imports one of a later layer."""
+    order = ["config", "utils", "progress", "camera", "shapes", "scenes", "render", "voxels", "data",
+             "unproject", "carving", "models", "checkpoints", "train", "metrics", "evaluation", "experiments",
+             "reports", "viz_unproject", "viz", "testing"]
+    rank = {f"garnet_lib.{m}": i for i, m in enumerate(order)}
+
+    def layer(mod):
+        parts = mod.split(".")
+        return rank.get(".".join(parts[:2]))
+
+    bad = []
+    for m, deps in _imports().items():
+        for d in deps:
+            if layer(m) is not None and layer(d) is not None and layer(d) > layer(m):
+                bad.append(f"{m} imports {d}")
+    assert not bad, bad
+
+
+def test_voxels_does_not_import_the_renderer():
+    assert "garnet_lib.render" not in _imports()["garnet_lib.voxels"]
+
+
+def test_one_focal_length_and_one_projection():
+    """The pinhole focal length ``(W/2) / tan(fov/2)`` is written once, in camera.py (the test
+    references in testing.py recompute it on purpose, independently)."""
+    pattern = re.compile(r"tan\(\s*(math\.radians|np\.deg2rad)")
+    where = sorted(str(p.relative_to(PKG)) for p in PKG.rglob("*.py") if pattern.search(p.read_text()))
+    assert where == ["camera.py", "testing.py"], where
+    for name in ("unproject.py", "carving.py", "models/baselines.py"):
+        assert "project_normalized" in (PKG / name).read_text(), name
