@@ -11,7 +11,7 @@ NOTEBOOKS := $(sort $(wildcard notebooks/[0-9][0-9]_*.ipynb))
 KERNEL := garnet
 STAMP := $(VENV)/.installed
 
-.PHONY: env reproduce test unit nbtest lab bench clean-cache system-libs
+.PHONY: env reproduce test unit nbtest sync lab bench clean-cache system-libs
 
 env: $(STAMP)
 
@@ -31,20 +31,28 @@ $(STAMP): environment.txt pyproject.toml | system-libs
 	$(PY) -m pip install -q --no-deps -e .
 	$(PY) -m ipykernel install --sys-prefix --name $(KERNEL) --display-name "garnet (.venv)" >/dev/null
 	$(PY) -c "import open3d, torch, garnet_lib; print('environment ready: torch', torch.__version__, 'open3d', open3d.__version__)"
+	$(MAKE) lab-config
 	touch $(STAMP)
+
+# Each notebook is a pair: notebooks/NN_name.ipynb (with the outputs of the last cpu run) and
+# notebooks/NN_name.py (jupytext percent format, the same cells as text). JupyterLab saves both;
+# `make sync` brings a pair back in line after one side was edited elsewhere (the newer one wins).
+sync: env
+	$(VENV)/bin/jupytext --sync $(NOTEBOOKS)
 
 # The cpu profile executes the committed notebooks in place (outputs are the latest run);
 # any other profile writes executed copies to build/<profile>/ (git-ignored). The profile reaches
 # the notebooks through GARNET_PROFILE, not `papermill -p`: an injected-parameters cell would be
-# committed and would then override the smoke profile of the nbval tests.
-reproduce: env
+# committed and would then override the smoke profile of the nbval tests. Figures are saved under
+# figures/ and shown inline (garnet_lib.viz.save); Agg keeps the saved files byte-stable.
+reproduce: env sync
 	@for nb in $(NOTEBOOKS); do \
 		if [ "$(PROFILE)" = cpu ]; then out=$$nb; else mkdir -p build/$(PROFILE); out=build/$(PROFILE)/$$(basename $$nb); fi; \
 		echo "== $$nb ($(PROFILE)) -> $$out"; \
 		GARNET_PROFILE=$(PROFILE) MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $$nb $$out; \
 	done
 
-test: env unit nbtest
+test: env unit nbtest lab-check
 
 unit: env
 	$(PY) -m pytest tests -q
@@ -61,8 +69,32 @@ bench: env
 		$$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq mesa-vulkan-drivers; fi
 	@for b in tests/benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b; done
 
-lab: env
+.PHONY: lab-config lab-check
+LAB_APP := $(VENV)/share/jupyter/lab
+
+# JupyterLab opens without prompts; idempotent, writes only inside $(VENV).
+# - dash (pulled in by open3d) drops an unbuilt *source* extension into the app dir
+#   (lab/extensions/dash-jupyterlab.tgz), so every start asks "Build Recommended" (a rebuild needs
+#   node and would replace the prebuilt JupyterLab). Removing the tarball is what
+#   `jupyter labextension uninstall --no-build @plotly/dash-jupyterlab` does, without needing node;
+#   `jupyter labextension disable` does not help (the build check still counts it).
+# - fetchNews "false" (an overrides.d file: defaults for this venv, user settings still win) stops
+#   the "official Jupyter news" prompt and every request to the news/update feed.
+lab-config:
+	@test -d $(LAB_APP)/static || { echo "lab-config: no JupyterLab in $(VENV) (run make env)"; exit 1; }
+	@for f in $(LAB_APP)/extensions/dash-jupyterlab*.tgz; do \
+		if [ -e "$$f" ]; then echo "lab-config: removing unbuilt source extension $$f"; rm -f "$$f"; fi; done
+	@mkdir -p $(LAB_APP)/settings/overrides.d
+	@echo '{"@jupyterlab/apputils-extension:notification": {"fetchNews": "false", "checkForUpdates": false}}' \
+		> $(LAB_APP)/settings/overrides.d/garnet.json
+
+lab: env lab-config
 	$(VENV)/bin/jupyter lab notebooks
+
+# Opens every notebook in headless Chromium through a throw-away JupyterLab and fails on a page
+# without figures, with a dead widget or with a dialog; screenshots in build/lab-check/.
+lab-check: env lab-config
+	$(PY) tools/lab_check.py
 
 clean-cache:
 	rm -rf .cache build

@@ -1,0 +1,223 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
+#   kernelspec:
+#     display_name: garnet (.venv)
+#     language: python
+#     name: garnet
+# ---
+
+# %% [markdown]
+# # 03 · Recurrent 3D reconstruction: the geometry-aware GRU, learned depth and the baselines
+#
+# This notebook reproduces **Table 1** of the paper: 3D voxel-occupancy IoU after 1, 2, 3 and 4
+# randomly selected *nearby* views (random adjacent moves on the 3 × 18 view sphere), for single
+# objects (chair, car, airplane; one model for all three) and for two-object scenes (helmet, mug,
+# bowl, camera).
+#
+# Models (all in `garnet_lib/models`, all trained by the same loop, `garnet_lib.train.train_model`):
+#
+# | row | model | what it sees | where it unprojects |
+# |---|---|---|---|
+# | ours + gt depth | `grnn` | RGB, depth, mask + *relative* egomotion | early: 7-channel unprojection, warped to the first view (fused warp) → 3D ConvGRU → 3D U-Net |
+# | ours + learnt depth | `grnn_learnt_depth` | RGB only; a 2D U-Net predicts inverse depth and mask | same, trained end to end with the depth loss |
+# | 1D-LSTM | `lstm` | RGB, depth, (elevation, azimuth relative to view 1) | none: a 2D encoder → vector → LSTM → 3D deconvolutions |
+# | LSM | `lsm` | RGB + *absolute* poses | late: learned 2D features projected into a world-fixed grid → 3D GRU → 3D U-Net |
+# | LSM + depth | `lsm_depth` | RGB, depth, mask + absolute poses | same, features from RGB-D |
+# | space carving | learning-free | depth, mask | carves free space along each ray; knows the table (see below) |
+#
+# IoU uses **one fixed threshold, p ≥ 0.4** (as 3D-R2N2), on every model, against ground truth in the
+# model's own output frame (the first view's frame; LSM's world-aligned grid). All models see the
+# *same* test sequences. What differs from the paper: the scale (32³ and 64×64 on the `cpu` profile,
+# narrower layers, minutes of CPU training instead of ~10k GPU iterations) and the objects
+# (procedural categories instead of ShapeNet, see notebook 01). The paper's numbers stand beside
+# ours for orientation, not as a like-for-like comparison.
+
+# %%
+import os
+import platform
+
+import torch
+from IPython.display import Markdown, display
+
+from garnet_lib import evaluation, experiments, metrics, reports, viz
+from garnet_lib.camera import Grid
+from garnet_lib.carving import SpaceCarving
+from garnet_lib.config import ENVIRONMENTS, get_profile
+from garnet_lib.utils import bf16_supported, figures_dir, seed_everything
+
+print("python", platform.python_version(), "| torch", torch.__version__, "| threads", torch.get_num_threads(),
+      "| bf16 autocast:", bf16_supported("cpu"), "| cuda:", torch.cuda.is_available())
+
+# %% tags=["parameters"]
+PROFILE = os.environ.get("GARNET_PROFILE", "cpu")  # smoke | cpu | paper
+SEED = 0
+MODELS = ["grnn", "lstm", "lsm", "lsm_depth"]  # trained on both environments
+MULTI_ONLY = ["grnn_learnt_depth"]  # the paper reports learnt depth on two-object scenes
+ITERATIONS = None  # iterations of every model (None: the profile's train.iterations)
+LSTM_ITERATIONS = None  # None: 4 x ITERATIONS (its step is ~4x cheaper: equal wall-clock budgets)
+PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 5 x ITERATIONS; 0: none)
+TUNE = True  # search the baselines' settings on held-out training scenes first
+TUNE_ENV = "multi"  # the environment tuned on; the chosen settings apply to both
+TUNING_ITERATIONS = None  # {model: iterations} of the tuning runs (None: 2/3 x ITERATIONS for the LSTM, 1/4 for LSM)
+EVAL_WALKS = 2  # random test sequences per test scene
+RETRAIN = False  # True: ignore cached checkpoints
+
+# %% [markdown]
+# The parameters above are literals, so `papermill -p NAME VALUE` sets any of them; what follows
+# from them is computed here. The 1D-LSTM's step is about 4x cheaper than the others'
+# (`tests/benchmarks/bench_models.py`), so it gets 4x the iterations; the depthnet's step (2D,
+# 64x64) is about 7x cheaper than a 3D model's, so 5x the iterations cost less than one 3D model's training.
+
+# %%
+cost = reports.RunCost("03_recurrent_training", PROFILE)
+profile = get_profile(PROFILE)
+seed_everything(SEED)
+THRESHOLD = profile.train.iou_threshold
+it = ITERATIONS or profile.train.iterations
+iterations = {name: ITERATIONS for name in MODELS + MULTI_ONLY if ITERATIONS}
+iterations["lstm"] = LSTM_ITERATIONS or 4 * it
+pretrain_depth = 5 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
+tuning_iterations = TUNING_ITERATIONS or {"lstm": max(2, 2 * it // 3), "lsm": max(1, it // 4), "lsm_depth": max(1, it // 4)}
+grid = Grid.from_config(profile.data)
+print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
+      f"batch {profile.train.batch_size}, lr {profile.train.lr}, amp {profile.train.amp}, IoU threshold p >= {THRESHOLD}")
+print(f"iterations: {it} per model, 1D-LSTM {iterations['lstm']}, depthnet pretraining {pretrain_depth}; "
+      f"tuning {'on ' + TUNE_ENV + ' ' + str(tuning_iterations) if TUNE else 'off'}")
+
+# %% [markdown]
+# ## A fair tuning of the baselines
+# Occupied voxels are a few percent of the grid, and a model that pools a whole view into one vector
+# (the 1D-LSTM) can settle on predicting empty space everywhere (the table below shows what the
+# profile's default positive weight of 2 gives it on two-object scenes). So before the main runs, each baseline
+# gets a small search, `garnet_lib.experiments.tune`: the occupancy loss's positive weight for all
+# three, and the learning rate too for the 1D-LSTM. Each setting trains on 80% of the training scenes of
+# `TUNE_ENV` for a shortened budget (`TUNING_ITERATIONS`) and is scored by its mean IoU over views
+# 1-4 on the other 20%: the test split is never looked at. The winners train the baselines in both
+# environments. Our model keeps the profile's defaults (it is not tuned).
+
+# %%
+tuning = experiments.tune(profile, TUNE_ENV, iterations=tuning_iterations, seed=SEED) if TUNE else None
+train_overrides = tuning["best"] if TUNE else {}
+if TUNE:
+    display(Markdown(reports.tuning_table(tuning, out_dir=figures_dir())))
+    print(f"tuning: training time {sum(r['train_seconds'] for r in tuning['rows']):.0f} s as recorded in its checkpoints")
+print("settings used:", train_overrides)
+
+# %% [markdown]
+# ## Train and evaluate
+# Each model is trained on random adjacent-view sequences of the training split, with the occupancy
+# cross-entropy at every view. Checkpoints are cached by config hash (a rerun reuses them; an
+# interrupted run resumes). *Ours + learnt depth* is trained in two stages, which the paper does not
+# spell out: the depthnet first learns inverse depth and mask on its own (`PRETRAIN_DEPTH`
+# iterations, the paper's L2 + cross-entropy loss), then the whole model starts from that depthnet and
+# from the trained *ours + gt depth* and is fine-tuned end to end, depth loss included. Trained from
+# scratch end to end on this budget instead, the 3D network spends its iterations on depth maps that
+# are still noise (pass `PRETRAIN_DEPTH = 0` to see it).
+#
+# Space carving needs no training: a view frees the voxels in front of the observed surface along each
+# of its rays; a voxel behind the table top is free too (the objects stand on the table, a prior every
+# learned model also picks up); voxels no view has seen stay occupied.
+
+# %%
+runs = {env: experiments.run_reconstruction(profile, env, MODELS + (MULTI_ONLY if env == "multi" else []), seed=SEED,
+                                            iterations=iterations, retrain=RETRAIN, eval_walks=EVAL_WALKS,
+                                            extra_methods={"carving": SpaceCarving(profile.data, carve_behind_table=True)},
+                                            train_overrides=train_overrides, pretrain_depth=pretrain_depth)
+        for env in ENVIRONMENTS}
+for env, run in runs.items():  # training time as recorded step by step in each checkpoint's history
+    print(f"{env}: {len(run['test'])} test sequences; training time (s): "
+          + ", ".join(f"{k} {sum(h['seconds']):.0f}" for k, h in run["histories"].items()))
+
+# %%
+viz.save(viz.loss_curves({env: run["histories"] for env, run in runs.items()}), "03_loss_curves.png")
+
+# %% [markdown]
+# ## Table 1
+# Mean IoU over the test sequences after each view, ours beside the paper's. `auc` is the mean over
+# the four views (the area under the IoU-per-view curve), a summary the peers do not report.
+
+# %%
+results = {env: runs[env]["results"] for env in ENVIRONMENTS}
+rows = reports.table1_rows(results, out_dir=figures_dir(), name="table1")
+display(Markdown((figures_dir() / "table1.md").read_text()))
+
+# %%
+viz.save(viz.iou_per_view_figure({env: {reports.label(k): metrics.mean_per_view(r) for k, r in results[env].items()}
+                                  for env in ENVIRONMENTS}, THRESHOLD), "03_iou_per_view.png")
+for env in ENVIRONMENTS:
+    pv = {k: metrics.mean_per_view(v) for k, v in results[env].items()}
+    best = max(pv, key=lambda k: pv[k][-1])
+    print(f"{env}: best after 4 views: {best} ({pv[best][-1]:.3f}); gain from view 1 to 4: "
+          + ", ".join(f"{k} {v[-1] - v[0]:+.3f}" for k, v in pv.items()))
+
+# %% [markdown]
+# ### Per category
+
+# %%
+for env in ENVIRONMENTS:
+    display(Markdown(reports.per_category_table(results[env], env, out_dir=figures_dir())))
+
+# %% [markdown]
+# ### How good is the learnt depth?
+# *Ours + learnt depth* can only be as good as the depth and masks it unprojects. Below, the depthnet
+# on the two-object test views, after its pretraining alone and after the end-to-end fine-tuning:
+# the mean absolute z-depth error on the true foreground (world units; the grid is 1 unit wide, a
+# voxel 1/S), and the IoU of its mask with the true mask.
+
+# %%
+models_multi, test_multi = runs["multi"]["models"], runs["multi"]["test"]
+if "grnn_learnt_depth" in models_multi:
+    quality = {}
+    if "depthnet" in models_multi:
+        quality["pretrained alone"] = evaluation.depth_quality(models_multi["depthnet"].depthnet, test_multi)
+    quality["after end-to-end fine-tuning"] = evaluation.depth_quality(models_multi["grnn_learnt_depth"].depthnet, test_multi)
+    display(Markdown(reports.depth_quality_table(quality, out_dir=figures_dir())))
+    viz.save(viz.learnt_depth_figure(models_multi["grnn_learnt_depth"].depthnet,
+                                     experiments.example_batch(test_multi, [0, len(test_multi) // 2])),
+             "03_learnt_depth.png", dpi=90)
+else:
+    print("ours + learnt depth was not trained in this run")
+
+# %% [markdown]
+# ## Reconstructions
+# The paper's reconstruction figure: input views, then the 1D-LSTM, LSM + depth and ours after each
+# view, and the ground truth (LSM's world-grid prediction is resampled into the first view's frame
+# for display).
+
+# %%
+show = {"1D-LSTM": "lstm", "LSM+depth": "lsm_depth", "ours": "grnn"}
+for env in ENVIRONMENTS:
+    test = runs[env]["test"]
+    batch = experiments.example_batch(test, [0, len(test) // 2])
+    preds = {label: evaluation.reference_frame_probs(runs[env]["models"][name], batch, grid)
+             for label, name in show.items() if name in runs[env]["models"]}
+    viz.save(viz.reconstruction_figure(batch, preds, items=[0, 1], threshold=THRESHOLD),
+             f"03_reconstructions_{env}.png", dpi=80)
+
+# %% [markdown]
+# Reconstructions export as meshes (marching cubes at the IoU threshold, PLY, in the first view's
+# frame) for any viewer:
+
+# %%
+example = preds["ours"][0, -1, 0].numpy()
+if (example >= THRESHOLD).any():
+    ply = experiments.export_mesh(example, figures_dir() / "03_ours_multi_example.ply", threshold=THRESHOLD,
+                                  extent=grid.extent)
+    print(ply.name, ply.stat().st_size // 1024, "KiB")
+else:
+    print("the example reconstruction has no voxel above the threshold: nothing to export")
+
+# %%
+trained = [sum(h["seconds"]) for run in runs.values() for h in run["histories"].values() if not h.get("meta", {}).get("reused")]
+trained += [r["seconds"] for r in (tuning["rows"] if TUNE else []) if r["seconds"] > 0]
+cost.finish(details=f"{len(trained)} trainings ran ({sum(trained):.0f} s), the others reused cached checkpoints")
+print(cost)

@@ -1,0 +1,120 @@
+"""Unit tests of tools/lab_check.py's page judge on DOM snippets shaped like JupyterLab 4.6's (no browser)."""
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+_spec = importlib.util.spec_from_file_location(
+    "lab_check", Path(__file__).resolve().parents[1] / "tools" / "lab_check.py")
+lab_check = importlib.util.module_from_spec(_spec)
+sys.modules.setdefault("lab_check", lab_check)   # dataclasses look the module up while it loads
+_spec.loader.exec_module(lab_check)
+judge_page = lab_check.judge_page
+
+PNG = '<img src="data:image/png;base64,iVBORw0KGgo=">'
+BUILD_DIALOG = (
+    '<dialog aria-modal="true" class="lm-Widget jp-Dialog jp-ThemedContainer"><div class="lm-Widget lm-Panel '
+    'jp-Dialog-content"><div class="lm-Widget jp-Dialog-header">Build Recommended</div><div class="lm-Widget '
+    'jp-Dialog-body"><div>JupyterLab build is suggested:<br><pre>@plotly/dash-jupyterlab needs to be included '
+    'in build</pre></div></div><div class="lm-Widget jp-Dialog-footer"><button class="jp-Dialog-button">'
+    '<div class="jp-Dialog-buttonLabel">Cancel</div></button></div></div></dialog>')
+NEWS_TOAST = (
+    '<div class="Toastify__toast-container Toastify__toast-container--bottom-right jp-toastContainer"><div '
+    'class="Toastify__toast Toastify__toast-theme--light Toastify__toast--default jp-Notification-Toast-default">'
+    '<div role="alert" class="Toastify__toast-body"><div><div class="jp-toast-message">Would you like to get '
+    'notified about official Jupyter news?</div><button title="Yes" class="jp-toast-button">Yes</button></div>'
+    '</div></div></div>')
+
+
+def output(inner, mime="image/png", kind="jp-RenderedImage"):
+    return (f'<div class="lm-Widget jp-OutputArea jp-Cell-outputArea"><div class="lm-Widget lm-Panel '
+            f'jp-OutputArea-child"><div class="lm-Widget jp-OutputPrompt jp-OutputArea-prompt"></div>'
+            f'<div class="lm-Widget {kind} jp-OutputArea-output" data-mime-type="{mime}">{inner}</div></div></div>')
+
+
+def page(*cell_outputs, extra="", name="01_data.ipynb", dirty=False):
+    cells = "".join(f'<div class="lm-Widget jp-Cell jp-CodeCell jp-Notebook-cell">{o}</div>' for o in cell_outputs)
+    cells = cells or '<div class="lm-Widget jp-Cell jp-MarkdownCell"><p>text</p></div>'
+    tab_cls = "lm-TabBar-tab jp-mod-current" + (" jp-mod-dirty" if dirty else "")
+    return (f'<html><head><style>.jp-OutputArea-output img {{}} .jp-Dialog {{}}</style>'
+            f'<script>var s = "Error displaying widget";</script></head><body>'
+            f'<img src="logo.svg" class="jp-JupyterIcon">'
+            f'<ul><li class="{tab_cls}" title="Name: {name}\nPath: notebooks/{name}">'
+            f'<div class="lm-TabBar-tabLabel">{name}</div></li></ul>'
+            f'<div class="lm-Widget jp-MainAreaWidget jp-NotebookPanel"><div class="jp-Notebook">{cells}</div></div>'
+            f'{extra}</body></html>')
+
+
+def test_clean_page_with_a_figure_passes():
+    v = judge_page(page(output(PNG), output(PNG)), notebook="01_data.ipynb")
+    assert v.ok, v.problems
+    assert (v.figures, v.cells, v.dialogs, v.widget_errors) == (2, 2, [], [])
+
+
+def test_images_outside_outputs_and_css_or_script_text_do_not_count():
+    v = judge_page(page())   # the logo <img>, the CSS selectors and the script string are not content
+    assert v.figures == 0 and v.widget_errors == [] and v.dialogs == []
+    assert v.problems == ["no figure"]
+    assert judge_page(page(), need_figure=False).ok
+
+
+def test_build_dialog_and_news_toast_are_found():
+    v = judge_page(page(output(PNG), extra=BUILD_DIALOG + NEWS_TOAST))
+    assert not v.ok
+    assert any("Build Recommended" in d and d.startswith("dialog") for d in v.dialogs)
+    assert any("official Jupyter news" in d and d.startswith("toast") for d in v.dialogs)
+    assert len(v.dialogs) == 2
+
+
+@pytest.mark.parametrize("inner, mime, kind", [
+    ('<div class="jp-RenderedText">Error displaying widget: model not found</div>',
+     "application/vnd.jupyter.widget-view+json", "jp-RenderedWidget"),
+    ("Loading widget...", "application/vnd.jupyter.widget-view+json", "jp-RenderedWidget"),
+    # untrusted notebook: JupyterLab falls back to the tqdm widget's text/plain
+    ("<pre>visibility single:   0%|          | 0/24 [00:00&lt;?, ?it/s]</pre>", "text/plain", "jp-RenderedText"),
+    ("<pre>evaluate: 100%|##########| 60/60 [00:12&lt;00:00, 4.9it/s]</pre>", "text/plain", "jp-RenderedText"),
+])
+def test_dead_widget_outputs_are_widget_errors(inner, mime, kind):
+    v = judge_page(page(output(PNG), output(inner, mime, kind)))
+    assert len(v.widget_errors) == 1, v.widget_errors
+    assert v.problems == ["1 widget error(s)"]
+
+
+def test_tqdm_on_stderr_and_plain_text_results_are_fine():
+    bar = "<pre>evaluate: 100%|##########| 60/60 [00:12&lt;00:00, 4.9it/s]</pre>"
+    v = judge_page(page(output(PNG), output(bar, "application/vnd.jupyter.stderr", "jp-RenderedText"),
+                        output("<pre>(24, 3, 64, 64)</pre>", "text/plain", "jp-RenderedText")))
+    assert v.ok, v.problems
+
+
+def test_blank_or_login_page_is_not_rendered():
+    assert judge_page("<html><body></body></html>").problems[0] == "notebook not rendered"
+    login = ('<html><body><form action="/login"><input type="password" name="password">'
+             '<button>Log in</button></form></body></html>')
+    v = judge_page(login)
+    assert v.login_page and "login page" in v.problems[0]
+
+
+def test_wrong_tab_and_dirty_tab():
+    v = judge_page(page(output(PNG), name="02_other.ipynb"), notebook="01_data.ipynb")
+    assert any("no tab for 01_data.ipynb" in p for p in v.problems)
+    v = judge_page(page(output(PNG), dirty=True), notebook="01_data.ipynb")
+    assert v.ok and v.dirty == ["01_data.ipynb"]
+
+
+def test_truncated_dom_still_reports_an_open_dialog():
+    v = judge_page(page(output(PNG)).replace("</body></html>", "") + BUILD_DIALOG[:-len("</div></div></dialog>")])
+    assert any("Build Recommended" in d for d in v.dialogs)
+
+
+def test_tree_changes_fail_on_artifacts_and_warn_on_other_edits():
+    before = {"git": {" M garnet_lib/a.py"}, "artifacts": set(), "hashes": {"nb": "1"}}
+    after = {"git": {" M garnet_lib/a.py", " M garnet_lib/b.py", "?? notebooks/.virtual_documents/x.py"},
+             "artifacts": {"notebooks/.ipynb_checkpoints"}, "hashes": {"nb": "2"}}
+    fails, warns = lab_check.tree_changes(before, after)
+    assert "left notebooks/.ipynb_checkpoints" in fails
+    assert "modified nb" in fails
+    assert any(".virtual_documents" in f for f in fails)
+    assert warns == ["git status changed meanwhile:  M garnet_lib/b.py"]
+    assert lab_check.tree_changes(before, before) == ([], [])

@@ -1,0 +1,473 @@
+"""Open the workbook's notebooks in a real JupyterLab in headless Chromium and judge what a reader sees.
+
+``make lab-check`` runs this. It starts one throw-away JupyterLab server (127.0.0.1, random token,
+free port, every file it would write redirected to a temporary folder) and loads each notebook's
+``/lab/tree/<notebook>`` in headless Chromium, which writes a screenshot and the rendered DOM
+(``build/lab-check/<notebook>.png`` and ``.html``). A page fails when
+
+- the notebook did not render (no notebook panel / no cells: a blank page, a login page),
+- it shows no figure (no ``<img>`` inside a ``jp-OutputArea`` / ``jp-RenderedImage`` element),
+- it shows a widget error ("Error displaying widget", "Loading widget...", "model not found", or a
+  tqdm bar frozen as text: the dead progress-bar widgets of an executed notebook),
+- it shows a dialog (``.jp-Dialog``: "Build Recommended", "Select Kernel", ...) or a notification
+  toast (the "official Jupyter news" prompt).
+
+How the page is read: one ``chromium --headless --screenshot=... --dump-dom URL`` call per notebook
+(Debian's Chromium 156 does both from the same page load) with ``--virtual-time-budget=25000``:
+virtual time does not advance while fetches are pending, so the DOM is taken after JupyterLab has
+loaded, opened the notebook and shown its start-up dialogs (the "Build Recommended" dialog and the
+news toast were caught in every run before ``make lab-config``); about 8-13 s of wall time a
+notebook on 2 busy cores, and a page caught before the notebook was drawn is loaded once more. The
+server gets a fresh trust database, so the notebooks open untrusted as for a first-time reader: a
+widget output then shows its text/plain fallback (a frozen "0%|   | 0/24" tqdm bar), which counts
+as a widget error like "Loading widget..." does in a trusted notebook.
+
+Before that the server's REST API must list the notebooks and offer the ``garnet`` kernel. The
+check itself must leave nothing in the working tree (checkpoints, ``.virtual_documents``, workspace
+files, a re-saved notebook): it compares the tree before and after. Exit status 0 when every
+notebook passes, 1 when one fails, 2 when the check could not run.
+
+Usage::
+
+    .venv/bin/python tools/lab_check.py                       # notebooks/[0-9][0-9]_*.ipynb
+    .venv/bin/python tools/lab_check.py --notebooks build/fixture/*.ipynb [--root DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import html.parser
+import json
+import os
+import re
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from dataclasses import dataclass, field
+from glob import escape as glob_escape
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CHROMIUM = "/usr/bin/chromium"
+KERNEL = "garnet"
+WIDGET_ERRORS = ("error displaying widget", "loading widget...", "model not found")
+# A tqdm bar as text/plain: the fallback JupyterLab shows for a widget output of an untrusted
+# notebook (widget-view is not a "safe" mime type), e.g. "evaluate:   0%|          | 0/60 [00:00<?, ?it/s]"
+FROZEN_BAR = re.compile(r"\d+%\|.*\|\s*\d+(\.\d+)?[kMG]?/\d+(\.\d+)?[kMG]?\s*\[")
+# Names the check must never leave behind in the served tree.
+ARTIFACTS = (".ipynb_checkpoints", ".virtual_documents", ".jupyter", ".jupyterlab-workspace", "Untitled")
+PRUNE = {".git", ".venv", "node_modules", ".cache", "__pycache__"}
+VOID = {"area", "base", "br", "col", "embed", "hr", "img", "input", "link", "meta", "param", "source",
+        "track", "wbr"}
+
+
+# --------------------------------------------------------------------------- judging a page
+@dataclass
+class Verdict:
+    rendered: bool = False         # a notebook panel with cells is on the page
+    cells: int = 0
+    figures: int = 0               # <img> inside an output area
+    dialogs: list = field(default_factory=list)        # .jp-Dialog titles, toast texts
+    widget_errors: list = field(default_factory=list)
+    tabs: list = field(default_factory=list)           # labels of the main area's tabs
+    dirty: list = field(default_factory=list)          # tabs marked unsaved right after opening
+    login_page: bool = False
+    problems: list = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+class _PageParser(html.parser.HTMLParser):
+    """One pass over the serialized DOM; keeps the classes of the open elements on a stack."""
+
+    def __init__(self):
+        super().__init__(convert_charrefs=True)
+        self.v = Verdict()
+        self.stack = []       # (tag, frozenset(classes))
+        self.capture = []     # [kind, depth, [text parts]] for dialogs / toasts / tab labels
+        self.texts = []       # visible text nodes, for the widget-error search
+
+    def _inside(self, pred) -> bool:
+        return any(pred(classes) for _, classes in self.stack)
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        classes = frozenset((a.get("class") or "").split())
+        if tag == "img" and self._inside(lambda c: "jp-RenderedImage" in c
+                                         or any(x.startswith("jp-OutputArea") for x in c)):
+            self.v.figures += 1
+        if tag == "input" and (a.get("type") or "").lower() == "password":
+            self.v.login_page = True
+        if "jp-NotebookPanel" in classes:
+            self.v.rendered = True
+        if "jp-Cell" in classes:
+            self.v.cells += 1
+        if tag in VOID:
+            return
+        self.stack.append((tag, classes))
+        depth = len(self.stack)
+        if "jp-Dialog" in classes:
+            self.capture.append(["dialog", depth, []])
+        elif "Toastify__toast" in classes:
+            self.capture.append(["toast", depth, []])
+        elif "lm-TabBar-tab" in classes and "jp-mod-dirty" in classes:
+            self.capture.append(["dirty", depth, []])
+        elif "lm-TabBar-tabLabel" in classes:
+            self.capture.append(["tab", depth, []])
+        elif a.get("data-mime-type") == "text/plain" and self._inside(
+                lambda c: any(x.startswith("jp-OutputArea") for x in c)):
+            self.capture.append(["plain", depth, []])
+
+    def handle_endtag(self, tag):
+        if tag in VOID:
+            return
+        # pop up to the matching element (tolerates unclosed children)
+        for i in range(len(self.stack) - 1, -1, -1):
+            if self.stack[i][0] == tag:
+                del self.stack[i:]
+                break
+        self._flush(len(self.stack))
+
+    def _flush(self, depth: int):
+        """Close the captures of elements deeper than ``depth``."""
+        while self.capture and self.capture[-1][1] > depth:
+            kind, _, parts = self.capture.pop()
+            text = " ".join(" ".join(parts).split())
+            if kind == "tab":
+                if text:
+                    self.v.tabs.append(text)
+            elif kind == "dirty":
+                self.v.dirty.append(text or "(unnamed tab)")
+            elif kind == "plain":
+                if FROZEN_BAR.search(text):
+                    self.v.widget_errors.append(f"progress bar shown as text (dead widget): {text[:80]}")
+            else:
+                self.v.dialogs.append(f"{kind}: {text[:120] or '(no text)'}")
+
+    def handle_data(self, data):
+        if self.stack and self.stack[-1][0] in ("script", "style", "template"):
+            return
+        if data.strip():
+            self.texts.append(data.strip())
+            for c in self.capture:
+                c[2].append(data)
+
+
+def judge_page(dom: str, notebook: str | None = None, need_figure: bool = True) -> Verdict:
+    """Judge a JupyterLab page from its serialized DOM (``chromium --dump-dom``).
+
+    ``notebook``: the file name that must be open in a tab; ``need_figure``: fail without a figure.
+    """
+    p = _PageParser()
+    p.feed(dom)
+    p.close()
+    p._flush(0)   # elements left open by a truncated DOM
+    v = p.v
+    for t in p.texts:
+        low = t.lower()
+        if any(w in low for w in WIDGET_ERRORS):
+            v.widget_errors.append(" ".join(t.split())[:120])
+        elif "official jupyter news" in low and not any("news" in d.lower() for d in v.dialogs):
+            v.dialogs.append(f"text: {t[:120]}")
+    if not v.rendered or v.cells == 0:
+        v.problems.append("notebook not rendered" + (" (login page: token refused?)" if v.login_page else ""))
+    elif notebook and not any(notebook in t for t in v.tabs):
+        v.problems.append(f"no tab for {notebook} (tabs: {v.tabs})")
+    if need_figure and v.figures == 0:
+        v.problems.append("no figure")
+    if v.widget_errors:
+        v.problems.append(f"{len(v.widget_errors)} widget error(s)")
+    if v.dialogs:
+        v.problems.append(f"{len(v.dialogs)} dialog(s)/prompt(s)")
+    return v
+
+
+# --------------------------------------------------------------------------- processes
+class Interrupted(Exception):
+    pass
+
+
+def _on_sigterm(signum, frame):
+    raise Interrupted(f"signal {signum}")
+
+
+def stop(proc: subprocess.Popen | None, name: str, grace: float = 10.0):
+    """Terminate a process started with start_new_session=True (its whole group), then kill it."""
+    if proc is None or proc.poll() is not None:
+        return
+    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            print(f"  {name} did not stop on {sig.name}", file=sys.stderr)
+
+
+def run_group(cmd, timeout, **kw) -> subprocess.CompletedProcess:
+    """subprocess.run that kills the whole process group on a timeout or Ctrl-C (chromium forks)."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, **kw)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except BaseException:
+        stop(proc, cmd[0], grace=2.0)
+        raise
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+def ensure_chromium(path: str) -> str:
+    if os.path.exists(path):
+        return path
+    if path != CHROMIUM:
+        sys.exit(f"lab-check: no chromium at {path}")
+    sudo = [] if os.geteuid() == 0 else ["sudo"]
+    cmd = " ".join(sudo + ["apt-get", "update", "-qq"]) + " && " + " ".join(
+        sudo + ["apt-get", "install", "-y", "-qq", "chromium"])
+    print(f"lab-check: {CHROMIUM} missing, installing Debian's chromium: {cmd}", flush=True)
+    subprocess.run(cmd, shell=True, check=True)
+    if not os.path.exists(CHROMIUM):
+        sys.exit("lab-check: chromium still missing after apt-get install")
+    return CHROMIUM
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def api(base: str, token: str, path: str, timeout: float = 10.0):
+    req = urllib.request.Request(f"{base}{path}", headers={"Authorization": f"token {token}"})
+    with urllib.request.urlopen(req, timeout=timeout) as r:
+        return json.load(r)
+
+
+class Lab:
+    """A JupyterLab server that writes nothing outside ``tmp``."""
+
+    def __init__(self, root: Path, tmp: Path):
+        self.root, self.tmp = root, tmp
+        self.token = secrets.token_hex(24)
+        self.proc = None
+        self.port = None
+        self.log_path = tmp / "jupyter-lab.log"
+        self.user_settings = tmp / "user-settings"
+        (tmp / "notary").mkdir()
+        # the check saves nothing: no autosave of an opened notebook
+        d = self.user_settings / "@jupyterlab" / "docmanager-extension"
+        d.mkdir(parents=True)
+        (d / "plugin.jupyterlab-settings").write_text('{"autosave": false}\n')
+
+    @property
+    def base(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, tries: int = 5, timeout: float = 120.0):
+        env = dict(os.environ, JUPYTER_RUNTIME_DIR=str(self.tmp / "runtime"),
+                   JP_LSP_VIRTUAL_DIR=str(self.tmp / "virtual_documents"))
+        for attempt in range(tries):
+            self.port = free_port()
+            cmd = [sys.executable, "-m", "jupyterlab", "--no-browser", "--allow-root", "--ip=127.0.0.1",
+                   f"--port={self.port}", "--ServerApp.port_retries=0",
+                   f"--IdentityProvider.token={self.token}",
+                   f"--ServerApp.root_dir={self.root}",
+                   f"--FileCheckpoints.checkpoint_dir={self.tmp / 'checkpoints'}",
+                   f"--LabApp.user_settings_dir={self.user_settings}",
+                   f"--LabApp.workspaces_dir={self.tmp / 'workspaces'}",
+                   # a fresh trust database: the notebooks open untrusted, as for a first-time reader
+                   f"--NotebookNotary.data_dir={self.tmp / 'notary'}",
+                   f"--LanguageServerManager.virtual_documents_dir={self.tmp / 'virtual_documents'}"]
+            with open(self.log_path, "ab") as log:
+                self.proc = subprocess.Popen(cmd, cwd=self.tmp, env=env, stdin=subprocess.DEVNULL, stdout=log,
+                                             stderr=subprocess.STDOUT, start_new_session=True)
+            t0 = time.time()
+            while time.time() - t0 < timeout:
+                if self.proc.poll() is not None:
+                    break
+                try:
+                    api(self.base, self.token, "/api/status", timeout=2)
+                    return
+                except (urllib.error.URLError, ConnectionError, OSError, ValueError):
+                    time.sleep(0.3)
+            else:
+                raise RuntimeError(f"JupyterLab did not answer within {timeout:.0f} s\n{self.log_tail()}")
+            log = self.log_tail()
+            if "already in use" in log or "Address already in use" in log:
+                print(f"lab-check: port {self.port} taken, trying another", flush=True)
+                continue
+            raise RuntimeError(f"JupyterLab exited with {self.proc.returncode}\n{log}")
+        raise RuntimeError(f"no free port after {tries} tries")
+
+    def log_tail(self, n: int = 30) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+    def stop(self):
+        stop(self.proc, "jupyter lab")
+
+
+def open_in_chromium(chromium: str, url: str, png: Path, tmp: Path, budget_ms: int):
+    """Load ``url`` once: screenshot to ``png`` and return the DOM (both from the same page load)."""
+    profile = Path(tempfile.mkdtemp(prefix="chromium-", dir=tmp))
+    cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--window-size=1400,9000",
+           f"--virtual-time-budget={budget_ms}", f"--user-data-dir={profile}", "--no-first-run",
+           "--no-default-browser-check", "--disable-extensions", "--hide-scrollbars", "--mute-audio",
+           "--disable-dev-shm-usage", f"--screenshot={png}", "--dump-dom", url]
+    try:
+        r = run_group(cmd, timeout=180)
+    finally:
+        shutil.rmtree(profile, ignore_errors=True)
+    if r.returncode != 0 or not r.stdout.strip():
+        raise RuntimeError(f"chromium exited {r.returncode}: {r.stderr.decode(errors='replace')[-2000:]}")
+    return r.stdout.decode("utf-8", errors="replace")
+
+
+# --------------------------------------------------------------------------- the working tree
+def tree_state(root: Path, notebooks) -> dict:
+    """What the check could leave behind: git status, Jupyter artifacts under root, notebook hashes."""
+    state = {"git": set(), "artifacts": set(), "hashes": {}}
+    if (REPO / ".git").exists() and shutil.which("git"):
+        r = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=all"],
+                           capture_output=True, text=True)
+        state["git"] = {l for l in r.stdout.splitlines() if l.strip()}
+    out_dir = (REPO / "build" / "lab-check").resolve()
+    for dirpath, dirnames, filenames in os.walk(root):
+        d = Path(dirpath)
+        dirnames[:] = [n for n in dirnames if n not in PRUNE and (d / n).resolve() != out_dir]
+        for n in dirnames + filenames:
+            if any(a in n for a in ARTIFACTS):
+                state["artifacts"].add(str((d / n).relative_to(root)))
+    for nb in notebooks:   # the notebook and its jupytext pair (01_x.py beside 01_x.ipynb)
+        for f in sorted(nb.parent.glob(glob_escape(nb.stem) + ".*")):
+            if f.is_file():
+                state["hashes"][str(f)] = hashlib.sha256(f.read_bytes()).hexdigest()
+    return state
+
+
+def tree_changes(before: dict, after: dict):
+    """-> (failures, warnings): what the check left vs. other changes made meanwhile."""
+    fails, warns = [], []
+    for a in sorted(after["artifacts"] - before["artifacts"]):
+        fails.append(f"left {a}")
+    for nb, h in after["hashes"].items():
+        if before["hashes"].get(nb) != h:
+            fails.append(f"modified {nb}")
+    for line in sorted(after["git"] - before["git"]):
+        if any(a in line for a in ARTIFACTS):
+            fails.append(f"git status: {line}")
+        else:   # another engineer's edit during the check, most likely
+            warns.append(f"git status changed meanwhile: {line}")
+    return fails, warns
+
+
+# --------------------------------------------------------------------------- main
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--notebooks", nargs="+", type=Path,
+                    help="notebooks to open (default: notebooks/[0-9][0-9]_*.ipynb)")
+    ap.add_argument("--root", type=Path, default=REPO, help="JupyterLab's root_dir (default: the repo)")
+    ap.add_argument("--out", type=Path, default=REPO / "build" / "lab-check", help="screenshots and DOM dumps")
+    ap.add_argument("--budget", type=int, default=25000, help="chromium --virtual-time-budget in ms")
+    ap.add_argument("--chromium", default=CHROMIUM)
+    args = ap.parse_args(argv)
+
+    t_start = time.time()
+    root = args.root.resolve()
+    notebooks = [p.resolve() for p in (args.notebooks or sorted((REPO / "notebooks").glob("[0-9][0-9]_*.ipynb")))]
+    if not notebooks:
+        print("lab-check: no notebooks to check", file=sys.stderr)
+        return 2
+    for nb in notebooks:
+        if not nb.is_file() or not nb.is_relative_to(root):
+            print(f"lab-check: {nb} is not a file under --root {root}", file=sys.stderr)
+            return 2
+    chromium = ensure_chromium(args.chromium)
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    before = tree_state(root, notebooks)
+    tmp = Path(tempfile.mkdtemp(prefix="garnet-lab-check-"))
+    lab = Lab(root, tmp)
+    failed = []
+    try:
+        lab.start()
+        print(f"lab-check: JupyterLab on 127.0.0.1:{lab.port} (root {root}), up after "
+              f"{time.time() - t_start:.1f} s", flush=True)
+
+        specs = api(lab.base, lab.token, "/api/kernelspecs")["kernelspecs"]
+        if KERNEL not in specs:
+            print(f"FAIL kernelspecs: no '{KERNEL}' kernel offered (have {sorted(specs)})")
+            failed.append("kernelspec")
+        listed = {}
+        for parent in sorted({nb.parent for nb in notebooks}):
+            rel = parent.relative_to(root).as_posix()
+            rel = "" if rel == "." else rel
+            items = api(lab.base, lab.token, "/api/contents/" + urllib.parse.quote(rel) + "?content=1")["content"]
+            names = {i["name"] for i in items if i["type"] == "notebook"}
+            print(f"lab-check: /api/contents/{rel} lists {len(names)} notebook(s)")
+            if not names:
+                failed.append(f"no notebooks in {rel or root}")
+            listed[parent] = names
+
+        for nb in notebooks:
+            rel = nb.relative_to(root).as_posix()
+            png = args.out / f"{nb.stem}.png"
+            if nb.name not in listed[nb.parent]:
+                print(f"FAIL {rel}: not listed by the contents API")
+                failed.append(rel)
+                continue
+            url = f"{lab.base}/lab/tree/{urllib.parse.quote(rel)}?token={lab.token}&reset"
+            t0 = time.time()
+            for attempt in range(2):   # one retry for a page caught before JupyterLab drew it
+                dom = open_in_chromium(chromium, url, png, tmp, args.budget)
+                v = judge_page(dom, notebook=nb.name)
+                if v.rendered and v.cells:
+                    break
+                print(f"lab-check: {rel} not rendered yet, loading it again", flush=True)
+            (args.out / f"{nb.stem}.html").write_text(dom)
+            status = "ok  " if v.ok else "FAIL"
+            print(f"{status} {rel}: figures={v.figures} cells={v.cells} dialogs={v.dialogs} "
+                  f"widget_errors={v.widget_errors[:3]}{'...' if len(v.widget_errors) > 3 else ''} "
+                  f"screenshot={os.path.relpath(png, REPO)} ({time.time() - t0:.1f} s)"
+                  + ("" if v.ok else f" -> {'; '.join(v.problems)}"), flush=True)
+            if v.dirty:
+                print(f"  note: {', '.join(v.dirty)} marked unsaved right after opening "
+                      "(JupyterLab's autosave would rewrite it in a `make lab` session)")
+            if not v.ok:
+                failed.append(rel)
+    except (KeyboardInterrupt, Interrupted) as e:
+        print(f"lab-check: interrupted ({str(e) or 'Ctrl-C'})", file=sys.stderr)
+        return 130
+    except (RuntimeError, urllib.error.URLError, OSError, KeyError, ValueError, subprocess.SubprocessError) as e:
+        print(f"lab-check: could not run: {e}", file=sys.stderr)
+        return 2
+    finally:
+        lab.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+        fails, warns = tree_changes(before, tree_state(root, notebooks))
+        for w in warns:
+            print(f"lab-check: note: {w}")
+        for f in fails:
+            print(f"FAIL working tree: the check {f}")
+        failed += fails
+    print(f"lab-check: {len(notebooks)} notebook(s), {len(failed)} failure(s), {time.time() - t_start:.1f} s")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
