@@ -73,7 +73,7 @@ def test_build_dialog_and_news_toast_are_found():
     ("Loading widget...", "application/vnd.jupyter.widget-view+json", "jp-RenderedWidget"),
     # untrusted notebook: JupyterLab falls back to the tqdm widget's text/plain
     ("<pre>visibility single:   0%|          | 0/24 [00:00&lt;?, ?it/s]</pre>", "text/plain", "jp-RenderedText"),
-    ("<pre>evaluate: 100%|##########| 60/60 [00:12&lt;00:00, 4.9it/s]</pre>", "text/plain", "jp-RenderedText"),
+    ("<pre>evaluate:  40%|####      | 24/60 [00:12&lt;00:18, 2.0it/s]</pre>", "text/plain", "jp-RenderedText"),
 ])
 def test_dead_widget_outputs_are_widget_errors(inner, mime, kind):
     v = judge_page(page(output(PNG), output(inner, mime, kind)))
@@ -85,6 +85,13 @@ def test_tqdm_on_stderr_and_plain_text_results_are_fine():
     bar = "<pre>evaluate: 100%|##########| 60/60 [00:12&lt;00:00, 4.9it/s]</pre>"
     v = judge_page(page(output(PNG), output(bar, "application/vnd.jupyter.stderr", "jp-RenderedText"),
                         output("<pre>(24, 3, 64, 64)</pre>", "text/plain", "jp-RenderedText")))
+    assert v.ok, v.problems
+
+
+def test_a_finished_text_bar_is_the_saved_final_line_not_a_dead_widget():
+    """garnet_lib.progress saves each bar's last state as text/plain: n/n, 100%, elapsed."""
+    bar = "<pre>train grnn/single: 100%|██████████| 750/750 [04:38&lt;00:00, 2.69it/s, loss=0.0734]</pre>"
+    v = judge_page(page(output(PNG), output(bar, "text/plain", "jp-RenderedText")))
     assert v.ok, v.problems
 
 

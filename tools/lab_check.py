@@ -59,9 +59,22 @@ REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
 KERNEL = "garnet"
 WIDGET_ERRORS = ("error displaying widget", "loading widget...", "model not found")
-# A tqdm bar as text/plain: the fallback JupyterLab shows for a widget output of an untrusted
-# notebook (widget-view is not a "safe" mime type), e.g. "evaluate:   0%|          | 0/60 [00:00<?, ?it/s]"
-FROZEN_BAR = re.compile(r"\d+%\|.*\|\s*\d+(\.\d+)?[kMG]?/\d+(\.\d+)?[kMG]?\s*\[")
+# A tqdm bar as text/plain that never reached its end: the fallback JupyterLab shows for a widget
+# output of an untrusted notebook (widget-view is not a "safe" mime type), frozen at its first state,
+# e.g. "evaluate:   0%|          | 0/60 [00:00<?, ?it/s]". The workbook's own bars
+# (garnet_lib.progress) are text lines updated in place whose saved state is the final one,
+# "n/n [elapsed]": a bar at its end is what a reader should see, not a dead widget.
+FROZEN_BAR = re.compile(r"\d+%\|.*\|\s*(\d+(?:\.\d+)?)([kMG]?)/(\d+(?:\.\d+)?)([kMG]?)\s*\[")
+
+
+def is_frozen_bar(text: str) -> bool:
+    """True for a text progress bar whose count stopped short of its total (``k/n`` with ``k < n``)."""
+    scale = {"": 1, "k": 1e3, "M": 1e6, "G": 1e9}
+    for m in FROZEN_BAR.finditer(text):
+        done, total = float(m.group(1)) * scale[m.group(2)], float(m.group(3)) * scale[m.group(4)]
+        if done < total:
+            return True
+    return False
 # Names the check must never leave behind in the served tree.
 ARTIFACTS = (".ipynb_checkpoints", ".virtual_documents", ".jupyter", ".jupyterlab-workspace", "Untitled")
 PRUNE = {".git", ".venv", "node_modules", ".cache", "__pycache__"}
@@ -149,7 +162,7 @@ class _PageParser(html.parser.HTMLParser):
             elif kind == "dirty":
                 self.v.dirty.append(text or "(unnamed tab)")
             elif kind == "plain":
-                if FROZEN_BAR.search(text):
+                if is_frozen_bar(text):
                     self.v.widget_errors.append(f"progress bar shown as text (dead widget): {text[:80]}")
             else:
                 self.v.dialogs.append(f"{kind}: {text[:120] or '(no text)'}")
