@@ -1,0 +1,87 @@
+"""Reports (tables, run costs), notebook progress lines and figure saving."""
+import csv
+import math
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import pytest  # noqa: E402
+from tqdm.std import tqdm as std_tqdm  # noqa: E402
+
+from garnet_lib import progress, reports, viz  # noqa: E402
+
+
+def test_write_table_csv_full_precision_markdown_formatted(tmp_path):
+    rows = [{"method": "ours", "iou": 0.123456, "n": 3}, {"method": "LSM", "iou": math.nan, "n": 4}]
+    csv_path, md_path = reports.write_table(rows, ["method", "iou", "n"], tmp_path, "t", title="**T**")
+    got = list(csv.DictReader(open(csv_path)))
+    assert got == [{"method": "ours", "iou": "0.123456", "n": "3"}, {"method": "LSM", "iou": "", "n": "4"}]
+    md = md_path.read_text().splitlines()
+    assert md[0] == "**T**" and md[2] == "| method | iou | n |" and md[3] == "|---|---|---|"
+    assert md[4] == "| ours | 0.12 | 3 |" and md[5] == "| LSM | - | 4 |"
+    assert not list(tmp_path.glob("*.tmp"))  # written through temporary files, renamed
+
+
+def test_markdown_table_rejects_mismatched_headers():
+    with pytest.raises(ValueError, match="2 headers for 1 columns"):
+        reports.markdown_table([{"a": 1}], ["a"], headers=["a", "b"])
+
+
+def test_run_cost_rows_are_replaced_per_notebook_and_profile(tmp_path):
+    a = reports.RunCost("01_x", "smoke")
+    row = a.finish(details="first", out_dir=tmp_path)
+    assert row["wall_s"] >= 0 and row["peak_rss_mb"] > 10  # this process is larger than 10 MB
+    reports.RunCost("01_x", "smoke").finish(details="second", out_dir=tmp_path)
+    reports.RunCost("01_x", "cpu").finish(out_dir=tmp_path)
+    rows = reports.read_run_costs(tmp_path / "run_costs.csv")
+    assert [(r["notebook"], r["profile"], r["details"]) for r in rows] == [("01_x", "cpu", ""), ("01_x", "smoke", "second")]
+    assert "recorded in run_costs.csv" in str(a) and "first" in str(a)
+    with pytest.raises(ValueError, match="notebook must be a non-empty name"):
+        reports.RunCost("", "cpu")
+
+
+def test_progress_bar_is_tqdm_in_a_terminal():
+    bar = progress.progress_bar(total=3, disable=True)
+    assert type(bar) is std_tqdm
+    bar.close()
+
+
+def test_notebook_bar_keeps_its_final_line_in_one_display(monkeypatch):
+    shown = []
+
+    class Handle:
+        def update(self, obj, raw=False):
+            shown.append(("update", obj["text/plain"]))
+
+    def display(obj, raw=False, display_id=False):
+        shown.append(("display", obj["text/plain"]))
+        return Handle()
+
+    import IPython.display
+
+    monkeypatch.setattr(IPython.display, "display", display)
+    monkeypatch.setattr(progress, "in_notebook", lambda: True)
+    for _ in progress.progress_bar(range(5), desc="steps", mininterval=0, leave=False):
+        pass
+    assert [k for k, _ in shown].count("display") == 1  # one output, updated in place
+    kind, last = shown[-1]
+    assert kind == "update" and last.startswith("steps: 100%") and "5/5" in last
+
+
+def test_viz_save_writes_the_file_and_shows_that_picture(tmp_path, monkeypatch):
+    monkeypatch.setenv("GARNET_FIGURES", str(tmp_path))
+    shown = []
+    import IPython.display
+
+    monkeypatch.setattr(IPython.display, "display", lambda obj: shown.append(obj))
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    assert viz.save(fig, "line.png", show=True) is None
+    data = (tmp_path / "line.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(shown) == 1 and shown[0].data == data  # the inline picture is the saved file
+    assert not plt.fignum_exists(fig.number)  # closed: the notebook backend does not show it twice
+    fig2, _ = plt.subplots()
+    viz.save(fig2, "quiet.png", show=False)
+    assert len(shown) == 1 and (tmp_path / "quiet.png").exists()
