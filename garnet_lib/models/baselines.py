@@ -157,7 +157,7 @@ class LSM(Net):
     """
 
     output_frame = "world"
-    version = 2  # enters the checkpoint identity (garnet_lib.train.run_config)
+    version = 2  # enters the checkpoint identity (garnet_lib.checkpoints.run_config)
 
     def __init__(self, profile, use_depth: bool = False):
         super().__init__()
