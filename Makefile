@@ -52,12 +52,7 @@ reproduce: env sync
 		GARNET_PROFILE=$(PROFILE) MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $$nb $$out; \
 	done
 
-# The browser check runs on the notebooks executed in their paired form: 03 joins once it has been
-# re-executed on the cpu profile (its training did not finish in the session that paired it).
-LAB_CHECK_IN_TEST := notebooks/01_data_rendering.ipynb notebooks/02_unprojection_walkthrough.ipynb
-
-test: env unit nbtest lab-config
-	$(PY) tools/lab_check.py --notebooks $(LAB_CHECK_IN_TEST)
+test: env unit nbtest lab-check
 
 unit: env
 	$(PY) -m pytest tests -q

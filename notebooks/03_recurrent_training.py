@@ -15,7 +15,7 @@
 #     name: garnet
 # ---
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # # 03 · Recurrent 3D reconstruction: the geometry-aware GRU, learned depth and the baselines
 #
 # This notebook reproduces **Table 1** of the paper: 3D voxel-occupancy IoU after 1, 2, 3 and 4
@@ -41,7 +41,7 @@
 # (procedural categories instead of ShapeNet, see notebook 01). The paper's numbers stand beside
 # ours for orientation, not as a like-for-like comparison.
 
-# %%
+# %% tags=[]
 import os
 import platform
 
@@ -71,13 +71,13 @@ TUNING_ITERATIONS = None  # {model: iterations} of the tuning runs (None: 2/3 x 
 EVAL_WALKS = 2  # random test sequences per test scene
 RETRAIN = False  # True: ignore cached checkpoints
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # The parameters above are literals, so `papermill -p NAME VALUE` sets any of them; what follows
 # from them is computed here. The 1D-LSTM's step is about 4x cheaper than the others'
 # (`tests/benchmarks/bench_models.py`), so it gets 4x the iterations; the depthnet's step (2D,
 # 64x64) is about 7x cheaper than a 3D model's, so 5x the iterations cost less than one 3D model's training.
 
-# %%
+# %% tags=[]
 cost = reports.RunCost("03_recurrent_training", PROFILE)
 profile = get_profile(PROFILE)
 seed_everything(SEED)
@@ -93,7 +93,7 @@ print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, 
 print(f"iterations: {it} per model, 1D-LSTM {iterations['lstm']}, depthnet pretraining {pretrain_depth}; "
       f"tuning {'on ' + TUNE_ENV + ' ' + str(tuning_iterations) if TUNE else 'off'}")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## A fair tuning of the baselines
 # Occupied voxels are a few percent of the grid, and a model that pools a whole view into one vector
 # (the 1D-LSTM) can settle on predicting empty space everywhere (the table below shows what the
@@ -104,7 +104,7 @@ print(f"iterations: {it} per model, 1D-LSTM {iterations['lstm']}, depthnet pretr
 # 1-4 on the other 20%: the test split is never looked at. The winners train the baselines in both
 # environments. Our model keeps the profile's defaults (it is not tuned).
 
-# %%
+# %% tags=[]
 tuning = experiments.tune(profile, TUNE_ENV, iterations=tuning_iterations, seed=SEED) if TUNE else None
 train_overrides = tuning["best"] if TUNE else {}
 if TUNE:
@@ -112,7 +112,7 @@ if TUNE:
     print(f"tuning: training time {sum(r['train_seconds'] for r in tuning['rows']):.0f} s as recorded in its checkpoints")
 print("settings used:", train_overrides)
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## Train and evaluate
 # Each model is trained on random adjacent-view sequences of the training split, with the occupancy
 # cross-entropy at every view. Checkpoints are cached by config hash (a rerun reuses them; an
@@ -127,7 +127,7 @@ print("settings used:", train_overrides)
 # of its rays; a voxel behind the table top is free too (the objects stand on the table, a prior every
 # learned model also picks up); voxels no view has seen stay occupied.
 
-# %%
+# %% tags=[]
 runs = {env: experiments.run_reconstruction(profile, env, MODELS + (MULTI_ONLY if env == "multi" else []), seed=SEED,
                                             iterations=iterations, retrain=RETRAIN, eval_walks=EVAL_WALKS,
                                             extra_methods={"carving": SpaceCarving(profile.data, carve_behind_table=True)},
@@ -137,20 +137,20 @@ for env, run in runs.items():  # training time as recorded step by step in each 
     print(f"{env}: {len(run['test'])} test sequences; training time (s): "
           + ", ".join(f"{k} {sum(h['seconds']):.0f}" for k, h in run["histories"].items()))
 
-# %%
+# %% tags=[]
 viz.save(viz.loss_curves({env: run["histories"] for env, run in runs.items()}), "03_loss_curves.png")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## Table 1
 # Mean IoU over the test sequences after each view, ours beside the paper's. `auc` is the mean over
 # the four views (the area under the IoU-per-view curve), a summary the peers do not report.
 
-# %%
+# %% tags=[]
 results = {env: runs[env]["results"] for env in ENVIRONMENTS}
 rows = reports.table1_rows(results, out_dir=figures_dir(), name="table1")
 display(Markdown((figures_dir() / "table1.md").read_text()))
 
-# %%
+# %% tags=[]
 viz.save(viz.iou_per_view_figure({env: {reports.label(k): metrics.mean_per_view(r) for k, r in results[env].items()}
                                   for env in ENVIRONMENTS}, THRESHOLD), "03_iou_per_view.png")
 for env in ENVIRONMENTS:
@@ -159,21 +159,21 @@ for env in ENVIRONMENTS:
     print(f"{env}: best after 4 views: {best} ({pv[best][-1]:.3f}); gain from view 1 to 4: "
           + ", ".join(f"{k} {v[-1] - v[0]:+.3f}" for k, v in pv.items()))
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ### Per category
 
-# %%
+# %% tags=[]
 for env in ENVIRONMENTS:
     display(Markdown(reports.per_category_table(results[env], env, out_dir=figures_dir())))
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ### How good is the learnt depth?
 # *Ours + learnt depth* can only be as good as the depth and masks it unprojects. Below, the depthnet
 # on the two-object test views, after its pretraining alone and after the end-to-end fine-tuning:
 # the mean absolute z-depth error on the true foreground (world units; the grid is 1 unit wide, a
 # voxel 1/S), and the IoU of its mask with the true mask.
 
-# %%
+# %% tags=[]
 models_multi, test_multi = runs["multi"]["models"], runs["multi"]["test"]
 if "grnn_learnt_depth" in models_multi:
     quality = {}
@@ -187,13 +187,13 @@ if "grnn_learnt_depth" in models_multi:
 else:
     print("ours + learnt depth was not trained in this run")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## Reconstructions
 # The paper's reconstruction figure: input views, then the 1D-LSTM, LSM + depth and ours after each
 # view, and the ground truth (LSM's world-grid prediction is resampled into the first view's frame
 # for display).
 
-# %%
+# %% tags=[]
 show = {"1D-LSTM": "lstm", "LSM+depth": "lsm_depth", "ours": "grnn"}
 for env in ENVIRONMENTS:
     test = runs[env]["test"]
@@ -203,11 +203,11 @@ for env in ENVIRONMENTS:
     viz.save(viz.reconstruction_figure(batch, preds, items=[0, 1], threshold=THRESHOLD),
              f"03_reconstructions_{env}.png", dpi=80)
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # Reconstructions export as meshes (marching cubes at the IoU threshold, PLY, in the first view's
 # frame) for any viewer:
 
-# %%
+# %% tags=[]
 example = preds["ours"][0, -1, 0].numpy()
 if (example >= THRESHOLD).any():
     ply = experiments.export_mesh(example, figures_dir() / "03_ours_multi_example.ply", threshold=THRESHOLD,
@@ -216,7 +216,7 @@ if (example >= THRESHOLD).any():
 else:
     print("the example reconstruction has no voxel above the threshold: nothing to export")
 
-# %%
+# %% tags=[]
 trained = [sum(h["seconds"]) for run in runs.values() for h in run["histories"].values() if not h.get("meta", {}).get("reused")]
 trained += [r["seconds"] for r in (tuning["rows"] if TUNE else []) if r["seconds"] > 0]
 cost.finish(details=f"{len(trained)} trainings ran ({sum(trained):.0f} s), the others reused cached checkpoints")
