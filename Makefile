@@ -50,6 +50,7 @@ reproduce: env sync
 		if [ "$(PROFILE)" = cpu ]; then out=$$nb; else mkdir -p build/$(PROFILE); out=build/$(PROFILE)/$$(basename $$nb); fi; \
 		echo "== $$nb ($(PROFILE)) -> $$out"; \
 		GARNET_PROFILE=$(PROFILE) MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $$nb $$out; \
+		if [ "$$out" = "$$nb" ]; then $(VENV)/bin/jupytext --sync $$nb >/dev/null; fi; \
 	done
 
 test: env unit nbtest lab-check

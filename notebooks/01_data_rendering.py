@@ -15,7 +15,7 @@
 #     name: garnet
 # ---
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # # 01 · Data: the synthetic scenes of the paper, rendered headless
 #
 # The paper (Sec. 4) renders ShapeNet scenes of single objects and of two occluding objects on a table
@@ -31,7 +31,7 @@
 # truth in the memory frame of every view (and in a world-aligned grid for the LSM baseline).
 # All conventions are stated once, in `garnet_lib/camera.py`.
 
-# %%
+# %% tags=[]
 import os
 import platform
 
@@ -55,7 +55,7 @@ GALLERY_PER_CATEGORY = 6
 VISIBILITY_SCENES = None  # scenes per environment for the visibility study (None: 3 on smoke, else 24)
 WORKERS = None  # data-generation processes (None: 1 on smoke, in the kernel; else 2)
 
-# %%
+# %% tags=[]
 cost = reports.RunCost("01_data_rendering", PROFILE)
 profile = get_profile(PROFILE)
 seed_everything(SEED)
@@ -66,45 +66,45 @@ workers = WORKERS or (1 if profile.name == "smoke" else 2)
 print(f"{profile.name}: images {cfg.image_size}^2, grid {cfg.grid_size}^3, {sphere.n_views} views, "
       f"scenes train {cfg.n_train}, test {cfg.n_test}; seed {SEED}")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## The categories and their variation
 # Each category is a small parametric program: proportions vary, and parts come and go (chairs with
 # or without armrests, slatted or solid backs, four legs or a pedestal; airplanes with or without
 # engines, swept or straight wings, T-tails; hollow mugs and bowls whose inside matters). Every part
 # is a watertight mesh with its own color, so voxel inside-tests are exact.
 
-# %%
+# %% tags=[]
 viz.save(viz.shape_gallery(CATEGORIES, GALLERY_PER_CATEGORY, SEED), "01_gallery.png")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## One two-object scene from all 54 views
 # Two objects of similar size, centroids 0.25–0.35 from the origin on a line through it, the pair
 # rotated uniformly in [−90°, 90°]. From azimuths along that line one object hides the other: this is
 # what later makes a second and third view worth having.
 
-# %%
+# %% tags=[]
 scene = data.make_split_scene(cfg, "multi", "train", 0, SEED)
 out = render.render_views(scene, sphere, cfg.image_size)
 print("objects:", scene.categories, "| params:", {k: np.round(v, 3).tolist() for k, v in scene.params.items()})
 viz.save(viz.contact_sheet(out["rgb"], sphere), "01_contact_sheet.png")
 
-# %%
+# %% tags=[]
 viz.save(viz.view_panels(out, view=sphere.view_index(0, 4)), "01_view_channels.png")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## Ground truth voxels
 # Ground truth lives in the *memory frame* of a sequence's first view: a cube of side
 # `grid_extent` centered at the origin, axis-aligned with that camera (depth into the picture). Below,
 # the same scene voxelized in the frames of two different first views and in the world-aligned grid;
 # colors are instance ids.
 
-# %%
+# %% tags=[]
 frames = {"first view = (20°, 0°)": sphere.rotation(0),
           "first view = (60°, 180°)": sphere.rotation(sphere.view_index(2, 9)),
           "world-aligned": np.eye(3)}
 viz.save(viz.ground_truth_frames(scene, frames, cfg.grid_size, cfg.grid_extent), "01_gt_voxels.png")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## How much of each object does a view see?
 # A single view sees only part of each object's surface: its back is hidden by itself
 # (self-occlusion), and in two-object scenes part of the front is hidden by the other object. We
@@ -112,7 +112,7 @@ viz.save(viz.ground_truth_frames(scene, frames, cfg.grid_size, cfg.grid_extent),
 # views* is the share of surface points seen by at least one of the first t views of random
 # adjacent-view walks — the information that a multi-view model can accumulate.
 
-# %%
+# %% tags=[]
 vis = data.visibility_study(cfg, ENVIRONMENTS, n_visibility, seed=SEED, walk_len=4)
 summary = data.visibility_summary(vis)
 for env, r in summary.items():
@@ -124,22 +124,22 @@ print(f"two-object scenes: in {m['occluded_over_20']:.1f}% of (object, view) pai
       f"surface hidden by the other (at most {m['worst_view_hidden_max']:.0f}%)")
 viz.save(viz.visibility_figure(vis), "01_visibility.png")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## The data sets
 # Deterministic train and test splits per environment, generated once and cached (keyed by profile,
 # config hash and the generator version `garnet_lib.data.GENERATOR_VERSION`, with a manifest and
 # per-shard digests; a partial or corrupted cache is regenerated, never silently used). Scene `i` of
 # a split has its own seed, so splits are disjoint and the same seed gives the same bytes.
 
-# %%
+# %% tags=[]
 caches = {(env, split): data.get_split(profile, env, split, seed=SEED) for env in ENVIRONMENTS for split in data.SPLITS}
 arrays = {key: c.load(workers=workers) for key, c in caches.items()}
 print(data.category_table(arrays))
 print("cache folder (under the cache root):", caches["single", "train"].path.parent.parent.relative_to(cache_root()))
 
-# %%
+# %% tags=[]
 viz.save(viz.dataset_figure(arrays), "01_dataset_stats.png")
 
-# %%
+# %% tags=[]
 cost.finish()
 print(cost)

@@ -15,7 +15,7 @@
 #     name: garnet
 # ---
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # # 02 · Unprojection: from one RGB-D view to a 3D feature tensor (the paper's Figure 2)
 #
 # The geometry-aware RNN keeps its memory as a 3D feature tensor. Each new view is *unprojected*
@@ -34,7 +34,7 @@
 # Conventions (OpenCV camera frame, z-depth, grid layout) are those of `garnet_lib/camera.py`; the
 # code is `garnet_lib/unproject.py`.
 
-# %%
+# %% tags=[]
 import os
 import platform
 
@@ -56,7 +56,7 @@ SEED = 0
 KIND = "multi"  # scene kind: "single" or "multi" (two objects, one may hide the other)
 VIEWS = None  # view indices of the sequence; None: 6 views around the sphere (azimuth step 60 deg)
 
-# %%
+# %% tags=[]
 cost = reports.RunCost("02_unprojection_walkthrough", PROFILE)
 profile = get_profile(PROFILE)
 cfg = profile.data
@@ -76,13 +76,13 @@ print(f"profile {profile.name}: {H}x{H} images, {S}^3 grid of side {E}, fov {sph
 print("objects:", [o.category for o in scene.objects], "| walk (elev, azim):", [(int(e), int(a)) for e, a in angles])
 print("GT occupied voxels:", int(gt.sum()))
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## One view, unprojected in its own camera frame
 # The first view of the sequence is the reference: its memory grid is axis-aligned with it, depth index
 # $k$ running away from the camera. We look at one *horizontal* slice of the grid (fixed image row
 # $y$, red line below): in it, rows are depths (camera at the bottom) and columns are $x$.
 
-# %%
+# %% tags=[]
 cam0 = U.unproject_camera_frame(rgb[:, 0], depth[:, 0], mask[:, 0], sphere, grid)[0]  # (7, S, S, S)
 j = VU.best_slice(gt)
 row = int((j + 0.5) / S * H)  # the image row through the slice's center at the grid center depth
@@ -91,7 +91,7 @@ viz.save(VU.plot_inputs(rgb[0, 0], depth[0, 0], mask[0, 0], row=row,
 viz.save(VU.plot_channel_slices(cam0, j, title=f"the 7 channels at horizontal slice y = {j} (camera below, depth upward)"),
          "02_channels.png")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # Channels, in order (`unproject.CHANNELS`): RGB minus 0.5 (so that zero, the value outside the
 # view frustum, is neutral), depth $(d - \text{radius})\cdot m$ (zero on the background), mask $m$,
 # surface shell, grid depth. Outside the frustum (the two dark wedges at the bottom corners) all
@@ -102,14 +102,14 @@ viz.save(VU.plot_channel_slices(cam0, j, title=f"the 7 channels at horizontal sl
 # with thickness th = 1.5 voxels and $\tau$ = 0.1 voxel, so that it is differentiable in depth and
 # mask (`soft=False` gives the binary version).
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## The ray-shaped smear
 # Below, the RGB channels of the slice for the reference view in its own frame, and for three other
 # views at the same elevation (azimuths 40°, 80° and -40°) warped into the reference frame. Each
 # view's colors are smeared along *its* rays, which fan out from its own camera (off the picture,
 # in the direction of that camera); only near the surfaces do the views agree.
 
-# %%
+# %% tags=[]
 fused = U.unproject_sequence(rgb, depth, mask, ang, sphere, grid, method="fused")[0]  # (T, 7, S, S, S)
 e0, a0 = sphere.view_coords(int(walk[0]))
 smear_views = [sphere.view_index(e0, a0 + d) for d in (0, 2, 4, -2)]
@@ -120,19 +120,19 @@ viz.save(VU.plot_rgb_smears(list(smear), j, [f"view ({e:.0f}, {a:.0f})" for e, a
                             suptitle=f"RGB channels at slice y = {j}, all in the frame of view "
                                      f"({a2[0, 0, 0]:.0f}, {a2[0, 0, 1]:.0f})"), "02_rgb_smear.png")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## The surface shell
 # The shell of the reference view against the ground truth voxels (grey): green shell voxels lie
 # within one voxel of an occupied voxel, red ones do not. A single view only sees the front of the
 # objects, and not what one object hides of the other.
 
-# %%
+# %% tags=[]
 stats = metrics.shell_stats(fused[:, 5], gt)
 viz.save(VU.plot_shells_3d([fused[0, 5]], gt, ["view 0 shell vs GT"], j=j), "02_shell.png")
 print(f"view 0: {int((fused[0, 5] > 0.5).sum())} shell voxels, {100 * stats['on_gt'][0]:.1f}% of them occupied in the GT "
       f"({100 * stats['near_gt'][0]:.1f}% within one voxel); they cover {100 * stats['coverage'][0]:.1f}% of the GT voxels")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## Shells accumulating in the first view's frame
 # Rotated by the relative egomotion into the first view's frame, the shells of successive views
 # land on the same ground-truth voxels and together cover more of the objects (each view's shell
@@ -145,7 +145,7 @@ print(f"view 0: {int((fused[0, 5] > 0.5).sum())} shell voxels, {100 * stats['on_
 # and bowls are hollow) and from the ground truth's voxel-center inside test. On a solid analytic
 # sphere 99% of shell voxels are inside it (`tests/test_unproject.py`).
 
-# %%
+# %% tags=[]
 steps = sorted(set([1, 2, len(walk) // 2, len(walk)]))
 wrong = U.unproject_sequence(rgb, depth, mask, ang[:, :1].expand_as(ang), sphere, grid)[0]  # no egomotion
 ws = metrics.shell_stats(wrong[:, 5], gt)
@@ -158,7 +158,7 @@ print(VU.shell_table(stats, angles))
 print(f"without egomotion, views 1..: shells occupied in GT {100 * np.nanmean(ws['on_gt'][1:]):.1f}% "
       f"({100 * np.nanmean(ws['near_gt'][1:]):.1f}%), GT covered {100 * ws['coverage'][-1]:.1f}%")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # ## Two-step vs fused warp
 # The paper unprojects into the current camera's frame and then rotates the tensor into the
 # reference frame (two interpolations: bilinear in the image, trilinear in the volume). Composing
@@ -166,7 +166,7 @@ print(f"without egomotion, views 1..: shells occupied in GT {100 * np.nanmean(ws
 # the images. The two agree up to the second interpolation, which blurs the two-step tensor (soft
 # silhouettes, a thicker but fainter shell); the fused one is also faster (no intermediate volume).
 
-# %%
+# %% tags=[]
 t = len(walk) - 1
 two = U.unproject_sequence(rgb, depth, mask, ang, sphere, grid, method="two_step")[0]
 viz.save(VU.plot_warp_comparison(fused[t], two[t], j, title=f"view {t} warped into view 0's frame, slice y = {j}"),
@@ -181,13 +181,13 @@ ts = metrics.shell_stats(two[:, 5], gt)
 print(f"shell voxels occupied in the GT: two-step {100 * np.nanmean(ts['on_gt']):.1f}%, fused {100 * np.nanmean(stats['on_gt']):.1f}%; "
       f"GT covered by all shells: two-step {100 * ts['coverage'][-1]:.1f}%, fused {100 * stats['coverage'][-1]:.1f}%")
 
-# %% [markdown]
+# %% [markdown] tags=[]
 # `tests/test_unproject.py` checks all this quantitatively: a naive per-voxel loop gives the same
 # tensor; on an analytic sphere the shells of all 54 views lie within 1.5 voxels of the surface and
 # their union covers the visible surface; the fused warp is closer to the exact sphere than the
 # two-step one; reading the volume back at each pixel's surface point reproduces the image; the
 # soft shell passes `gradcheck`. `tests/benchmarks/bench_unproject.py` times both warps.
 
-# %%
+# %% tags=[]
 cost.finish()
 print(cost)
