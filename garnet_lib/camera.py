@@ -38,6 +38,14 @@ Moves
     ``(0, 0)``, in units of one elevation ring (20 deg) and one azimuth step (20 deg). Azimuth
     wraps around; elevation is clamped to the sphere, so at the top or bottom ring the elevation
     part of a move is dropped (a pure elevation move off the sphere stays in place).
+
+Walks (:meth:`ViewSphere.random_walk`, :data:`WALK_RULE`)
+    A sequence of ``T`` randomly selected *nearby* views visits ``T`` distinct views, each a
+    neighbour of the previous one: the next view is drawn uniformly among the *distinct, unvisited*
+    views the 8 moves reach (a middle-ring view has 8, a top or bottom ring view 5). A walk is boxed
+    in when every neighbour is visited; it then jumps to an unvisited view the fewest moves away
+    (uniform among ties). Every view has at least 5 distinct neighbours, so a walk of up to 6 views
+    is never boxed in. Training, test sequences and the random policy all use this rule.
 """
 from __future__ import annotations
 
@@ -52,6 +60,10 @@ WORLD_UP = np.array([0.0, 0.0, 1.0])
 
 #: The 8 adjacent-view moves as (d_elevation_index, d_azimuth_index).
 ACTIONS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
+#: The identity of the walk rule; it enters every training run's identity
+#: (:func:`garnet_lib.checkpoints.run_config`), so a new rule never reuses a checkpoint of the old.
+#: Version 1 forbade only staying in place (steps straight back and duplicate moves were allowed).
+WALK_RULE = "distinct-unvisited-neighbours-v2"
 ACTION_NAMES = ("up", "down", "left", "right", "up-left", "up-right", "down-left", "down-right")
 
 
@@ -118,15 +130,42 @@ class ViewSphere:
         """The views reached by the 8 actions (in action order; duplicates at the edges)."""
         return [self.move(view, k) for k in range(len(ACTIONS))]
 
+    def distinct_neighbors(self, view: int) -> list[int]:
+        """The distinct views other than ``view`` that one move reaches, in first-action order."""
+        return list(dict.fromkeys(v for v in self.neighbors(view) if v != int(view)))
+
     def random_walk(self, rng: np.random.Generator, length: int, start: int | None = None) -> np.ndarray:
-        """A sequence of ``length`` views along random adjacent moves that change the view."""
+        """``length`` distinct views by the rule of the module docstring (*Walks*): each next view
+        uniform among the distinct unvisited neighbours; boxed in, the nearest unvisited view.
+
+        Returns ``(length,)`` int64 view indices. ``start``: the first view (default uniform).
+        Raises ``ValueError`` when ``length`` is not in ``1..n_views``.
+        """
+        length = int(length)
+        if not 1 <= length <= self.n_views:
+            raise ValueError(f"a walk of distinct views has 1..{self.n_views} views, got length {length}")
         view = int(rng.integers(self.n_views)) if start is None else int(start)
-        out = [view]
+        self.view_coords(view)  # validates start
+        out, seen = [view], {view}
         while len(out) < length:
-            choices = [v for v in self.neighbors(view) if v != view]
+            choices = [v for v in self.distinct_neighbors(view) if v not in seen]
+            if not choices:
+                choices = self._nearest_unvisited(view, seen)
             view = int(choices[rng.integers(len(choices))])
             out.append(view)
+            seen.add(view)
         return np.array(out, dtype=np.int64)
+
+    def _nearest_unvisited(self, view: int, seen: set) -> list[int]:
+        """The unvisited views the fewest moves from ``view`` (breadth-first), in index order."""
+        frontier, reached = {view}, {view}
+        while frontier:
+            frontier = {n for v in frontier for n in self.distinct_neighbors(v)} - reached
+            reached |= frontier
+            hits = sorted(frontier - seen)
+            if hits:
+                return hits
+        raise ValueError("every view is visited")
 
     def intrinsics(self, image_size: int) -> np.ndarray:
         return intrinsics(image_size, self.fov_deg)

@@ -2,7 +2,7 @@
 
 A training run is identified by :func:`run_config`: the profile (every field but
 ``train.iterations``, so that more iterations continue the same run), the environment, the model
-name and version, the seed, the walks per scene, the world size, the data (the cache folder's
+name and version, the seed, the walks per scene and their rule (:data:`garnet_lib.camera.WALK_RULE`), the world size, the data (the cache folder's
 name, which carries :data:`garnet_lib.data.GENERATOR_VERSION`, or the digest of arrays passed in)
 and, for a run started from other checkpoints, their identities. Its hash names the folder
 (:func:`checkpoint_dir`, the one path function):
@@ -28,6 +28,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from .camera import WALK_RULE
 from .config import Profile, config_hash, get_profile
 from .data import dataset_dir
 from .models import model_version
@@ -76,6 +77,7 @@ def run_config(name: str, profile: Profile, env: str, seed: int = 0, walks_per_s
         "model_version": model_version(name),
         "seed": int(seed),
         "walks_per_scene": int(walks_per_scene),
+        "walk_rule": WALK_RULE,
         "world_size": int(world_size),
         # the data cache's folder name: its config hash and the generating code's digest
         "data": data_id or f"cache:{dataset_dir(profile.name, profile.data, DATA_SEED).name}",

@@ -35,6 +35,7 @@ class DataConfig:
     grid_size: int = 32  # S: the memory grid and ground truth are S^3
     n_train: dict = field(default_factory=lambda: {"single": 480, "multi": 320})
     n_test: dict = field(default_factory=lambda: {"single": 120, "multi": 120})
+    n_val: dict = field(default_factory=lambda: {"single": 40, "multi": 40})  # held out: when to stop training
     fov_deg: float = 30.0  # full field of view of the pinhole camera
     radius: float = 2.0  # camera distance from the origin (world units)
     grid_extent: float = 1.0  # side of the cubic memory grid, centered at the origin
@@ -75,6 +76,7 @@ class TrainConfig:
     amp: str = "auto"  # "auto": bf16 where supported, "off": fp32
     channels_last: bool = True
     log_every: int = 25
+    freeze: tuple = ()  # submodules whose weights stay fixed, e.g. ("depthnet",) (names of named_modules)
 
     def __post_init__(self):
         def positive_int(name, minimum=1):
@@ -91,6 +93,10 @@ class TrainConfig:
                 raise ValueError(f"train.{name} must be a positive number, got {v!r}")
         if not isinstance(self.iou_threshold, (int, float)) or not 0 < self.iou_threshold < 1:
             raise ValueError(f"train.iou_threshold must be in (0, 1), got {self.iou_threshold!r}")
+        if isinstance(self.freeze, (list, str)):  # a JSON/CLI list, or one name
+            object.__setattr__(self, "freeze", (self.freeze,) if isinstance(self.freeze, str) else tuple(self.freeze))
+        if not isinstance(self.freeze, tuple) or not all(isinstance(n, str) and n for n in self.freeze):
+            raise ValueError(f"train.freeze must be a tuple of submodule names, got {self.freeze!r}")
         if self.amp not in ("auto", "off", "bf16"):
             raise ValueError(f"train.amp must be one of auto, off, bf16; got {self.amp!r}")
 
@@ -128,6 +134,7 @@ def _smoke() -> Profile:
             grid_size=16,
             n_train={"single": 12, "multi": 12},
             n_test={"single": 6, "multi": 6},
+            n_val={"single": 4, "multi": 4},
             shard_size=6,
         ),
         model=ModelConfig(
@@ -158,6 +165,7 @@ def _paper() -> Profile:
             grid_size=64,
             n_train={"single": 2000, "multi": 232},  # the paper: 332 two-object scenes, 70% train
             n_test={"single": 400, "multi": 100},
+            n_val={"single": 200, "multi": 40},
             shard_size=20,
         ),
         model=ModelConfig(

@@ -3,7 +3,8 @@
 Generation
 ----------
 Each environment (``single``: one chair/car/airplane on a table; ``multi``: two occluding objects of
-helmet/mug/bowl/camera) has a train and a test split. Scene ``i`` of a split is generated from its
+helmet/mug/bowl/camera) has a train, a test and a val split (held-out scenes that decide when a
+baseline stops training: never trained on, never tested on). Scene ``i`` of a split is generated from its
 own seed, ``SeedSequence([seed, env, split, i])``, so splits never share a scene and the same seed
 gives byte-identical arrays. Per scene we store all 54 views and ground truth:
 
@@ -42,7 +43,7 @@ from .config import CATEGORIES, ENVIRONMENTS, DataConfig, config_hash
 from .progress import progress_bar
 from .utils import arrays_digest, atomic_path, cache_root
 
-SPLITS = ("train", "test")
+SPLITS = ("train", "test", "val")  # val: held-out scenes that decide when a baseline stops training
 FORMAT_VERSION = 1
 
 
@@ -120,7 +121,7 @@ class SplitCache:
 
     @property
     def n_scenes(self) -> int:
-        return int((self.data_cfg.n_train if self.split == "train" else self.data_cfg.n_test)[self.env])
+        return int(getattr(self.data_cfg, f"n_{self.split}")[self.env])
 
     def _expected_manifest_head(self) -> dict:
         return {"format": FORMAT_VERSION, "env": self.env, "split": self.split, "seed": self.seed,

@@ -3,7 +3,8 @@
 :func:`evaluate` scores occupancy IoU after each view of every test sequence (against the ground
 truth of the model's ``output_frame``); :func:`depth_quality` scores a depthnet's depth and mask;
 :func:`reference_frame_probs` gives any model's probabilities in the first view's frame (LSM's
-world-grid output resampled, :func:`world_to_reference`). The IoU maths is :mod:`garnet_lib.metrics`.
+world-grid output resampled, :func:`world_to_reference`); :func:`validation_loss` is the held-out
+occupancy loss that decides when a baseline stops training. The IoU maths is :mod:`garnet_lib.metrics`.
 """
 from __future__ import annotations
 
@@ -91,6 +92,36 @@ def evaluate(model, dataset, threshold: float, batch_size: int = 4,
         "threshold": float(threshold),
         "frame": frame,
     }
+
+
+def validation_loss(model: torch.nn.Module, dataset, pos_weight: float, batch_size: int = 4,
+                    device=None, max_items: int | None = None) -> float:
+    """The training objective on held-out sequences: the mean occupancy cross-entropy (positive
+    weight ``pos_weight``, as the model was trained) over every view of every sequence of
+    ``dataset``, against the ground truth of the model's output frame; fp32, no gradient."""
+    from .models import target_for
+    from .models.losses import occupancy_loss
+
+    if device is None:
+        p = next(model.parameters(), None)
+        device = p.device if p is not None else torch.device("cpu")
+    was_training = model.training
+    model.eval()
+    n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
+    if n < 1:
+        raise ValueError("validation_loss needs a non-empty dataset")
+    total = 0.0
+    try:
+        with torch.no_grad():
+            for s0 in range(0, n, batch_size):
+                items = [dataset[i] for i in range(s0, min(n, s0 + batch_size))]
+                batch = {k: v.to(device) for k, v in collate(items).items()}
+                logits = model(batch)["occupancy_logits"].float()
+                total += float(occupancy_loss(logits, target_for(model, batch), pos_weight)) * len(items)
+    finally:
+        if was_training:
+            model.train()
+    return total / n
 
 
 def depth_quality(depthnet, dataset, batch_size: int = 8, max_items: int | None = None, threshold: float = 0.5) -> dict:

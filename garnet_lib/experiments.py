@@ -6,14 +6,17 @@ that :func:`garnet_lib.reports.table1_rows` turns into the paper's Table 1.
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .camera import Grid
 from .data import ViewSequenceDataset, collate, get_split
-from .evaluation import evaluate, reference_frame_probs, world_to_reference  # noqa: F401
+from .evaluation import evaluate, reference_frame_probs, validation_loss, world_to_reference  # noqa: F401
+from .utils import atomic_path
 
 #: Test sequences: their own seed, so that every model sees the very same walks.
 TEST_WALK_SEED = 1000
@@ -26,10 +29,102 @@ def test_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = 2, arr
                                walks_per_scene=walks_per_scene, seed=TEST_WALK_SEED + seed)
 
 
+def val_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = 2) -> ViewSequenceDataset:
+    """Fixed walks on the held-out ``val`` scenes of ``env``: the sequences that decide when a
+    baseline stops (:func:`train_until_plateau`); never trained on, never tested on."""
+    arrays = get_split(profile, env, "val", seed=seed).load(progress=False)
+    return ViewSequenceDataset(arrays, profile.data, seq_len=profile.data.seq_len,
+                               walks_per_scene=walks_per_scene, seed=TEST_WALK_SEED + 700 + seed)
+
+
+#: The stopping rule of :func:`train_until_plateau`: the held-out loss is measured every ``chunk``
+#: iterations; training stops at the first measurement that is not at least ``tolerance``
+#: (relative) below the best one before it, or at the cap ``max_iterations``.
+PLATEAU_RULE = {"chunk": 250, "tolerance": 0.01}
+PLATEAU_FILE = "plateau.json"
+
+
+def plateau_stop(val_loss: dict, chunk: int, tolerance: float, max_iterations: int) -> tuple[int | None, str]:
+    """Where the rule of :data:`PLATEAU_RULE` stops, given ``{iteration: held-out loss}``.
+
+    Returns ``(iteration, reason)``; ``(None, "")`` while it must train on."""
+    best, it = None, chunk
+    while it <= max_iterations:
+        if it not in val_loss:
+            return None, ""
+        loss = val_loss[it]
+        if best is not None and loss > best * (1.0 - tolerance):
+            return it, f"held-out loss {loss:.4f} at {it} is not {tolerance:.0%} below the best before it, {best:.4f}"
+        best = loss if best is None else min(best, loss)
+        if it == max_iterations:
+            return it, f"cap of {max_iterations} iterations reached (held-out loss still improving)"
+        it = min(it + chunk, max_iterations)
+    return max_iterations, f"cap of {max_iterations} iterations reached"
+
+
+def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDataset, max_iterations: int,
+                        chunk: int | None = None, tolerance: float | None = None, seed: int = 0,
+                        overrides: dict | None = None, retrain: bool = False, progress: bool = True):
+    """Train ``name`` until its held-out loss stops improving (:data:`PLATEAU_RULE`), at most
+    ``max_iterations``.
+
+    The run is the ordinary cached run of :func:`garnet_lib.train.train_model` (iterations are not
+    part of its identity, so each chunk continues it exactly); after each chunk the loss on
+    ``val_set`` (:func:`val_dataset`) is written to ``plateau.json`` beside the checkpoint (temp file,
+    then rename), so a rerun reads where it stopped and an interrupted one resumes. The model
+    returned is the one at the stopping iteration (within ``tolerance`` of the best measured).
+    ``overrides``: ``{train field: value}``. Returns ``(model, history)``; ``history["meta"]
+    ["plateau"]`` holds ``val_loss`` ``{iteration: loss}``, ``stopped_at``, ``reason`` and the rule.
+    """
+    from .checkpoints import checkpoint_dir, resolve_profile, run_config
+    from .train import train_model
+
+    chunk = int(chunk or PLATEAU_RULE["chunk"])
+    tolerance = float(PLATEAU_RULE["tolerance"] if tolerance is None else tolerance)
+    max_iterations = int(max_iterations)
+    if chunk < 1 or max_iterations < chunk or not 0 <= tolerance < 1:
+        raise ValueError(f"train_until_plateau needs chunk >= 1, max_iterations >= chunk and 0 <= tolerance < 1; "
+                         f"got chunk {chunk}, max_iterations {max_iterations}, tolerance {tolerance}")
+    over = {"train": dict(overrides)} if overrides else None
+    prof = resolve_profile(profile, over)
+    record_path = checkpoint_dir(run_config(name, prof, env, seed)) / PLATEAU_FILE
+    val_loss = {}
+    if record_path.exists() and not retrain:
+        try:
+            val_loss = {int(k): float(v) for k, v in json.loads(record_path.read_text())["val_loss"].items()}
+        except (OSError, ValueError, KeyError, TypeError):
+            val_loss = {}  # unreadable: measured again
+    stop, reason = plateau_stop(val_loss, chunk, tolerance, max_iterations)
+    it = stop or max([k for k in val_loss if k <= max_iterations], default=0)
+    first = True
+    while True:
+        target = stop or min(it + chunk, max_iterations)
+        model, history = train_model(name, profile, env=env, seed=seed, iterations=target,
+                                     retrain=retrain and first, progress=progress, overrides=over)
+        first = False
+        done = len(history["iteration"]) and history["iteration"][-1]
+        if done != target:
+            raise RuntimeError(f"{name}/{env}: the checkpoint holds {done} iterations, not the {target} the held-out "
+                               f"record asks for; rerun with retrain=True")
+        if target not in val_loss:
+            val_loss[target] = validation_loss(model, val_set, prof.train.pos_weight, prof.train.batch_size)
+        stop, reason = plateau_stop(val_loss, chunk, tolerance, max_iterations)
+        record = {"val_loss": {str(k): v for k, v in sorted(val_loss.items())}, "stopped_at": stop, "reason": reason,
+                  "rule": {"chunk": chunk, "tolerance": tolerance, "max_iterations": max_iterations}}
+        record_path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(record_path, suffix=".json") as tmp:
+            Path(tmp).write_text(json.dumps(record, indent=1))
+        if stop is not None and stop == target:
+            history.setdefault("meta", {})["plateau"] = record
+            return model, history
+        it = target
+
+
 def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dict | int | None = None,
                        retrain: bool = False, eval_walks: int = 2, progress: bool = True,
                        extra_methods: dict | None = None, train_overrides: dict | None = None,
-                       pretrain_depth: int | None = None) -> dict:
+                       pretrain_depth: int | None = None, plateau: dict | None = None,
+                       plateau_chunk: dict | None = None) -> dict:
     """Train (or reuse) and evaluate every model of ``models`` on ``env``.
 
     ``iterations``: one count for all models, or ``{name: count}`` (missing names: the profile's).
@@ -39,6 +134,12 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
     iterations (model ``depthnet``, batches of ``2 x batch_size`` sequences), then start from that
     depthnet and from the trained ``grnn`` (which must come earlier in ``models``) and fine-tune
     end to end for ``iterations["grnn_learnt_depth"]``. ``None``/0: train it from scratch.
+    ``plateau``: ``{name: max_iterations}`` of the models trained until their held-out loss stops
+    improving (:func:`train_until_plateau`, on :func:`val_dataset`) instead of for a fixed count;
+    ``plateau_chunk``: ``{name: iterations between held-out measurements}`` (default the rule's).
+    A model whose output frame is the world grid (LSM) is scored in the first view's frame, its
+    probabilities resampled there (:func:`reference_frame_probs`), against the same ground truth as
+    every other model; its own world-grid score is kept as ``results[name + "@world"]``.
     Returns ``{"results": {name: evaluate-dict}, "histories": {name: history}, "models": {name: model},
     "seconds": {name: wall seconds of training (0 when reused)}, "test": ViewSequenceDataset}``.
     """
@@ -47,6 +148,8 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
     test = test_dataset(profile, env, seed=seed, walks_per_scene=eval_walks)
     out = {"results": {}, "histories": {}, "models": {}, "seconds": {}, "test": test}
     overrides = train_overrides or {}
+    grid = Grid.from_config(profile.data)
+    val_set = None
     for name in models:
         n_it = iterations.get(name) if isinstance(iterations, dict) else iterations
         init_from = None
@@ -65,19 +168,43 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
             t0 = time.perf_counter()
             init_from = [out["histories"]["grnn"]["meta"]["checkpoint"], dn_hist["meta"]["checkpoint"]]
         over = overrides.get(name)
-        model, history = train_model(name, profile, env=env, seed=seed, iterations=n_it, retrain=retrain,
-                                     progress=progress, overrides={"train": over} if over else None,
-                                     init_from=init_from)
+        if plateau and name in plateau:
+            if val_set is None:
+                val_set = val_dataset(profile, env, seed=seed)
+            model, history = train_until_plateau(name, profile, env, val_set, max_iterations=plateau[name],
+                                                 chunk=(plateau_chunk or {}).get(name), seed=seed, overrides=over,
+                                                 retrain=retrain, progress=progress)
+        else:
+            model, history = train_model(name, profile, env=env, seed=seed, iterations=n_it, retrain=retrain,
+                                         progress=progress, overrides={"train": over} if over else None,
+                                         init_from=init_from)
         out["seconds"][name] = 0.0 if history.get("meta", {}).get("reused") else time.perf_counter() - t0
         model.eval()
-        out["results"][name] = evaluate(model, test, batch_size=profile.train.batch_size,
-                                        threshold=profile.train.iou_threshold, progress=progress)
+        score = dict(batch_size=profile.train.batch_size, threshold=profile.train.iou_threshold, progress=progress)
+        if getattr(model, "output_frame", "reference") == "world":
+            out["results"][name + "@world"] = evaluate(model, test, **score)
+            out["results"][name] = evaluate(_InReferenceFrame(model, grid), test, frame="reference", **score)
+        else:
+            out["results"][name] = evaluate(model, test, **score)
         out["histories"][name] = history
         out["models"][name] = model
     for label, fn in (extra_methods or {}).items():
         out["results"][label] = evaluate(fn, test, batch_size=profile.train.batch_size,
                                          threshold=profile.train.iou_threshold, frame="reference")
     return out
+
+
+class _InReferenceFrame:
+    """A world-grid model's probabilities resampled into the first view's frame, as a callable
+    ``batch -> (B, T, 1, S, S, S)`` for :func:`evaluate` (``frame="reference"``)."""
+
+    output_frame = "reference"
+
+    def __init__(self, model, grid):
+        self.model, self.grid = model, grid
+
+    def __call__(self, batch: dict) -> torch.Tensor:
+        return reference_frame_probs(self.model, batch, self.grid)
 
 
 def holdout(arrays: dict, fraction: float = 0.2) -> tuple[dict, dict]:

@@ -146,6 +146,17 @@ def to_channels_last(model: nn.Module) -> nn.Module:
 
 
 
+def freeze_modules(net: nn.Module, names) -> None:
+    """Fix the weights of the submodules ``names`` (``train.freeze``): no gradient, no optimizer
+    step. Raises ``ValueError`` naming the model's top-level submodules for an unknown name."""
+    modules = dict(net.named_modules())
+    for n in names:
+        if n not in modules or not n:
+            raise ValueError(f"train.freeze: {type(net).__name__} has no submodule {n!r}; "
+                             f"its top-level submodules: {', '.join(k for k, _ in net.named_children())}")
+        modules[n].requires_grad_(False)
+
+
 def dist_env() -> tuple[int, int, int]:
     """``(world_size, rank, local_rank)`` from torchrun's environment (``(1, 0, 0)`` without)."""
     ws = int(os.environ.get("WORLD_SIZE", "1"))
@@ -290,7 +301,8 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
     net = net.to(device)
     if tcfg.channels_last:
         to_channels_last(net)
-    optimizer = torch.optim.Adam(net.parameters(), lr=tcfg.lr)
+    freeze_modules(net, tcfg.freeze)
+    optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=tcfg.lr)
     history = _new_history()
     start = 0
     if state is not None:

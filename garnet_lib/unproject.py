@@ -33,10 +33,12 @@ Channels (:data:`CHANNELS`), in order
 
     with ``tau = sharpness * E / S`` (default ``sharpness = 0.1`` voxel: the window's edges rise
     from 0.12 to 0.88 within +-0.2 voxel). Hard (``soft=False``): ``1[d <= z < d + thickness] *
-    1[m >= 0.5]``, a binary grid as in the paper. The default ``thickness = 1.5 E / S``: any window
+    1[m >= 0.5]``, a binary grid as in the paper. The default thickness is *metric*, the same at
+    every grid size: :data:`SHELL_THICKNESS` ``= 3/64`` of the grid's side ``E`` (0.047 units for
+    ``E = 1``), the authors' ~3 voxels at 64^3 (1.5 voxels at 32^3), floored at 1.5 voxels for
+    coarse grids (16^3, the smoke profile: 3/64 E would be 0.75 voxel). The floor is why: any window
     at least one voxel long contains a voxel center of each grid column, so the shell has no holes
-    seen from the camera; the extra half voxel absorbs bilinear depth error and the soft edges. It
-    is the same metric thickness as the authors' ~3 voxels at 64^3 when ``S = 32``.
+    seen from the camera, and the extra half voxel absorbs bilinear depth error and the soft edges.
 ``grid_depth``
     ``(z - radius) / (E / 2)``: the voxel's depth along the *current* camera's axis, in ``[-1, 1]``
     for a camera-frame grid (up to ``sqrt 3`` in magnitude for a rotated one).
@@ -91,9 +93,16 @@ def grid_points(grid: Grid, dtype=torch.float32, device=None) -> torch.Tensor:
     return grid.centers_torch(dtype, device)
 
 
+#: The surface shell's default thickness as a fraction of the grid's side (see the module docstring).
+SHELL_THICKNESS = 3.0 / 64.0
+#: Its floor in voxels, for coarse grids.
+SHELL_MIN_VOXELS = 1.5
+
+
 def default_thickness(grid: Grid) -> float:
-    """Default shell thickness, ``1.5`` voxel sizes (see the module docstring)."""
-    return 1.5 * grid.voxel
+    """Default shell thickness in world units: ``max(SHELL_THICKNESS * E, SHELL_MIN_VOXELS * E / S)``
+    (3 voxels at 64^3, 1.5 at 32^3 and 16^3; see the module docstring)."""
+    return max(SHELL_THICKNESS * grid.extent, SHELL_MIN_VOXELS * grid.voxel)
 
 
 def _image_stack(rgb, depth, mask, radius):
@@ -161,7 +170,7 @@ def unproject_camera_frame(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.T
         rgb: ``(B, 3, H, W)`` in [0, 1]; depth: ``(B, 1, H, W)`` metric z-depth, 0 on background;
         mask: ``(B, 1, H, W)`` in [0, 1]. ``H == W``.
         sphere: the cameras (its ``fov_deg`` and ``radius`` are used); grid: the memory grid ``(S, E)``.
-        shell_thickness: metric thickness of the surface shell (world units; default ``1.5 E / S``).
+        shell_thickness: metric thickness of the surface shell (world units; default :func:`default_thickness`).
         soft: smooth (differentiable) shell window; ``False`` gives a binary shell.
         sharpness: width ``tau`` of the soft window's sigmoids, in voxel sizes.
 

@@ -62,12 +62,14 @@ PROFILE = os.environ.get("GARNET_PROFILE", "cpu")  # smoke | cpu | paper
 SEED = 0
 MODELS = ["grnn", "lstm", "lsm", "lsm_depth"]  # trained on both environments
 MULTI_ONLY = ["grnn_learnt_depth"]  # the paper reports learnt depth on two-object scenes
-ITERATIONS = None  # iterations of every model (None: the profile's train.iterations)
-LSTM_ITERATIONS = None  # None: 4 x ITERATIONS (its step is ~4x cheaper: equal wall-clock budgets)
-PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 5 x ITERATIONS; 0: none)
+ITERATIONS = None  # iterations of ours (None: the profile's train.iterations)
+BASELINE_MAX_ITERATIONS = None  # {model: cap}: baselines train until their held-out loss stops improving
+                                # (None: 4 x ITERATIONS for the 1D-LSTM, 5/3 x ITERATIONS for LSM and LSM+depth)
+PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 12 x ITERATIONS; 0: none)
+FREEZE_DEPTHNET = True  # ours + learnt depth: keep the pretrained depthnet fixed while the 3D part adapts
 TUNE = True  # search the baselines' settings on held-out training scenes first
 TUNE_ENV = "multi"  # the environment tuned on; the chosen settings apply to both
-TUNING_ITERATIONS = None  # {model: iterations} of the tuning runs (None: 2/3 x ITERATIONS for the LSTM, 1/4 for LSM)
+TUNING_ITERATIONS = None  # {model: iterations} of the tuning runs (None: 1/3 x ITERATIONS for the LSTM, 1/6 for LSM)
 EVAL_WALKS = 2  # random test sequences per test scene
 RETRAIN = False  # True: ignore cached checkpoints
 
@@ -84,13 +86,15 @@ seed_everything(SEED)
 THRESHOLD = profile.train.iou_threshold
 it = ITERATIONS or profile.train.iterations
 iterations = {name: ITERATIONS for name in MODELS + MULTI_ONLY if ITERATIONS}
-iterations["lstm"] = LSTM_ITERATIONS or 4 * it
-pretrain_depth = 5 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
-tuning_iterations = TUNING_ITERATIONS or {"lstm": max(2, 2 * it // 3), "lsm": max(1, it // 4), "lsm_depth": max(1, it // 4)}
+caps = BASELINE_MAX_ITERATIONS or {"lstm": 4 * it, "lsm": 5 * it // 3, "lsm_depth": 5 * it // 3}
+chunks = {"lstm": max(1, 2 * it // 3), "lsm": max(1, it // 3), "lsm_depth": max(1, it // 3)}  # held-out checks
+pretrain_depth = 12 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
+tuning_iterations = TUNING_ITERATIONS or {"lstm": max(2, it // 3), "lsm": max(1, it // 6), "lsm_depth": max(1, it // 6)}
 grid = Grid.from_config(profile.data)
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
       f"batch {profile.train.batch_size}, lr {profile.train.lr}, amp {profile.train.amp}, IoU threshold p >= {THRESHOLD}")
-print(f"iterations: {it} per model, 1D-LSTM {iterations['lstm']}, depthnet pretraining {pretrain_depth}; "
+print(f"iterations: ours {it}; baselines until the held-out loss stops improving, at most {caps} "
+      f"(checked every {chunks}); depthnet pretraining {pretrain_depth}; "
       f"tuning {'on ' + TUNE_ENV + ' ' + str(tuning_iterations) if TUNE else 'off'}")
 
 # %% [markdown] tags=[]
@@ -106,7 +110,9 @@ print(f"iterations: {it} per model, 1D-LSTM {iterations['lstm']}, depthnet pretr
 
 # %% tags=[]
 tuning = experiments.tune(profile, TUNE_ENV, iterations=tuning_iterations, seed=SEED) if TUNE else None
-train_overrides = tuning["best"] if TUNE else {}
+train_overrides = dict(tuning["best"]) if TUNE else {}
+if FREEZE_DEPTHNET:
+    train_overrides["grnn_learnt_depth"] = {"freeze": ["depthnet"]}
 if TUNE:
     display(Markdown(reports.tuning_table(tuning, out_dir=figures_dir())))
     print(f"tuning: training time {sum(r['train_seconds'] for r in tuning['rows']):.0f} s as recorded in its checkpoints")
@@ -131,7 +137,8 @@ print("settings used:", train_overrides)
 runs = {env: experiments.run_reconstruction(profile, env, MODELS + (MULTI_ONLY if env == "multi" else []), seed=SEED,
                                             iterations=iterations, retrain=RETRAIN, eval_walks=EVAL_WALKS,
                                             extra_methods={"carving": SpaceCarving(profile.data, carve_behind_table=True)},
-                                            train_overrides=train_overrides, pretrain_depth=pretrain_depth)
+                                            train_overrides=train_overrides, pretrain_depth=pretrain_depth,
+                                            plateau=caps, plateau_chunk=chunks)
         for env in ENVIRONMENTS}
 for env, run in runs.items():  # training time as recorded step by step in each checkpoint's history
     print(f"{env}: {len(run['test'])} test sequences; training time (s): "

@@ -71,7 +71,7 @@ def test_moves_wrap_and_clamp():
     assert SPHERE.move(top, ACTIONS.index((1, -1))) == SPHERE.view_index(2, 2)
     mid = SPHERE.view_index(1, 5)
     assert len(set(SPHERE.neighbors(mid))) == 8
-    walk = SPHERE.random_walk(np.random.default_rng(0), 10)
+    walk = SPHERE.random_walk(np.random.default_rng(0), 6)
     for p, q in zip(walk[:-1], walk[1:]):
         assert q in SPHERE.neighbors(p) and q != p
     with pytest.raises(ValueError, match="action"):
@@ -157,3 +157,60 @@ def test_bad_profile_and_grid_size():
         get_profile("laptop")
     with pytest.raises(ValueError, match="multiple of"):
         check_grid_size(20, 4)
+
+
+def _exact_walk_probabilities(T: int) -> dict:
+    """The rule of camera.py's *Walks*, enumerated exactly from the 8 moves (no sampling):
+    ``{walk: probability}`` over every walk of ``T`` views (T <= 6: never boxed in)."""
+    n_az = SPHERE.n_azim
+    def nbrs(v):
+        e, a = divmod(v, n_az)
+        out = set()
+        for de, da in ACTIONS:
+            out.add(min(max(e + de, 0), SPHERE.n_elev - 1) * n_az + (a + da) % n_az)
+        out.discard(v)
+        return sorted(out)
+    probs = {(v,): 1.0 / SPHERE.n_views for v in range(SPHERE.n_views)}
+    for _ in range(T - 1):
+        nxt = {}
+        for w, p in probs.items():
+            free = [u for u in nbrs(w[-1]) if u not in w]
+            assert free, "a walk of <= 6 views is never boxed in"
+            for u in free:
+                nxt[w + (u,)] = p / len(free)
+        probs = nxt
+    return probs
+
+
+def test_random_walks_visit_distinct_neighbours_uniformly():
+    """Over many walks of 4 views: every view distinct, each a neighbour of the previous, and the
+    frequencies of the first three steps' relative moves match the exact enumeration of the rule."""
+    rng = np.random.default_rng(0)
+    walks = np.stack([SPHERE.random_walk(rng, 4) for _ in range(20000)])
+    assert all(len(set(w)) == 4 for w in walks)  # the old rule: 40% of walks repeated a view
+    assert all(q in SPHERE.neighbors(p) for w in walks[:2000] for p, q in zip(w[:-1], w[1:]))
+    exact = _exact_walk_probabilities(3)
+    def move_class(w):  # (elevation ring of view 1, the two moves): a coarse, well-populated statistic
+        (e0, a0), (e1, a1), (e2, a2) = (divmod(int(v), SPHERE.n_azim) for v in w[:3])
+        d = lambda x, y: (y - x + 9) % 18 - 9
+        return e0, e1 - e0, d(a0, a1), e2 - e1, d(a1, a2)
+    expected = {}
+    for w, p in exact.items():
+        expected[move_class(w)] = expected.get(move_class(w), 0.0) + p
+    observed = {}
+    for w in walks:
+        observed[move_class(w)] = observed.get(move_class(w), 0) + 1
+    assert set(observed) <= set(expected)
+    for k, p in expected.items():  # binomial 5-sigma bounds
+        n = len(walks)
+        assert abs(observed.get(k, 0) / n - p) <= 5 * np.sqrt(p * (1 - p) / n) + 1e-9, k
+    # a top-ring view has 5 distinct neighbours, a middle one 8
+    assert len(SPHERE.distinct_neighbors(SPHERE.view_index(2, 0))) == 5
+    assert len(SPHERE.distinct_neighbors(SPHERE.view_index(1, 0))) == 8
+
+
+def test_boxed_in_walks_jump_to_the_nearest_unvisited_view():
+    walk = SPHERE.random_walk(np.random.default_rng(1), SPHERE.n_views)
+    assert sorted(walk.tolist()) == list(range(SPHERE.n_views))  # every view once
+    with pytest.raises(ValueError, match="1..54"):
+        SPHERE.random_walk(np.random.default_rng(0), 55)

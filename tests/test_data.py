@@ -131,6 +131,13 @@ def test_view_sequence_dataset(smoke):
 def test_bad_names():
     with pytest.raises(ValueError, match="single, multi"):
         get_split(get_profile("smoke"), "indoor", "train")
-    with pytest.raises(ValueError, match="train, test"):
-        get_split(get_profile("smoke"), "single", "val")
-    assert SPLITS == ("train", "test")
+    with pytest.raises(ValueError, match="train, test, val"):
+        get_split(get_profile("smoke"), "single", "validation")
+    assert SPLITS == ("train", "test", "val")
+
+
+def test_val_split_is_sized_by_n_val_and_shares_no_scene():
+    smoke = get_profile("smoke")
+    assert get_split(smoke, "multi", "val").n_scenes == smoke.data.n_val["multi"]
+    recs = {split: generate_scene_record(smoke.data, "single", split, 0)["rgb"].tobytes() for split in SPLITS}
+    assert len(set(recs.values())) == 3  # scene 0 of each split is a different scene

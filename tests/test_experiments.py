@@ -80,3 +80,35 @@ def test_tune_scores_every_setting_on_heldout_scenes(tmp_path, monkeypatch):
     again = tune(prof, "single", grid=grid, iterations=3, fraction=0.25, progress=False)
     assert [r["auc"] for r in again["rows"]] == [r["auc"] for r in res["rows"]]
     assert all(r["seconds"] == 0.0 for r in again["rows"])
+
+
+def test_plateau_rule_stops_where_the_heldout_loss_stops_improving():
+    from garnet_lib.experiments import plateau_stop
+
+    # improving by more than 1% each time, then by less: stops at the first measurement that fails
+    assert plateau_stop({250: 1.0, 500: 0.9, 750: 0.895}, 250, 0.01, 2000)[0] == 750
+    assert plateau_stop({250: 1.0, 500: 0.9}, 250, 0.01, 2000) == (None, "")  # must measure 750 next
+    # a rise after a dip compares with the best so far, not with the last
+    assert plateau_stop({250: 1.0, 500: 0.8, 750: 0.85}, 250, 0.01, 2000)[0] == 750
+    stop, reason = plateau_stop({250: 1.0, 500: 0.9, 600: 0.8}, 250, 0.01, 600)
+    assert stop == 600 and "cap of 600" in reason  # the cap is measured too (600 is not a multiple of 250)
+
+
+def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
+    import json
+
+    from garnet_lib.config import get_profile
+    from garnet_lib.experiments import train_until_plateau, val_dataset
+
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    prof = get_profile("smoke").with_overrides(train={"amp": "off"})
+    val = val_dataset(prof, "single")
+    model, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=3, chunk=1, progress=False)
+    rec = hist["meta"]["plateau"]
+    assert len(hist["loss"]) == rec["stopped_at"] and sorted(map(int, rec["val_loss"])) == list(range(1, rec["stopped_at"] + 1))
+    path = next(tmp_path.glob("checkpoints/smoke-single-lstm-*/plateau.json"))
+    assert json.loads(path.read_text()) == rec
+    again, hist2 = train_until_plateau("lstm", prof, "single", val, max_iterations=3, chunk=1, progress=False)
+    assert hist2["meta"].get("reused") and hist2["meta"]["plateau"] == rec  # read back, not retrained
+    with pytest.raises(ValueError, match="max_iterations >= chunk"):
+        train_until_plateau("lstm", prof, "single", val, max_iterations=1, chunk=2, progress=False)

@@ -69,16 +69,20 @@ def test_papermill_parameters_take_effect(tmp_path):
     env = dict(os.environ, GARNET_CACHE=str(tmp_path / "cache"), GARNET_FIGURES=str(tmp_path / "figures"),
                MPLBACKEND="Agg", GARNET_PROFILE="cpu")  # -p PROFILE smoke must win over the environment
     args = [sys.executable, "-m", "papermill", "--kernel", "garnet", str(ROOT / "notebooks" / "03_recurrent_training.ipynb"),
-            str(out), "-p", "PROFILE", "smoke", "-p", "ITERATIONS", "2", "-p", "LSTM_ITERATIONS", "3",
+            str(out), "-p", "PROFILE", "smoke", "-p", "ITERATIONS", "2",
             "-p", "PRETRAIN_DEPTH", "0", "-p", "TUNE", "False", "-p", "EVAL_WALKS", "1",
-            "-y", '{"MODELS": ["grnn", "lstm"], "MULTI_ONLY": []}']
+            "-y", '{"MODELS": ["grnn", "lstm"], "MULTI_ONLY": [], "BASELINE_MAX_ITERATIONS": {"lstm": 3}}']
     r = subprocess.run(args, capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     nb = nbformat.read(out, as_version=4)
     text = "\n".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "stream")
     assert "smoke: grid 16^3" in text
-    assert "iterations: 2 per model, 1D-LSTM 3, depthnet pretraining 0; tuning off" in text
+    assert "iterations: ours 2; baselines until the held-out loss stops improving, at most {'lstm': 3}" in text
+    assert "depthnet pretraining 0; tuning off" in text
     hist = {p.parent.name.split("-")[2]: json.loads(p.read_text())
             for p in (tmp_path / "cache" / "checkpoints").glob("smoke-single-*/history.json")}
     assert sorted(hist) == ["grnn", "lstm"]
-    assert len(hist["grnn"]["loss"]) == 2 and len(hist["lstm"]["loss"]) == 3
+    assert len(hist["grnn"]["loss"]) == 2
+    plateau = json.loads(next((tmp_path / "cache" / "checkpoints").glob("smoke-single-lstm-*/plateau.json")).read_text())
+    assert plateau["rule"]["max_iterations"] == 3 and 1 <= plateau["stopped_at"] <= 3
+    assert len(hist["lstm"]["loss"]) == plateau["stopped_at"]  # trained exactly to where the rule stopped

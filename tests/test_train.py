@@ -399,3 +399,17 @@ def test_train_model_rejects_unknown_model_name(tmp_path, monkeypatch):
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
     with pytest.raises(ValueError, match="unknown model 'gru'; allowed: grnn"):
         train_model("gru", PROFILE, "single", iterations=1, device="cpu", progress=False)
+
+
+def test_freeze_keeps_a_submodule_fixed_and_enters_identity(arrays):
+    net0, h0 = run(arrays, 0)
+    before = params(net0)
+    net, h = run(arrays, 3, train={"freeze": ["conv"], "lr": 1e-2})
+    after = params(net)
+    assert torch.equal(before["conv.weight"], after["conv.weight"])  # frozen: not one step
+    assert not torch.equal(before["prior"], after["prior"])  # the rest trains
+    assert h["meta"]["hash"] != run(arrays, 3, train={"lr": 1e-2})[1]["meta"]["hash"]
+    with pytest.raises(ValueError, match="no submodule 'decoder'.*conv"):
+        run(arrays, 1, train={"freeze": ["decoder"]})
+    with pytest.raises(ValueError, match="train.freeze"):
+        run(arrays, 1, train={"freeze": [3]})
