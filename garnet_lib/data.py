@@ -314,15 +314,28 @@ def visibility_study(data_cfg: DataConfig, envs, n_scenes: int, seed: int = 0, w
     return res
 
 
-def category_table(arrays: dict) -> str:
-    """A text table of object counts per category for ``{(env, split): arrays}``."""
+def split_summary(arrays: dict, n_images: int = 8) -> dict:
+    """What notebook 01 shows of a split, small enough to keep for every split at once.
+
+    ``arrays`` as :meth:`SplitCache.load` returns. Returns ``categories`` (N, 2) int8 (-1: none),
+    ``n_scenes``, ``occupied_fraction`` (N,) of the first view's ground-truth grid, and
+    ``first_views`` (n, H, W, 3) uint8, view 0 of the first ``n_images`` scenes.
+    """
+    return {"categories": np.array(arrays["categories"]), "n_scenes": int(len(arrays["rgb"])),
+            "occupied_fraction": (arrays["labels"][:, 0] > 0).mean(axis=(1, 2, 3)),
+            "first_views": np.array(arrays["rgb"][: min(n_images, len(arrays["rgb"])), 0])}
+
+
+def category_table(summaries: dict) -> str:
+    """A text table of object counts per category for ``{(env, split): split_summary(...)}``."""
+    arrays = summaries
     keys = list(arrays)
     lines = [f"{'category':10s}" + "".join(f"{e + '/' + s:>14s}" for e, s in keys)]
     for ci, cat in enumerate(CATEGORIES):
         counts = [int((arrays[k]["categories"] == ci).sum()) for k in keys]
         if any(counts):
             lines.append(f"{cat:10s}" + "".join(f"{c:14d}" for c in counts))
-    lines.append(f"{'scenes':10s}" + "".join(f"{len(arrays[k]['rgb']):14d}" for k in keys))
+    lines.append(f"{'scenes':10s}" + "".join(f"{arrays[k]['n_scenes']:14d}" for k in keys))
     return "\n".join(lines)
 
 

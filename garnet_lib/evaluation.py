@@ -124,6 +124,43 @@ def validation_loss(model: torch.nn.Module, dataset, pos_weight: float, batch_si
     return total / n
 
 
+def view_sensitivity(model, batch: dict, threshold: float, grid: Grid | None = None) -> dict:
+    """How much a model's prediction depends on the views after the first (the 1D-LSTM question).
+
+    On one batch of sequences (``B``, ``T`` views), with probabilities ``p_t`` after view ``t``
+    (in the first view's frame when ``grid`` is given, :func:`reference_frame_probs`):
+
+    - ``change``: ``(T,)`` mean ``|p_t - p_1|`` over voxels and sequences (0 for ``t = 1``);
+    - ``flipped``: ``(T,)`` fraction of voxels whose thresholded prediction differs from view 1's;
+    - ``later_views``: mean ``|p_T - p'_T|``, ``p'`` the prediction for the sequence that shows view 1
+      ``T`` times (its images *and* pose): what views 2..T add to the final prediction;
+    - ``occupied``: ``(T,)`` fraction of voxels predicted occupied after each view.
+    """
+    def probs(b):
+        return reference_frame_probs(model, b, grid) if grid is not None else predict_probs(model, b)
+
+    was_training = isinstance(model, torch.nn.Module) and model.training
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    try:
+        with torch.no_grad():
+            p = probs(batch)[:, :, 0].float()
+            T = p.shape[1]
+            rep = dict(batch)
+            for k in ("rgb", "depth", "mask", "angles", "views"):
+                if k in batch:
+                    rep[k] = batch[k][:, :1].expand_as(batch[k]).contiguous()
+            p_rep = probs(rep)[:, :, 0].float()
+    finally:
+        if was_training:
+            model.train()
+    occ = p >= threshold
+    return {"change": [float((p[:, t] - p[:, 0]).abs().mean()) for t in range(T)],
+            "flipped": [float((occ[:, t] != occ[:, 0]).float().mean()) for t in range(T)],
+            "later_views": float((p[:, -1] - p_rep[:, -1]).abs().mean()),
+            "occupied": [float(occ[:, t].float().mean()) for t in range(T)]}
+
+
 def depth_quality(depthnet, dataset, batch_size: int = 8, max_items: int | None = None, threshold: float = 0.5) -> dict:
     """How good a :class:`~garnet_lib.models.DepthNet`'s predictions are on the views of ``dataset``.
 

@@ -11,6 +11,9 @@ Conventions
   scene "mug+bowl" counts toward both "mug" and "bowl").
 - The area under the IoU-per-view curve is the mean of the per-view IoUs over views 1..T (the
   trapezoid rule would weigh the first and last view half; the plain mean is what is reported).
+- Error bars are 95% percentile intervals of a seeded bootstrap over *test scenes*
+  (:func:`bootstrap_ci`): a scene's sequences are resampled together, so two walks of one scene
+  do not count as independent evidence.
 
 Evaluation over data sets is :mod:`garnet_lib.evaluation`; tables and files are
 :mod:`garnet_lib.reports`.
@@ -89,6 +92,48 @@ def mean_per_view(results) -> np.ndarray:
 def area_under_curve(per_view) -> float:
     """Area under the IoU-per-view curve: the mean over views 1..T."""
     return float(np.mean(np.asarray(per_view, dtype=np.float64)))
+
+
+#: The bootstrap of every error bar: resamples and seed (fixed, so a rerun gives the same bytes).
+BOOTSTRAP = {"n_boot": 2000, "seed": 0, "level": 0.95}
+
+
+def bootstrap_ci(values, scene, n_boot: int | None = None, seed: int | None = None,
+                 level: float | None = None) -> dict:
+    """Mean and percentile confidence interval of per-sequence values, bootstrapping over scenes.
+
+    Args:
+        values: ``(N, T)`` (or ``(N,)``) per-sequence numbers, e.g. IoU after each view.
+        scene: ``(N,)`` the scene of each sequence; each draw picks as many scenes as there are,
+            with replacement, and takes all of a picked scene's sequences.
+        n_boot, seed, level: default :data:`BOOTSTRAP`.
+    Returns ``{"mean": (T,), "lo": (T,), "hi": (T,)}`` (scalars for 1-D ``values``): the plain mean
+    over sequences and the ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles of the resampled
+    means (each draw's mean weighs every drawn sequence equally).
+    """
+    n_boot = int(BOOTSTRAP["n_boot"] if n_boot is None else n_boot)
+    seed = int(BOOTSTRAP["seed"] if seed is None else seed)
+    level = float(BOOTSTRAP["level"] if level is None else level)
+    v = np.asarray(values, dtype=np.float64)
+    one_d = v.ndim == 1
+    v = v[:, None] if one_d else v
+    scene = np.asarray(scene)
+    if v.ndim != 2 or scene.shape != (v.shape[0],) or v.shape[0] == 0:
+        raise ValueError(f"bootstrap_ci needs values (N, T) or (N,) and scene (N,) with N >= 1; got "
+                         f"{v.shape} and {scene.shape}")
+    if not 0 < level < 1 or n_boot < 1:
+        raise ValueError(f"bootstrap_ci needs 0 < level < 1 and n_boot >= 1, got {level}, {n_boot}")
+    ids, inv = np.unique(scene, return_inverse=True)
+    sums = np.zeros((len(ids), v.shape[1]))
+    np.add.at(sums, inv, v)
+    counts = np.bincount(inv, minlength=len(ids)).astype(np.float64)
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(len(ids), size=(n_boot, len(ids)))
+    mult = np.stack([np.bincount(d, minlength=len(ids)) for d in draws]).astype(np.float64)  # (B, n_scenes)
+    means = (mult @ sums) / (mult @ counts)[:, None]
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    out = {"mean": v.mean(axis=0), "lo": lo, "hi": hi}
+    return {k: float(x[0]) for k, x in out.items()} if one_d else out
 
 
 def per_category(results: dict) -> dict:

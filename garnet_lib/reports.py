@@ -25,8 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import area_under_curve, mean_per_view, per_category
+from .metrics import area_under_curve, bootstrap_ci, mean_per_view, per_category
+from .metrics import BOOTSTRAP
 from .utils import atomic_path
+
+BOOTSTRAP_NOTE = f"{BOOTSTRAP['n_boot']} resamples, seed {BOOTSTRAP['seed']}"
 
 #: model name -> the paper's row label in Table 1 (``carving`` has no paper row).
 METHOD_LABELS = {
@@ -36,6 +39,8 @@ METHOD_LABELS = {
     "grnn": "ours+gt depth",
     "grnn_learnt_depth": "ours+learnt depth",
     "carving": "space carving (no learning)",
+    "lsm@world": "LSM, scored in its world grid",
+    "lsm_depth@world": "LSM+gt depth, scored in its world grid",
 }
 #: environment -> the ``setting`` column of ``paper_tables.csv``.
 ENV_SETTINGS = {"single": "single_object", "multi": "multi_object"}
@@ -154,11 +159,14 @@ def table1_rows(results: dict, out_dir=None, name: str = "table1", n_views: int 
     paper's row order, then methods the paper does not have. Columns ``single_view_1..4``,
     ``single_auc``, ``multi_view_1..4``, ``multi_auc`` (AUC: mean over views; for the paper rows
     it is computed from the paper's per-view numbers). Missing entries are NaN (``-`` in Markdown).
+    Our rows computed from evaluate-results also carry 95% bootstrap intervals over test scenes
+    (:func:`garnet_lib.metrics.bootstrap_ci`) as ``<column>_lo`` and ``<column>_hi``.
     If ``out_dir`` is given, writes ``<name>.csv`` and ``<name>.md`` there.
     """
     paper = paper_table1(paper_csv) if include_paper else {}
     envs = ("single", "multi")
     ours: dict = {}
+    intervals: dict = {}
     for env, methods in results.items():
         if env not in envs:
             raise ValueError(f"unknown environment {env!r}; allowed: {envs}")
@@ -166,6 +174,11 @@ def table1_rows(results: dict, out_dir=None, name: str = "table1", n_views: int 
             label = METHOD_LABELS.get(method, method)
             pv = mean_per_view(res) if isinstance(res, dict) else np.asarray(res, dtype=np.float64)
             ours.setdefault(label, {})[env] = pv
+            if isinstance(res, dict) and "scene" in res:
+                iou = np.asarray(res["iou"], dtype=np.float64)
+                ci_view = bootstrap_ci(iou, res["scene"])
+                ci_auc = bootstrap_ci(iou.mean(axis=1), res["scene"])
+                intervals.setdefault(label, {})[env] = (ci_view, ci_auc)
     order = list(dict.fromkeys(list(paper.get("single", {})) + list(paper.get("multi", {}))))
     order += [m for m in ours if m not in order]
     rows = []
@@ -184,6 +197,12 @@ def table1_rows(results: dict, out_dir=None, name: str = "table1", n_views: int 
                 for t in range(n_views):
                     row[f"{env}_view_{t + 1}"] = float(pv[t]) if t < len(pv) else math.nan
                 row[f"{env}_auc"] = float(np.mean(pv[:n_views])) if len(pv) >= n_views else math.nan
+                ci = intervals.get(label, {}).get(env) if source == "ours" else None
+                for t in range(n_views):
+                    for side in ("lo", "hi"):
+                        row[f"{env}_view_{t + 1}_{side}"] = float(ci[0][side][t]) if ci and t < len(pv) else math.nan
+                for side in ("lo", "hi"):
+                    row[f"{env}_auc_{side}"] = float(ci[1][side]) if ci else math.nan
             rows.append(row)
     if out_dir is not None:
         write_table1(rows, out_dir, name, n_views)
@@ -200,9 +219,24 @@ def table1_columns(n_views: int = 4) -> tuple[list[str], list[str]]:
 
 
 def write_table1(rows: list[dict], out_dir, name: str = "table1", n_views: int = 4) -> tuple[Path, Path]:
-    """Write Table-1 rows as ``<name>.csv`` (full precision) and ``<name>.md`` (2 decimals)."""
+    """Write Table-1 rows as ``<name>.csv`` (full precision, intervals as ``*_lo``/``*_hi``
+    columns) and ``<name>.md`` (2 decimals; a number with an interval reads ``0.68 [0.66, 0.70]``)."""
     cols, head = table1_columns(n_views)
-    return write_table(rows, cols, out_dir, name, head)
+    ci_cols = [f"{c}_{side}" for c in cols[2:] for side in ("lo", "hi")]
+    csv_path, md_path = write_table(rows, cols + ci_cols, out_dir, name)
+    shown = []
+    for r in rows:
+        d = dict(r)
+        for c in cols[2:]:
+            lo, hi = r.get(f"{c}_lo"), r.get(f"{c}_hi")
+            if lo is not None and hi is not None and not (math.isnan(lo) or math.isnan(hi)):
+                d[c] = f"{fmt(r[c])} [{fmt(lo)}, {fmt(hi)}]"
+        shown.append(d)
+    note = ("Mean IoU over the test sequences; in brackets, 95% bootstrap intervals over test scenes "
+            f"({BOOTSTRAP_NOTE}).")
+    with atomic_path(md_path, suffix=".md") as tmp:
+        tmp.write_text(markdown_table(shown, cols, head) + "\n" + note + "\n")
+    return csv_path, md_path
 
 # ---------------------------------------------------------------------------------------------
 # Notebook 03's other tables
@@ -317,3 +351,107 @@ def read_run_costs(path=None) -> list[dict]:
         return []
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's Table 1 claims, checked on our numbers
+# ---------------------------------------------------------------------------------------------
+
+#: The claims the paper's text makes about Table 1 (Section 4.1 and the multi-object paragraph),
+#: each as comparisons ``(env, a, b, views)``: "``a`` scores higher than ``b`` after each of
+#: ``views``" (model names of :data:`METHOD_LABELS`; views 1-based).
+TABLE1_CLAIMS = [
+    ("LSM outperforms ours on the first input view",
+     [("single", "lsm", "grnn", (1,)), ("multi", "lsm", "grnn", (1,))]),
+    ("after more views, ours outperforms all alternatives",
+     [(env, "grnn", b, (2, 3, 4)) for env in ("single", "multi") for b in ("lstm", "lsm", "lsm_depth")]),
+    ("the proposed architecture (with learnt depth) outperforms LSM",
+     [("multi", "grnn_learnt_depth", "lsm", (1, 2, 3, 4))]),
+    ("learnt depth gives lower IoU than true depth at each view",
+     [("multi", "grnn", "grnn_learnt_depth", (1, 2, 3, 4))]),
+    ("depth input always helps (LSM + depth above LSM)",
+     [(env, "lsm_depth", "lsm", (1, 2, 3, 4)) for env in ("single", "multi")]),
+]
+
+
+def table1_claims(results: dict, out_dir=None, name: str = "table1_claims", paper_csv=None) -> str:
+    """Check :data:`TABLE1_CLAIMS` on our results: a Markdown table (and files if ``out_dir``).
+
+    ``results``: ``{env: {model: evaluate-results}}`` whose models were scored on the *same* test
+    sequences (so differences are paired per sequence). For each comparison and view, the mean
+    IoU difference ``a - b`` with its 95% bootstrap interval over test scenes
+    (:func:`garnet_lib.metrics.bootstrap_ci`); a view *holds* when the interval lies above 0,
+    is *reversed* when it lies below, and is *not resolved* otherwise. Comparisons whose models
+    are missing are skipped.
+    """
+    paper = paper_table1(paper_csv)
+    rows = []
+    for claim, comparisons in TABLE1_CLAIMS:
+        for env, a, b, views in comparisons:
+            ra, rb = results.get(env, {}).get(a), results.get(env, {}).get(b)
+            if ra is None or rb is None:
+                continue
+            if not np.array_equal(ra["item"], rb["item"]) or not np.array_equal(ra["views"], rb["views"]):
+                raise ValueError(f"{a} and {b} on {env} were not scored on the same test sequences")
+            diff = np.asarray(ra["iou"], dtype=np.float64) - np.asarray(rb["iou"], dtype=np.float64)
+            ci = bootstrap_ci(diff, ra["scene"])
+            pa, pb = paper.get(env, {}).get(label(a)), paper.get(env, {}).get(label(b))
+            verdicts, here, there = [], [], []
+            for v in views:
+                lo, hi = ci["lo"][v - 1], ci["hi"][v - 1]
+                verdicts.append("holds" if lo > 0 else "reversed" if hi < 0 else "not resolved")
+                here.append(f"{v}: {ci['mean'][v - 1]:+.2f} [{lo:+.2f}, {hi:+.2f}]")
+                if pa is not None and pb is not None:
+                    there.append(f"{v}: {pa[v - 1] - pb[v - 1]:+.2f}")
+            kinds = list(dict.fromkeys(verdicts))
+            verdict = kinds[0] if len(kinds) == 1 else "; ".join(
+                f"{k} at view {', '.join(str(v) for v, x in zip(views, verdicts) if x == k)}" for k in kinds)
+            rows.append({"claim": claim, "env": env, "comparison": f"{label(a)} − {label(b)}",
+                         "paper": "; ".join(there) or "-", "here": "; ".join(here), "verdict": verdict})
+    cols = ["claim", "env", "comparison", "paper", "here", "verdict"]
+    heads = ["claim (the paper's text)", "env", "IoU difference", "paper, per view", "here, per view [95% interval]",
+             "here"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads)
+    return markdown_table(rows, cols, heads)
+
+
+def training_table(histories: dict, out_dir=None, name: str = "03_training") -> str:
+    """How long each model trained and why it stopped, for ``{env: {model: history}}``.
+
+    Columns: iterations, training seconds (as recorded step by step in the checkpoint), the rule
+    (a fixed count, or until the held-out loss stopped improving: ``history["meta"]["plateau"]``
+    of :func:`garnet_lib.experiments.train_until_plateau`), the held-out losses measured, and the
+    reason it stopped. Markdown returned; ``<name>.csv``/``.md`` written if ``out_dir``.
+    """
+    rows = []
+    for env, hs in histories.items():
+        for model, h in hs.items():
+            pl = h.get("meta", {}).get("plateau")
+            rows.append({"env": env, "model": label(model), "iterations": len(h["seconds"]),
+                         "seconds": float(sum(h["seconds"])),
+                         "rule": (f"until the held-out loss stops improving (checked every {pl['rule']['chunk']}, "
+                                  f"at most {pl['rule']['max_iterations']})") if pl else "fixed count",
+                         "val_loss": ", ".join(f"{k}: {v:.4f}" for k, v in pl["val_loss"].items()) if pl else "-",
+                         "reason": pl["reason"] if pl else "-"})
+    cols = ["env", "model", "iterations", "seconds", "rule", "val_loss", "reason"]
+    heads = ["env", "model", "iterations", "training s", "how long", "held-out loss at iteration", "stopped because"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads, digits={"seconds": 0})
+    return markdown_table(rows, cols, heads, digits={"seconds": 0})
+
+
+def view_sensitivity_table(sens: dict, out_dir=None, name: str = "03_view_sensitivity") -> str:
+    """``{(env, model): garnet_lib.evaluation.view_sensitivity(...)}`` as Markdown (files if ``out_dir``)."""
+    rows = []
+    for (env, model), s in sens.items():
+        rows.append({"env": env, "model": label(model),
+                     "change": " / ".join(f"{x:.4f}" for x in s["change"][1:]),
+                     "flipped": " / ".join(f"{100 * x:.2f}%" for x in s["flipped"][1:]),
+                     "later": s["later_views"]})
+    cols = ["env", "model", "change", "flipped", "later"]
+    heads = ["env", "model", "mean abs change of p from view 1, after views 2 / 3 / 4",
+             "voxels flipped from view 1's prediction", "what views 2-4 add at view 4: mean abs(p - p_repeat)"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads, digits={"later": 4})
+    return markdown_table(rows, cols, heads, digits={"later": 4})

@@ -270,7 +270,7 @@ def iou_per_view_figure(per_view: dict, threshold: float, size=(5.0, 3.6)):
 # ---------------------------------------------------------------------------------------------
 
 def plot_category_counts(arrays: dict, ax=None):
-    """Objects per category for ``{(env, split): arrays}`` (arrays as :meth:`SplitCache.load` returns)."""
+    """Objects per category for ``{(env, split): summary}`` (:func:`garnet_lib.data.split_summary`)."""
     plt = _plt()
     if ax is None:
         _, ax = plt.subplots(figsize=(5, 3))
@@ -286,15 +286,16 @@ def plot_category_counts(arrays: dict, ax=None):
 
 
 def dataset_figure(arrays: dict, n_images: int = 8):
-    """Objects per category, ground-truth occupancy per split, and a strip of first views."""
+    """Objects per category, ground-truth occupancy per split, and a strip of first views, for
+    ``{(env, split): summary}`` (:func:`garnet_lib.data.split_summary`)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.2))
     plot_category_counts(arrays, ax=axes[0])
-    occ_frac = {f"{e}/{s}": (a["labels"][:, 0] > 0).mean(axis=(1, 2, 3)) for (e, s), a in arrays.items()}
+    occ_frac = {f"{e}/{s}": a["occupied_fraction"] for (e, s), a in arrays.items()}
     axes[1].boxplot(list(occ_frac.values()), tick_labels=list(occ_frac.keys()))
     axes[1].set(ylabel="occupied fraction of the grid", title="ground-truth occupancy")
     key = ("multi", "train") if ("multi", "train") in arrays else next(iter(arrays))
-    first = arrays[key]["rgb"][: min(n_images, len(arrays[key]["rgb"])), 0]
+    first = arrays[key]["first_views"][:n_images]
     axes[2].imshow(np.concatenate(list(first), axis=1))
     axes[2].axis("off")
     axes[2].set_title(f"{key[0]}/{key[1]}, view 0")

@@ -126,19 +126,20 @@ viz.save(viz.visibility_figure(vis), "01_visibility.png")
 
 # %% [markdown] tags=[]
 # ## The data sets
-# Deterministic train and test splits per environment, generated once and cached (keyed by profile,
+# Deterministic train, test and val splits per environment (val: held-out scenes that decide when a
+# baseline of notebook 03 stops training; never trained or tested on), generated once and cached (keyed by profile,
 # config hash and the generator version `garnet_lib.data.GENERATOR_VERSION`, with a manifest and
 # per-shard digests; a partial or corrupted cache is regenerated, never silently used). Scene `i` of
 # a split has its own seed, so splits are disjoint and the same seed gives the same bytes.
 
 # %% tags=[]
 caches = {(env, split): data.get_split(profile, env, split, seed=SEED) for env in ENVIRONMENTS for split in data.SPLITS}
-arrays = {key: c.load(workers=workers) for key, c in caches.items()}
-print(data.category_table(arrays))
+summaries = {key: data.split_summary(c.load(workers=workers)) for key, c in caches.items()}  # one split in memory at a time
+print(data.category_table(summaries))
 print("cache folder (under the cache root):", caches["single", "train"].path.parent.parent.relative_to(cache_root()))
 
 # %% tags=[]
-viz.save(viz.dataset_figure(arrays), "01_dataset_stats.png")
+viz.save(viz.dataset_figure(summaries), "01_dataset_stats.png")
 
 # %% tags=[]
 cost.finish()

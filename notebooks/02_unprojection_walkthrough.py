@@ -99,8 +99,10 @@ viz.save(VU.plot_channel_slices(cam0, j, title=f"the 7 channels at horizontal sl
 # voxel's own depth and varies along it; the shell is where the two agree.
 #
 # The shell is soft by default, $\sigma((z - d)/\tau)\,\sigma((d + \text{th} - z)/\tau)\,m$
-# with thickness th = 1.5 voxels and $\tau$ = 0.1 voxel, so that it is differentiable in depth and
-# mask (`soft=False` gives the binary version).
+# with thickness th = 3/64 of the grid's side (0.047 world units: 1.5 voxels at this profile's 32³, the
+# authors' 3 voxels at 64³; never under 1.5 voxels, so that the shell has no holes on coarse grids,
+# `garnet_lib.unproject.default_thickness`) and $\tau$ = 0.1 voxel, so that it is differentiable in
+# depth and mask (`soft=False` gives the binary version).
 
 # %% [markdown] tags=[]
 # ## The ray-shaped smear

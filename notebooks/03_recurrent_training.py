@@ -19,9 +19,11 @@
 # # 03 · Recurrent 3D reconstruction: the geometry-aware GRU, learned depth and the baselines
 #
 # This notebook reproduces **Table 1** of the paper: 3D voxel-occupancy IoU after 1, 2, 3 and 4
-# randomly selected *nearby* views (random adjacent moves on the 3 × 18 view sphere), for single
-# objects (chair, car, airplane; one model for all three) and for two-object scenes (helmet, mug,
-# bowl, camera).
+# randomly selected *nearby* views, for single objects (chair, car, airplane; one model for all
+# three) and for two-object scenes (helmet, mug, bowl, camera). A sequence visits 4 *distinct* views
+# of the 3 × 18 view sphere, each a neighbour of the previous one, drawn uniformly among the
+# unvisited neighbours (the rule is stated once, in `garnet_lib/camera.py`; the test sequences, the
+# training sequences and notebook 05's random policy all use it).
 #
 # Models (all in `garnet_lib/models`, all trained by the same loop, `garnet_lib.train.train_model`):
 #
@@ -34,9 +36,13 @@
 # | LSM + depth | `lsm_depth` | RGB, depth, mask + absolute poses | same, features from RGB-D |
 # | space carving | learning-free | depth, mask | carves free space along each ray; knows the table (see below) |
 #
-# IoU uses **one fixed threshold, p ≥ 0.4** (as 3D-R2N2), on every model, against ground truth in the
-# model's own output frame (the first view's frame; LSM's world-aligned grid). All models see the
-# *same* test sequences. What differs from the paper: the scale (32³ and 64×64 on the `cpu` profile,
+# IoU uses **one fixed threshold, p ≥ 0.4** (as 3D-R2N2), on every model, against **the same ground
+# truth**: the occupancy voxelized in the first view's frame. LSM predicts in a world-aligned grid; its
+# probabilities are resampled into the first view's grid (trilinear) and scored there, which is what
+# Table 1 shows. Its score against a world-aligned voxelization (a different discretization of the same
+# objects) is kept as an extra row, *scored in its world grid*. All models see the *same* test
+# sequences, so differences between rows are paired, and every number carries a 95% bootstrap interval
+# over test scenes. What differs from the paper: the scale (32³ and 64×64 on the `cpu` profile,
 # narrower layers, minutes of CPU training instead of ~10k GPU iterations) and the objects
 # (procedural categories instead of ShapeNet, see notebook 01). The paper's numbers stand beside
 # ours for orientation, not as a like-for-like comparison.
@@ -120,8 +126,14 @@ print("settings used:", train_overrides)
 
 # %% [markdown] tags=[]
 # ## Train and evaluate
-# Each model is trained on random adjacent-view sequences of the training split, with the occupancy
-# cross-entropy at every view. Checkpoints are cached by config hash (a rerun reuses them; an
+# Each model is trained on random nearby-view sequences of the training split, with the occupancy
+# cross-entropy at every view. **How long:** ours trains for the profile's fixed count (its recipe is
+# not tuned: learning rate 1e-3, positive weight 2, batch 4). Each *baseline* trains until its loss on
+# held-out scenes stops improving: the `val` split (scenes never trained or tested on) is scored every
+# `chunks[name]` iterations, and training stops at the first check that is not 1% below the best
+# before it, or at the cap `BASELINE_MAX_ITERATIONS` (`garnet_lib.experiments.train_until_plateau`;
+# the table after the training says where each stopped and why). A baseline that reaches the cap
+# was still improving: the budget, not the rule, stopped it. Checkpoints are cached by config hash (a rerun reuses them; an
 # interrupted run resumes). *Ours + learnt depth* is trained in two stages, which the paper does not
 # spell out: the depthnet first learns inverse depth and mask on its own (`PRETRAIN_DEPTH`
 # iterations, the paper's L2 + cross-entropy loss), then the whole model starts from that depthnet and
@@ -145,12 +157,17 @@ for env, run in runs.items():  # training time as recorded step by step in each 
           + ", ".join(f"{k} {sum(h['seconds']):.0f}" for k, h in run["histories"].items()))
 
 # %% tags=[]
+display(Markdown(reports.training_table({env: run["histories"] for env, run in runs.items()}, out_dir=figures_dir())))
+
+# %% tags=[]
 viz.save(viz.loss_curves({env: run["histories"] for env, run in runs.items()}), "03_loss_curves.png")
 
 # %% [markdown] tags=[]
 # ## Table 1
-# Mean IoU over the test sequences after each view, ours beside the paper's. `auc` is the mean over
-# the four views (the area under the IoU-per-view curve), a summary the peers do not report.
+# Mean IoU over the test sequences after each view, ours beside the paper's; in brackets the 95%
+# bootstrap interval over test scenes (`garnet_lib.metrics.bootstrap_ci`: 2000 resamples of the
+# scenes, seeded; a scene's two walks are resampled together). `auc` is the mean over the four views
+# (the area under the IoU-per-view curve), a summary the peers do not report.
 
 # %% tags=[]
 results = {env: runs[env]["results"] for env in ENVIRONMENTS}
@@ -165,6 +182,31 @@ for env in ENVIRONMENTS:
     best = max(pv, key=lambda k: pv[k][-1])
     print(f"{env}: best after 4 views: {best} ({pv[best][-1]:.3f}); gain from view 1 to 4: "
           + ", ".join(f"{k} {v[-1] - v[0]:+.3f}" for k, v in pv.items()))
+
+# %% [markdown] tags=[]
+# ### The paper's claims, one by one
+# The paper's text draws five conclusions from Table 1. Below, each is checked on our numbers: the
+# IoU difference of the two rows it compares, per view, paired over the same test sequences, with a
+# 95% bootstrap interval over scenes. *holds*: the interval is above 0; *reversed*: below 0;
+# *not resolved*: it contains 0 (the test set cannot tell). The paper's own differences stand beside.
+
+# %% tags=[]
+display(Markdown(reports.table1_claims(results, out_dir=figures_dir())))
+
+# %% [markdown] tags=[]
+# ### Why the 1D-LSTM's curve is flat
+# Its IoU barely moves from view 1 to view 4. A measurement on test sequences: how much its prediction
+# changes after each later view, and how different its final prediction is from the one it makes when
+# shown view 1 four times (images and pose), against the same numbers for ours and LSM + depth.
+
+# %% tags=[]
+sens = {}
+for env in ENVIRONMENTS:
+    batch = experiments.example_batch(runs[env]["test"], range(min(16, len(runs[env]["test"]))))
+    for name in ("lstm", "grnn", "lsm_depth"):
+        if name in runs[env]["models"]:
+            sens[env, name] = evaluation.view_sensitivity(runs[env]["models"][name], batch, THRESHOLD, grid=grid)
+display(Markdown(reports.view_sensitivity_table(sens, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
 # ### Per category

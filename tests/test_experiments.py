@@ -112,3 +112,28 @@ def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
     assert hist2["meta"].get("reused") and hist2["meta"]["plateau"] == rec  # read back, not retrained
     with pytest.raises(ValueError, match="max_iterations >= chunk"):
         train_until_plateau("lstm", prof, "single", val, max_iterations=1, chunk=2, progress=False)
+
+
+def test_view_sensitivity_separates_first_view_models_from_integrating_ones():
+    from garnet_lib.evaluation import view_sensitivity
+
+    B, T, S = 2, 4, 8
+    g = torch.Generator().manual_seed(0)
+    batch = {"rgb": torch.rand(B, T, 3, 8, 8, generator=g), "depth": torch.rand(B, T, 1, 8, 8, generator=g),
+             "mask": torch.ones(B, T, 1, 8, 8), "angles": torch.rand(B, T, 2, generator=g),
+             "views": torch.arange(T).repeat(B, 1)}
+
+    def first_only(b):  # sees view 1 only: every later prediction is the same
+        x = b["rgb"][:, :1].mean(dim=(2, 3, 4)).reshape(B, 1, 1, 1, 1, 1)
+        return x.expand(B, T, 1, S, S, S)
+
+    def running_mean(b):  # averages the views seen so far
+        m = b["rgb"].mean(dim=(2, 3, 4)).cumsum(1) / torch.arange(1, T + 1)
+        return m.reshape(B, T, 1, 1, 1, 1).expand(B, T, 1, S, S, S)
+
+    a = view_sensitivity(first_only, batch, threshold=0.5)
+    assert a["change"] == [0.0] * T and a["later_views"] == 0.0 and a["flipped"] == [0.0] * T
+    b = view_sensitivity(running_mean, batch, threshold=0.5)
+    expected = (running_mean(batch)[:, -1] - first_only(batch)[:, -1]).abs().mean().item()
+    assert b["later_views"] == pytest.approx(expected) and b["later_views"] > 0
+    assert b["change"][0] == 0.0 and b["change"][-1] > 0

@@ -299,3 +299,69 @@ def test_depth_quality_against_hand_computed_errors():
     assert q["n_views"] == 3
     assert abs(q["depth_abs_error"] - 0.5) < 1e-6 and abs(q["depth_rel_error"] - 0.25) < 1e-6
     assert abs(q["mask_iou"] - 8 / 12) < 1e-6
+
+
+def test_bootstrap_ci_equals_a_naive_resampling_of_scenes():
+    from garnet_lib.metrics import bootstrap_ci
+
+    rng = np.random.default_rng(5)
+    scene = np.repeat(np.arange(30), rng.integers(1, 4, 30))  # 1-3 sequences per scene
+    values = rng.random((len(scene), 4))
+    ci = bootstrap_ci(values, scene, n_boot=300, seed=7)
+    # naive: draw scene ids with the same generator, concatenate their sequences, average
+    ids = np.unique(scene)
+    draws = np.random.default_rng(7).integers(len(ids), size=(300, len(ids)))
+    means = np.stack([np.concatenate([values[scene == ids[d]] for d in row]).mean(axis=0) for row in draws])
+    assert np.allclose(ci["lo"], np.quantile(means, 0.025, axis=0))
+    assert np.allclose(ci["hi"], np.quantile(means, 0.975, axis=0))
+    assert np.allclose(ci["mean"], values.mean(axis=0))
+
+
+def test_bootstrap_ci_matches_the_normal_interval_for_iid_data():
+    from garnet_lib.metrics import bootstrap_ci
+
+    x = np.random.default_rng(0).normal(0.5, 0.1, 400)
+    ci = bootstrap_ci(x, np.arange(400))
+    half = 1.96 * x.std(ddof=1) / np.sqrt(400)
+    assert abs((ci["hi"] - ci["lo"]) / 2 - half) < 0.1 * half
+    assert ci["lo"] < x.mean() < ci["hi"]
+    with pytest.raises(ValueError, match="scene"):
+        bootstrap_ci(np.zeros((3, 4)), np.zeros(2))
+
+
+def test_table1_intervals_come_from_the_scene_bootstrap(tmp_path):
+    from garnet_lib.metrics import bootstrap_ci
+
+    rng = np.random.default_rng(2)
+    res = {"iou": rng.random((40, 4)), "scene": np.repeat(np.arange(20), 2)}
+    rows = table1_rows({"multi": {"lsm": res}}, out_dir=tmp_path, name="t1", include_paper=False)
+    (row,) = rows
+    ci = bootstrap_ci(res["iou"], res["scene"])
+    auc = bootstrap_ci(res["iou"].mean(axis=1), res["scene"])
+    assert row["multi_view_3_lo"] == pytest.approx(ci["lo"][2]) and row["multi_view_3_hi"] == pytest.approx(ci["hi"][2])
+    assert row["multi_auc_lo"] == pytest.approx(auc["lo"]) and row["multi_auc_lo"] < row["multi_auc"] < row["multi_auc_hi"]
+    assert math.isnan(row["single_view_1_lo"])
+    md = (tmp_path / "t1.md").read_text()
+    assert f"{row['multi_view_1']:.2f} [{row['multi_view_1_lo']:.2f}, {row['multi_view_1_hi']:.2f}]" in md
+    assert "bootstrap intervals over test scenes" in md
+    with open(tmp_path / "t1.csv") as f:
+        assert "multi_view_4_hi" in next(csv.reader(f))
+
+
+def test_table1_claims_verdicts_follow_the_paired_intervals():
+    from garnet_lib.reports import table1_claims
+
+    rng = np.random.default_rng(0)
+    n, scene = 60, np.repeat(np.arange(30), 2)
+    base = rng.random((n, 4)) * 0.5
+    common = {"item": np.arange(n), "views": np.zeros((n, 4)), "scene": scene}
+    res = {"single": {"grnn": dict(common, iou=base + 0.2),  # clearly above LSM after every view
+                      "lsm": dict(common, iou=base + rng.normal(0, 0.01, (n, 4)))}}
+    md = table1_claims(res)
+    lines = {ln.split(" | ")[0].strip("| "): ln for ln in md.splitlines()[2:]}
+    assert "reversed" in lines["LSM outperforms ours on the first input view"]
+    line = [ln for ln in md.splitlines() if "after more views" in ln][0]
+    assert line.rstrip(" |").endswith("holds") and "1D-LSTM" not in md  # missing models are skipped
+    res["single"]["lsm"]["item"] = np.arange(n)[::-1]
+    with pytest.raises(ValueError, match="same test sequences"):
+        table1_claims(res)

@@ -85,3 +85,16 @@ def test_viz_save_writes_the_file_and_shows_that_picture(tmp_path, monkeypatch):
     fig2, _ = plt.subplots()
     viz.save(fig2, "quiet.png", show=False)
     assert len(shown) == 1 and (tmp_path / "quiet.png").exists()
+
+
+def test_training_table_states_the_rule_and_the_stop(tmp_path):
+    from garnet_lib.reports import training_table
+
+    plateau = {"val_loss": {"250": 0.08, "500": 0.0795}, "stopped_at": 500, "reason": "not 1% below",
+               "rule": {"chunk": 250, "tolerance": 0.01, "max_iterations": 1250}}
+    hs = {"multi": {"grnn": {"seconds": [0.5] * 4, "meta": {}},
+                    "lsm": {"seconds": [1.0] * 500, "meta": {"plateau": plateau}}}}
+    md = training_table(hs, out_dir=tmp_path)
+    assert "| multi | ours+gt depth | 4 | 2 | fixed count | - | - |" in md
+    assert "at most 1250" in md and "250: 0.0800, 500: 0.0795" in md and "| 500 | 500 |" in md
+    assert (tmp_path / "03_training.csv").exists()
