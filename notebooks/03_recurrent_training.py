@@ -70,8 +70,8 @@ MODELS = ["grnn", "lstm", "lsm", "lsm_depth"]  # trained on both environments
 MULTI_ONLY = ["grnn_learnt_depth"]  # the paper reports learnt depth on two-object scenes
 ITERATIONS = None  # iterations of ours (None: the profile's train.iterations)
 BASELINE_MAX_ITERATIONS = None  # {model: cap}: baselines train until their held-out loss stops improving
-                                # (None: 4 x ITERATIONS for the 1D-LSTM, 5/3 x ITERATIONS for LSM and LSM+depth)
-PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 12 x ITERATIONS; 0: none)
+                                # (None: 4 x ITERATIONS for the 1D-LSTM, 4/3 x ITERATIONS for LSM and LSM+depth)
+PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 8 x ITERATIONS; 0: none)
 FREEZE_DEPTHNET = True  # ours + learnt depth: keep the pretrained depthnet fixed while the 3D part adapts
 TUNE = True  # search the baselines' settings on held-out training scenes first
 TUNE_ENV = "multi"  # the environment tuned on; the chosen settings apply to both
@@ -92,9 +92,9 @@ seed_everything(SEED)
 THRESHOLD = profile.train.iou_threshold
 it = ITERATIONS or profile.train.iterations
 iterations = {name: ITERATIONS for name in MODELS + MULTI_ONLY if ITERATIONS}
-caps = BASELINE_MAX_ITERATIONS or {"lstm": 4 * it, "lsm": 5 * it // 3, "lsm_depth": 5 * it // 3}
+caps = BASELINE_MAX_ITERATIONS or {"lstm": 4 * it, "lsm": 4 * it // 3, "lsm_depth": 4 * it // 3}
 chunks = {"lstm": max(1, 2 * it // 3), "lsm": max(1, it // 3), "lsm_depth": max(1, it // 3)}  # held-out checks
-pretrain_depth = 12 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
+pretrain_depth = 8 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
 tuning_iterations = TUNING_ITERATIONS or {"lstm": max(2, it // 3), "lsm": max(1, it // 6), "lsm_depth": max(1, it // 6)}
 grid = Grid.from_config(profile.data)
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
