@@ -194,6 +194,19 @@ for env in ENVIRONMENTS:
 display(Markdown(reports.table1_claims(results, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
+# **What the claims table says, in the committed cpu run.** Four of the paper's five claims hold
+# here, with intervals well clear of 0. Ours outperforms every baseline after views 2-4 in both
+# environments. Ours with learnt depth outperforms LSM on two-object scenes. True depth beats learnt
+# depth at every view. Depth input helps LSM at every view. The fifth claim, "LSM outperforms ours on
+# the first view", is **reversed** here: on single objects LSM is 0.28 IoU *below* ours after view 1
+# (the paper has it 0.08 above). LSM was trained to the cap, and its held-out loss was still falling
+# there (the training table above), so a longer LSM training may narrow this gap. 1000 iterations,
+# about 1.6 times ours' wall-clock time, do not close it. The gaps are all larger than the paper's: at
+# this scale the baselines are further behind, and ours gains less from views 2-4 than in the paper
+# (+0.05 and +0.08 from view 1 to 4 here, +0.18 and +0.17 there). Our first view is already much
+# better than the paper's.
+
+# %% [markdown] tags=[]
 # ### Why the 1D-LSTM's curve is flat
 # Its IoU barely moves from view 1 to view 4. A measurement on test sequences: how much its prediction
 # changes after each later view, and how different its final prediction is from the one it makes when
@@ -209,6 +222,17 @@ for env in ENVIRONMENTS:
 display(Markdown(reports.view_sensitivity_table(sens, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
+# **The flat curve is not a defect of its inputs.** Its pose input does carry the view relative to the
+# first (sin/cos of elevation, of the first elevation and of the relative azimuth), and its prediction
+# does change from view to view. It changes about as much as ours does (last column: what views 2-4
+# add at view 4). So the LSTM's memory does integrate the later views, but the change barely moves its
+# IoU. A likely reason, not measured here, is what a single pooled vector can encode: the 1D-LSTM
+# predicts a blurred, roughly category-shaped volume, and the small changes to that blur rarely cross
+# the threshold where it would matter. The paper's 1D-LSTM gains +0.03 on single objects, and its single-object curve is
+# nearly flat too. Its held-out loss was still falling at the cap of 3000 iterations, so it is
+# under-trained on this budget as well.
+
+# %% [markdown] tags=[]
 # ### Per category
 
 # %% tags=[]
@@ -221,6 +245,18 @@ for env in ENVIRONMENTS:
 # on the two-object test views, after its pretraining alone and after the end-to-end fine-tuning:
 # the mean absolute z-depth error on the true foreground (world units; the grid is 1 unit wide, a
 # voxel 1/S), and the IoU of its mask with the true mask.
+
+# %% [markdown] tags=[]
+# **What was tried for the learnt depth** (the aims: depth error at most one voxel, 1/32 = 0.031
+# units, and ours + learnt depth at least 0.50 at view 4). The previous version of this notebook
+# (git commit `356b06d`, the old walks) pretrained the depthnet for 3750 iterations and then
+# fine-tuned everything end to end. That gave a depth error of 0.055 units (1.8 voxels), a mask IoU of
+# 0.905, which fell to 0.883 after the fine-tuning, and IoU 0.37 at view 4. This version pretrains
+# for 6000 iterations and keeps the depthnet fixed during the 750 fine-tuning iterations
+# (`FREEZE_DEPTHNET`). Its depth error and mask IoU are in the table below, and its Table 1 row
+# reaches 0.44 at view 4. Both aims are still missed: the depthnet's loss was still falling when its
+# pretraining ended, so the next lever is a longer pretraining (cheap: a depthnet step costs about a
+# tenth of a 3D step).
 
 # %% tags=[]
 models_multi, test_multi = runs["multi"]["models"], runs["multi"]["test"]
