@@ -328,14 +328,13 @@ def split_summary(arrays: dict, n_images: int = 8) -> dict:
 
 def category_table(summaries: dict) -> str:
     """A text table of object counts per category for ``{(env, split): split_summary(...)}``."""
-    arrays = summaries
-    keys = list(arrays)
+    keys = list(summaries)
     lines = [f"{'category':10s}" + "".join(f"{e + '/' + s:>14s}" for e, s in keys)]
     for ci, cat in enumerate(CATEGORIES):
-        counts = [int((arrays[k]["categories"] == ci).sum()) for k in keys]
+        counts = [int((summaries[k]["categories"] == ci).sum()) for k in keys]
         if any(counts):
             lines.append(f"{cat:10s}" + "".join(f"{c:14d}" for c in counts))
-    lines.append(f"{'scenes':10s}" + "".join(f"{arrays[k]['n_scenes']:14d}" for k in keys))
+    lines.append(f"{'scenes':10s}" + "".join(f"{summaries[k]['n_scenes']:14d}" for k in keys))
     return "\n".join(lines)
 
 

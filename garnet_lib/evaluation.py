@@ -8,6 +8,8 @@ occupancy loss that decides when a baseline stops training. The IoU maths is :mo
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 import torch
 
@@ -42,6 +44,35 @@ def _frame_of(model, frame: str | None) -> str:
     return frame
 
 
+def _device_of(model, device=None) -> torch.device:
+    """``device``, or that of the model's first parameter (CPU for a callable or no parameters)."""
+    if device is None:
+        p = next(model.parameters(), None) if isinstance(model, torch.nn.Module) else None
+        device = p.device if p is not None else torch.device("cpu")
+    return torch.device(device)
+
+
+@contextmanager
+def _inference(model):
+    """No gradients, and an ``nn.Module`` in eval mode (put back in train mode afterwards if it was)."""
+    was_training = isinstance(model, torch.nn.Module) and model.training
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    try:
+        with torch.no_grad():
+            yield
+    finally:
+        if was_training:
+            model.train()
+
+
+def _batches(dataset, n: int, batch_size: int, device: torch.device, progress: bool = False, desc: str = ""):
+    """Collated batches of the first ``n`` items of ``dataset`` on ``device``: ``(count, batch)``."""
+    for s0 in progress_bar(range(0, n, batch_size), desc=desc, disable=not progress):
+        items = [dataset[i] for i in range(s0, min(n, s0 + batch_size))]
+        yield len(items), {k: v.to(device) for k, v in collate(items).items()}
+
+
 def evaluate(model, dataset, threshold: float, batch_size: int = 4,
              device=None, frame: str | None = None, amp: str = "off", progress: bool = False,
              max_items: int | None = None) -> dict:
@@ -57,30 +88,18 @@ def evaluate(model, dataset, threshold: float, batch_size: int = 4,
     names joined by ``+``, and ``threshold``, ``frame``.
     """
     frame = _frame_of(model, frame)
-    if device is None:
-        p = next(model.parameters(), None) if isinstance(model, torch.nn.Module) else None
-        device = p.device if p is not None else torch.device("cpu")
-    device = torch.device(device)
-    was_training = isinstance(model, torch.nn.Module) and model.training
-    if isinstance(model, torch.nn.Module):
-        model.eval()
+    device = _device_of(model, device)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
     ious, scenes, views, cats = [], [], [], []
     key = "occupancy" if frame == "reference" else "occupancy_world"
-    try:
-        with torch.no_grad():
-            for s0 in progress_bar(range(0, n, batch_size), desc="evaluate", disable=not progress):
-                items = [dataset[i] for i in range(s0, min(n, s0 + batch_size))]
-                batch = {k: v.to(device) for k, v in collate(items).items()}
-                with autocast(device, amp):
-                    probs = predict_probs(model, batch)
-                ious.append(per_view_iou(probs.float(), batch[key], threshold).numpy())
-                scenes.append(batch["scene"].cpu().numpy())
-                views.append(batch["views"].cpu().numpy())
-                cats.append(batch["object_categories"].cpu().numpy())
-    finally:
-        if was_training:
-            model.train()
+    with _inference(model):
+        for _, batch in _batches(dataset, n, batch_size, device, progress, desc="evaluate"):
+            with autocast(device, amp):
+                probs = predict_probs(model, batch)
+            ious.append(per_view_iou(probs.float(), batch[key], threshold).numpy())
+            scenes.append(batch["scene"].cpu().numpy())
+            views.append(batch["views"].cpu().numpy())
+            cats.append(batch["object_categories"].cpu().numpy())
     categories = np.concatenate(cats)
     return {
         "iou": np.concatenate(ious).astype(np.float64),
@@ -102,25 +121,15 @@ def validation_loss(model: torch.nn.Module, dataset, pos_weight: float, batch_si
     from .models import target_for
     from .models.losses import occupancy_loss
 
-    if device is None:
-        p = next(model.parameters(), None)
-        device = p.device if p is not None else torch.device("cpu")
-    was_training = model.training
-    model.eval()
+    device = _device_of(model, device)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
     if n < 1:
         raise ValueError("validation_loss needs a non-empty dataset")
     total = 0.0
-    try:
-        with torch.no_grad():
-            for s0 in range(0, n, batch_size):
-                items = [dataset[i] for i in range(s0, min(n, s0 + batch_size))]
-                batch = {k: v.to(device) for k, v in collate(items).items()}
-                logits = model(batch)["occupancy_logits"].float()
-                total += float(occupancy_loss(logits, target_for(model, batch), pos_weight)) * len(items)
-    finally:
-        if was_training:
-            model.train()
+    with _inference(model):
+        for count, batch in _batches(dataset, n, batch_size, device):
+            logits = model(batch)["occupancy_logits"].float()
+            total += float(occupancy_loss(logits, target_for(model, batch), pos_weight)) * count
     return total / n
 
 
@@ -139,21 +148,14 @@ def view_sensitivity(model, batch: dict, threshold: float, grid: Grid | None = N
     def probs(b):
         return reference_frame_probs(model, b, grid) if grid is not None else predict_probs(model, b)
 
-    was_training = isinstance(model, torch.nn.Module) and model.training
-    if isinstance(model, torch.nn.Module):
-        model.eval()
-    try:
-        with torch.no_grad():
-            p = probs(batch)[:, :, 0].float()
-            T = p.shape[1]
-            rep = dict(batch)
-            for k in ("rgb", "depth", "mask", "angles", "views"):
-                if k in batch:
-                    rep[k] = batch[k][:, :1].expand_as(batch[k]).contiguous()
-            p_rep = probs(rep)[:, :, 0].float()
-    finally:
-        if was_training:
-            model.train()
+    rep = dict(batch)  # the sequence that shows view 1 T times
+    for k in ("rgb", "depth", "mask", "angles", "views"):
+        if k in batch:
+            rep[k] = batch[k][:, :1].expand_as(batch[k]).contiguous()
+    with _inference(model):
+        p = probs(batch)[:, :, 0].float()
+        p_rep = probs(rep)[:, :, 0].float()
+    T = p.shape[1]
     occ = p >= threshold
     return {"change": [float((p[:, t] - p[:, 0]).abs().mean()) for t in range(T)],
             "flipped": [float((occ[:, t] != occ[:, 0]).float().mean()) for t in range(T)],

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -180,10 +181,12 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
                                          init_from=init_from)
         out["seconds"][name] = 0.0 if history.get("meta", {}).get("reused") else time.perf_counter() - t0
         model.eval()
-        score = dict(batch_size=profile.train.batch_size, threshold=profile.train.iou_threshold, progress=progress)
+        score = dict(batch_size=profile.train.batch_size, threshold=profile.train.iou_threshold, progress=progress,
+                     device=next(model.parameters()).device)
         if getattr(model, "output_frame", "reference") == "world":
             out["results"][name + "@world"] = evaluate(model, test, **score)
-            out["results"][name] = evaluate(_InReferenceFrame(model, grid), test, frame="reference", **score)
+            out["results"][name] = evaluate(partial(reference_frame_probs, model, grid=grid), test,
+                                            frame="reference", **score)
         else:
             out["results"][name] = evaluate(model, test, **score)
         out["histories"][name] = history
@@ -192,19 +195,6 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
         out["results"][label] = evaluate(fn, test, batch_size=profile.train.batch_size,
                                          threshold=profile.train.iou_threshold, frame="reference")
     return out
-
-
-class _InReferenceFrame:
-    """A world-grid model's probabilities resampled into the first view's frame, as a callable
-    ``batch -> (B, T, 1, S, S, S)`` for :func:`evaluate` (``frame="reference"``)."""
-
-    output_frame = "reference"
-
-    def __init__(self, model, grid):
-        self.model, self.grid = model, grid
-
-    def __call__(self, batch: dict) -> torch.Tensor:
-        return reference_frame_probs(self.model, batch, self.grid)
 
 
 def holdout(arrays: dict, fraction: float = 0.2) -> tuple[dict, dict]:

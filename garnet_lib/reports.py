@@ -25,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import area_under_curve, bootstrap_ci, mean_per_view, per_category
-from .metrics import BOOTSTRAP
+from .metrics import BOOTSTRAP, area_under_curve, bootstrap_ci, mean_per_view, per_category
 from .utils import atomic_path
 
 BOOTSTRAP_NOTE = f"{BOOTSTRAP['n_boot']} resamples, seed {BOOTSTRAP['seed']}"
