@@ -27,6 +27,18 @@ MULTI_CATEGORIES = ("helmet", "mug", "bowl", "camera")
 CATEGORIES = SINGLE_CATEGORIES + MULTI_CATEGORIES
 
 
+def multi_class_index(category_index):
+    """Category indices into :data:`CATEGORIES` (as the data sets store them, ``-1``: no object) ->
+    class indices into :data:`MULTI_CATEGORIES` (the 4 classes of the segmentation head), ``-1``
+    kept. Works on ints, numpy arrays and torch tensors; a single-object category is a ValueError."""
+    off = len(SINGLE_CATEGORIES)
+    bad = (category_index >= 0) & (category_index < off) | (category_index >= len(CATEGORIES)) | (category_index < -1)
+    if bool(bad.any() if hasattr(bad, "any") else bad):
+        raise ValueError(f"multi_class_index: expected indices of {MULTI_CATEGORIES} in CATEGORIES "
+                         f"({off}..{len(CATEGORIES) - 1}) or -1, got {category_index!r}")
+    return (category_index >= 0) * (category_index - off + 1) - 1
+
+
 @dataclass(frozen=True)
 class DataConfig:
     """What is rendered and voxelized."""

@@ -205,6 +205,23 @@ class SplitCache:
         raise RuntimeError(f"cache at {self.path} could not be regenerated into a valid state")
 
 
+def load_split_keys(cache: "SplitCache", keys, progress: bool = False) -> dict:
+    """Only the arrays ``keys`` (e.g. ``["categories"]``) of a split, concatenated over shards,
+    without reading the images: for summaries of large splits. The cache is generated if needed
+    and its manifest checked; a shard whose full digest is wrong is caught by :meth:`SplitCache.load`,
+    not here, so use this for statistics, never for training."""
+    cache.ensure(progress=progress)
+    man = json.loads(cache.manifest_path.read_text())
+    parts = []
+    for sh in man["shards"]:
+        with np.load(cache.path / sh["file"]) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise KeyError(f"{cache.path / sh['file']} has no arrays {missing}; it has {z.files}")
+            parts.append({k: z[k] for k in keys})
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
+
+
 def _load_shard(path: Path) -> tuple[dict, str]:
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}

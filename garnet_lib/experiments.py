@@ -293,3 +293,58 @@ def export_mesh(prob: np.ndarray, path, threshold: float, extent: float = 1.0) -
     with atomic_path(path, suffix=".ply") as tmp:
         mesh.export(tmp, file_type="ply")
     return path
+
+
+def run_segmentation(profile, seed: int = 0, iterations: int | None = None, retrain: bool = False,
+                     eval_walks: int = 2, amodal_items: int | None = None, progress: bool = True,
+                     merge_threshold: float | None = None, lr: float | None = None) -> dict:
+    """Notebook 04: train (or reuse) the segmentation model and score Table 4 on two-object scenes.
+
+    The model ``grnn_seg`` starts from notebook 03's trained ``grnn`` on ``multi`` (``init_from``:
+    the same cached run, trained here first if it is missing) and is fine-tuned for ``iterations``
+    (default: the profile's ``train.iterations``) at learning rate ``lr`` (default the profile's)
+    with occupancy + contrastive embedding + classification losses.
+
+    The merge threshold of the unknown-k segmentation is ``merge_threshold``, or, with ``None``,
+    the one of :func:`garnet_lib.segmentation.default_thresholds` that gives the best mean
+    segmentation IoU after the last view on the held-out ``val`` scenes (:func:`val_dataset`):
+    chosen without the test set. The model is then scored on the fixed test sequences of
+    :func:`test_dataset` (:func:`garnet_lib.segmentation.evaluate_segmentation`, with the threshold
+    sweep), and the amodal masks of the first ``amodal_items`` test sequences (default all)
+    (:func:`garnet_lib.segmentation.evaluate_amodal`).
+
+    Returns ``{"model", "history", "init_history", "test", "results", "val_results" (None when the
+    threshold was given), "merge_threshold", "amodal", "majority", "seconds": {"train", "evaluate"}}``;
+    ``majority`` is the floor of :func:`garnet_lib.segmentation.majority_class_accuracy` (the
+    commonest class of the training objects).
+    """
+    from . import segmentation as seg
+    from .camera import ViewSphere
+    from .config import multi_class_index
+    from .data import load_split_keys
+    from .train import train_model
+
+    t0 = time.perf_counter()
+    _, base = train_model("grnn", profile, env="multi", seed=seed, progress=progress)
+    over = {"train": {"lr": float(lr)}} if lr is not None else None
+    model, history = train_model("grnn_seg", profile, env="multi", seed=seed, iterations=iterations, retrain=retrain,
+                                 progress=progress, init_from=[base["meta"]["checkpoint"]], overrides=over)
+    t_train = 0.0 if history.get("meta", {}).get("reused") else time.perf_counter() - t0
+    prof = model.profile
+    t1 = time.perf_counter()
+    score = dict(occupancy_threshold=prof.train.iou_threshold, batch_size=prof.train.batch_size, progress=progress)
+    val_results = None
+    if merge_threshold is None:
+        val_results = seg.evaluate_segmentation(model, val_dataset(prof, "multi", seed=seed), **score)
+        th = val_results["sweep_thresholds"]
+        merge_threshold = float(th[int(np.argmax(val_results["sweep_seg_iou"][:, -1].mean(0)))])
+    test = test_dataset(prof, "multi", seed=seed, walks_per_scene=eval_walks)
+    results = seg.evaluate_segmentation(model, test, merge_threshold=merge_threshold, **score)
+    amodal = seg.evaluate_amodal(model, test, ViewSphere.from_config(prof.data), Grid.from_config(prof.data),
+                                 prof.train.batch_size, max_items=amodal_items, progress=progress)
+    train_classes = multi_class_index(load_split_keys(get_split(prof, "multi", "train", seed=seed),
+                                                      ["categories"])["categories"].astype(np.int64))
+    majority = seg.majority_class_accuracy(train_classes, results["object_classes"])
+    return {"model": model.eval(), "history": history, "init_history": base, "test": test, "results": results,
+            "val_results": val_results, "merge_threshold": float(merge_threshold), "amodal": amodal,
+            "majority": majority, "seconds": {"train": t_train, "evaluate": time.perf_counter() - t1}}

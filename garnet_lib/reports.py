@@ -454,3 +454,164 @@ def view_sensitivity_table(sens: dict, out_dir=None, name: str = "03_view_sensit
     if out_dir is not None:
         write_table(rows, cols, out_dir, name, heads, digits={"later": 4})
     return markdown_table(rows, cols, heads, digits={"later": 4})
+
+
+# ---------------------------------------------------------------------------------------------
+# Table 4: segmentation and classification (notebook 04)
+# ---------------------------------------------------------------------------------------------
+
+#: our result key -> (row label, the paper's ``method`` of ``T4_seg_cls`` or None)
+TABLE4_ROWS = {
+    "occupancy_iou": ("3D voxel occupancy IoU", "3D voxel occupancy IoU"),
+    "seg_iou_known": ("3D segmentation IoU, k known", "3D segmentation IoU"),
+    "seg_iou_estimated": ("3D segmentation IoU, k estimated (oversegment and merge)", None),
+    "accuracy_known": ("classification accuracy, k known", "classification accuracy"),
+    "accuracy_estimated": ("classification accuracy, k estimated", None),
+}
+
+
+def paper_table4(path=None) -> dict:
+    """``{paper method: (4,) values}`` of Table 4, and ``"majority-class accuracy"``: a float."""
+    out: dict = {}
+    for r in load_paper_tables(path):
+        if r["table"] != "T4_seg_cls":
+            continue
+        if r["view"] is None:
+            out[r["method"]] = r["value"]
+        else:
+            out.setdefault(r["method"], [math.nan] * 4)[r["view"] - 1] = r["value"]
+    return {k: (np.array(v) if isinstance(v, list) else v) for k, v in out.items()}
+
+
+def _ci_cell(ci: dict, t: int) -> str:
+    return f"{ci['mean'][t]:.2f} [{ci['lo'][t]:.2f}, {ci['hi'][t]:.2f}]"
+
+
+def table4_rows(results: dict, majority: dict, out_dir=None, name: str = "table4", paper_csv=None) -> str:
+    """Table 4 beside the paper's: our rows (with 95% bootstrap intervals over test scenes) and the
+    paper's, after views 1..T, plus the majority-class floor. ``results``:
+    :func:`garnet_lib.segmentation.evaluate_segmentation`; ``majority``:
+    :func:`garnet_lib.segmentation.majority_class_accuracy`. Markdown returned (files if ``out_dir``:
+    the CSV has ``view_t``, ``view_t_lo``, ``view_t_hi``)."""
+    paper = paper_table4(paper_csv)
+    T = results["occupancy_iou"].shape[1]
+    rows = []
+    for key, (lab, paper_key) in TABLE4_ROWS.items():
+        if key.endswith("_estimated") and "merge_threshold" in results:
+            lab = f"{lab}, R >= {results['merge_threshold']:g}"
+        ci = bootstrap_ci(results[key], results["scene"])
+        row = {"metric": lab, "source": "ours"}
+        for t in range(T):
+            row[f"view_{t + 1}"] = float(ci["mean"][t])
+            row[f"view_{t + 1}_lo"], row[f"view_{t + 1}_hi"] = float(ci["lo"][t]), float(ci["hi"][t])
+            row[f"cell_{t + 1}"] = _ci_cell(ci, t)
+        rows.append(row)
+        if paper_key is not None and paper_key in paper:
+            prow = {"metric": lab, "source": "paper"}
+            for t in range(T):
+                prow[f"view_{t + 1}"] = prow[f"cell_{t + 1}"] = float(paper[paper_key][t]) if t < 4 else math.nan
+            rows.append(prow)
+    maj = {"metric": "majority-class accuracy (always the commonest training class)", "source": "ours"}
+    pmaj = {"metric": maj["metric"], "source": "paper"}
+    for t in range(T):
+        maj[f"view_{t + 1}"] = maj[f"cell_{t + 1}"] = majority["accuracy"]
+        pmaj[f"view_{t + 1}"] = pmaj[f"cell_{t + 1}"] = paper.get("majority-class accuracy", math.nan)
+    rows += [maj, pmaj]
+    cols = ["metric", "source"] + [f"cell_{t + 1}" for t in range(T)]
+    heads = ["metric", "source"] + [f"view {t + 1}" for t in range(T)]
+    note = (f"\n95% bootstrap intervals over test scenes ({BOOTSTRAP_NOTE}); {len(results['scene'])} test sequences "
+            f"of {len(np.unique(results['scene']))} scenes.\n")
+    if out_dir is not None:
+        csv_cols = ["metric", "source"] + [f"view_{t + 1}{s}" for t in range(T) for s in ("", "_lo", "_hi")]
+        write_table(rows, csv_cols, out_dir, name)
+        md = Path(out_dir) / f"{name}.md"
+        with atomic_path(md, suffix=".md") as tmp:
+            tmp.write_text(markdown_table(rows, cols, heads) + note)
+    return markdown_table(rows, cols, heads) + note
+
+
+def merge_threshold_table(results: dict, out_dir=None, name: str = "04_merge_threshold", val_results=None) -> str:
+    """How the oversegment-and-merge result after the last view depends on the merge threshold, on
+    the test sequences: segmentation IoU (with its interval), mean number of segments found, and the
+    share of sequences where it equals the true number of objects; with ``val_results``, the
+    held-out scenes' segmentation IoU too (what the threshold is chosen on)."""
+    th = results["sweep_thresholds"]
+    iou, found = results["sweep_seg_iou"][:, -1], results["sweep_n_found"][:, -1]
+    ci = bootstrap_ci(iou, results["scene"])
+    rows = [{"threshold": float(x), "seg_iou": _ci_cell(ci, k), "seg_iou_mean": float(ci["mean"][k]),
+             "found": float(found[:, k].mean()), "exact": float((found[:, k] == results["n_objects"]).mean())}
+            for k, x in enumerate(th)]
+    cols = ["threshold", "seg_iou", "found", "exact"]
+    heads = ["merge threshold on R", "test: segmentation IoU after the last view [95%]", "test: segments found (mean)",
+             "test: share with the true number"]
+    if val_results is not None:
+        if not np.array_equal(val_results["sweep_thresholds"], th):
+            raise ValueError("val_results were swept over other thresholds than results")
+        for k, r in enumerate(rows):
+            r["val_seg_iou"] = float(val_results["sweep_seg_iou"][:, -1, k].mean())
+        cols, heads = cols + ["val_seg_iou"], heads + ["held-out (val): segmentation IoU"]
+    if out_dir is not None:
+        write_table(rows, ["threshold", "seg_iou_mean", "found", "exact"] + cols[4:], out_dir, name)
+    return markdown_table(rows, cols, heads)
+
+
+def amodal_table(amodal: dict, subsets: dict, out_dir=None, name: str = "04_amodal") -> str:
+    """Mean amodal and visible mask / box IoU over ``subsets`` ``{label: bool (R,) rows}`` of
+    :func:`garnet_lib.segmentation.evaluate_amodal`'s rows, with 95% intervals over scenes."""
+    rows = []
+    metrics_ = ["amodal_mask_iou", "amodal_box_iou", "visible_mask_iou", "visible_box_iou"]
+    for lab, keep in subsets.items():
+        keep = np.asarray(keep, dtype=bool)
+        if not keep.any():
+            continue
+        vals = np.stack([amodal[m][keep] for m in metrics_], axis=1)
+        ci = bootstrap_ci(vals, amodal["scene"][keep])
+        row = {"subset": lab, "n": int(keep.sum()), "occlusion": float(amodal["occlusion"][keep].mean())}
+        for j, m in enumerate(metrics_):
+            row[m] = _ci_cell(ci, j)
+            row[m + "_mean"] = float(ci["mean"][j])
+        rows.append(row)
+    cols = ["subset", "n", "occlusion"] + metrics_
+    heads = ["views", "object-views", "mean occlusion", "amodal mask IoU", "amodal box IoU", "visible mask IoU",
+             "visible box IoU"]
+    if out_dir is not None:
+        write_table(rows, ["subset", "n", "occlusion"] + [m + "_mean" for m in metrics_], out_dir, name)
+    return markdown_table(rows, cols, heads)
+
+
+#: The claims of the paper's text about Table 4: (claim, kind, keys).
+TABLE4_CLAIMS = [
+    ("occupancy IoU increases with more views", "grows", "occupancy_iou"),
+    ("segmentation IoU increases with more views", "grows", "seg_iou_known"),
+    ("classification accuracy increases with more views", "grows", "accuracy_known"),
+    ("classification is far above always guessing the commonest category", "above_majority", "accuracy_known"),
+]
+
+
+def table4_claims(results: dict, majority: dict, out_dir=None, name: str = "table4_claims") -> str:
+    """Check :data:`TABLE4_CLAIMS` on our numbers. *grows*: the paired difference last view minus
+    view 1 per sequence; *above_majority*: accuracy after the last view minus the majority-class
+    accuracy. Each with its 95% bootstrap interval over scenes: holds (above 0), reversed (below),
+    not resolved (contains 0)."""
+    paper = paper_table4()
+    rows = []
+    for claim, kind, key in TABLE4_CLAIMS:
+        v = np.asarray(results[key], dtype=np.float64)
+        diff = v[:, -1] - v[:, 0] if kind == "grows" else v[:, -1] - majority["accuracy"]
+        ci = bootstrap_ci(diff, results["scene"])
+        pk = TABLE4_ROWS[key][1]
+        if kind == "grows":
+            there = f"{paper[pk][3] - paper[pk][0]:+.2f}" if pk in paper else "-"
+            what = f"view {v.shape[1]} − view 1"
+        else:
+            there = (f"{paper[pk][3] - paper['majority-class accuracy']:+.2f}"
+                     if pk in paper and "majority-class accuracy" in paper else "-")
+            what = f"view {v.shape[1]} − majority class ({majority['accuracy']:.2f})"
+        verdict = "holds" if ci["lo"] > 0 else "reversed" if ci["hi"] < 0 else "not resolved"
+        rows.append({"claim": claim, "difference": what, "paper": there,
+                     "here": f"{ci['mean']:+.2f} [{ci['lo']:+.2f}, {ci['hi']:+.2f}]", "verdict": verdict})
+    cols = ["claim", "difference", "paper", "here", "verdict"]
+    heads = ["claim (the paper's text)", "difference", "paper", "here [95% interval]", "here"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads)
+    return markdown_table(rows, cols, heads)

@@ -61,7 +61,7 @@ from .checkpoints import (DATA_SEED, DEFAULT_WALKS_PER_SCENE, CheckpointMismatch
                           resolve_profile, run_config, run_hash, save_checkpoint, set_rng_state, unwrap)
 from .config import ENVIRONMENTS, Profile
 from .data import ViewSequenceDataset, collate, get_split
-from .models import MODEL_NAMES, PRETRAIN_NAMES, target_for
+from .models import MODEL_NAMES, PRETRAIN_NAMES, SEGMENTATION_NAMES, target_for
 from .models.losses import occupancy_loss
 from .progress import progress_bar
 from .utils import autocast, default_device, seed_everything
@@ -196,8 +196,8 @@ def check_train_args(name, env: str, seed, iterations, walks_per_scene, checkpoi
     """Raise ``ValueError`` saying what is allowed when an argument of :func:`train_model` is off."""
     if not isinstance(name, str) or not name:
         raise ValueError(f"model name must be a non-empty string, got {name!r}")
-    if model_fn is None and name not in MODEL_NAMES + PRETRAIN_NAMES:
-        raise ValueError(f"unknown model {name!r}; allowed: {', '.join(MODEL_NAMES + PRETRAIN_NAMES)} "
+    if model_fn is None and name not in MODEL_NAMES + SEGMENTATION_NAMES + PRETRAIN_NAMES:
+        raise ValueError(f"unknown model {name!r}; allowed: {', '.join(MODEL_NAMES + SEGMENTATION_NAMES + PRETRAIN_NAMES)} "
                          f"(or pass model_fn to train a model of your own)")
     if env not in ENVIRONMENTS:
         raise ValueError(f"unknown environment {env!r}; allowed: {', '.join(ENVIRONMENTS)}")
@@ -429,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .config import PROFILES
 
     ap = argparse.ArgumentParser(prog="python -m garnet_lib.train", description=__doc__.split("\n")[0])
-    ap.add_argument("--model", required=True, choices=MODEL_NAMES + PRETRAIN_NAMES)
+    ap.add_argument("--model", required=True, choices=MODEL_NAMES + SEGMENTATION_NAMES + PRETRAIN_NAMES)
     ap.add_argument("--env", default="single", choices=list(ENVIRONMENTS))
     ap.add_argument("--profile", default=None, choices=list(PROFILES),
                     help="default $GARNET_PROFILE or cpu")

@@ -363,3 +363,142 @@ def learnt_depth_figure(depthnet, batch: dict, rows=(0, 1)):
             ax.axis("off")
         fig.colorbar(im, ax=axes[r, -1], fraction=0.046)
     return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# Notebook 04: segmentation, classification, amodal 2D
+# ---------------------------------------------------------------------------------------------
+
+def segment_colors(n: int = 10) -> np.ndarray:
+    """``(n + 1, 3)`` colors: 0 grey (unused: empty voxels are not drawn), then matplotlib's tab10."""
+    import matplotlib
+
+    tab = np.array(matplotlib.colormaps["tab10"].colors)[:, :3]
+    return np.concatenate([[[0.85, 0.85, 0.85]], tab[np.arange(n) % len(tab)]])
+
+
+def segmentation_figure(batch: dict, segs: list[dict], items, class_names, size: float = 1.9):
+    """The paper's segmentation figure: per sequence ``b`` of ``items``, its input views, then after
+    the last view the segments (k known) coloured by segment and by predicted class, and the
+    ground truth coloured by object and by class. ``segs``: :func:`garnet_lib.segmentation.segment_batch`."""
+    from .config import multi_class_index
+
+    plt = _plt()
+    T = batch["rgb"].shape[1]
+    ncols = T + 4
+    fig = plt.figure(figsize=(ncols * size, len(items) * size * 1.05))
+    seg_c = segment_colors()
+    cls_c = np.concatenate([[[0.85, 0.85, 0.85]], segment_colors()[6:6 + len(class_names)]])
+    for r, b in enumerate(items):
+        for t in range(T):
+            ax = fig.add_subplot(len(items), ncols, r * ncols + t + 1)
+            ax.imshow(batch["rgb"][b, t].permute(1, 2, 0).numpy())
+            ax.set_xticks([]), ax.set_yticks([])
+            ax.set_title(f"view {t + 1}", fontsize=8)
+        known, classes = segs[b]["known"][-1], segs[b]["classes_known"][-1]
+        gt = batch["instance_grid"][b].numpy()
+        truth = multi_class_index(batch["object_categories"][b].numpy())
+        by_class = np.where(known > 0, classes[known] + 1, 0)
+        gt_class = np.where(gt > 0, np.concatenate([[-1], truth])[gt] + 1, 0)
+        names = lambda cl: ", ".join(class_names[c] for c in cl if c >= 0)  # noqa: E731
+        panels = [(known, seg_c, f"segments ({T} views)"), (by_class, cls_c, "predicted: " + names(classes[1:])),
+                  (gt, seg_c, "ground truth objects"), (gt_class, cls_c, "true: " + names(truth[:int(gt.max())]))]
+        for j, (lab, colors, title) in enumerate(panels):
+            ax = fig.add_subplot(len(items), ncols, r * ncols + T + j + 1, projection="3d")
+            voxel_image(lab, ax=ax, title=title, colors=colors)
+    fig.subplots_adjust(wspace=0.02, hspace=0.15)
+    return fig
+
+
+def oversegmentation_figure(segs: list[dict], items, threshold: float, size: float = 2.2):
+    """The paper's Figure 5: for each sequence, the oversegmentation (k = 8) after the last view and
+    the result of merging it at ``threshold``."""
+    plt = _plt()
+    fig = plt.figure(figsize=(2 * len(items) * size, size * 1.1))
+    colors = segment_colors()
+    for c, b in enumerate(items):
+        over, merged = segs[b]["over"][-1], segs[b]["merged"][-1]
+        for j, (lab, title) in enumerate([(over, f"k-means, k = {int(over.max())}"),
+                                          (merged, f"merged at R >= {threshold:g}: {int(merged.max())}")]):
+            ax = fig.add_subplot(1, 2 * len(items), 2 * c + j + 1, projection="3d")
+            voxel_image(lab, ax=ax, title=title, colors=colors)
+    fig.subplots_adjust(wspace=0.02)
+    return fig
+
+
+def table4_figure(results: dict, paper: dict, rows: dict):
+    """Our Table 4 rows against the number of views (with 95% intervals), the paper's dashed.
+    ``rows``: ``{result key: (label, paper key or None)}`` (:data:`garnet_lib.reports.TABLE4_ROWS`)."""
+    from .metrics import bootstrap_ci
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    colors = segment_colors()
+    for j, (key, (lab, pk)) in enumerate(rows.items()):
+        ci = bootstrap_ci(results[key], results["scene"])
+        x = np.arange(1, len(ci["mean"]) + 1)
+        ax.plot(x, ci["mean"], marker="o", color=colors[j + 1], label=lab)
+        ax.fill_between(x, ci["lo"], ci["hi"], color=colors[j + 1], alpha=0.2)
+        if pk is not None and pk in paper:
+            ax.plot(x, paper[pk][: len(x)], ls="--", color=colors[j + 1], alpha=0.8)
+    ax.set_xlabel("number of views")
+    ax.set_xticks(x)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.set_title("Table 4: ours (solid, 95% band) and the paper (dashed)", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    return fig
+
+
+def merge_threshold_figure(results: dict, threshold: float, val_results: dict | None = None):
+    """Segmentation IoU and number of segments found after the last view against the merge
+    threshold, on the test sequences (and the held-out ones, dashed, when given); the threshold used
+    in red."""
+    plt = _plt()
+    th = results["sweep_thresholds"]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(8.0, 3.0))
+    a.plot(th, results["sweep_seg_iou"][:, -1].mean(0), marker="o", label="test")
+    if val_results is not None:
+        a.plot(val_results["sweep_thresholds"], val_results["sweep_seg_iou"][:, -1].mean(0), marker="s", ls="--",
+               label="held-out (val)")
+        b.plot(val_results["sweep_thresholds"], val_results["sweep_n_found"][:, -1].mean(0), marker="s", ls="--",
+               label="held-out (val)")
+    a.legend(fontsize=7)
+    a.set_ylabel("segmentation IoU, last view")
+    b.plot(th, results["sweep_n_found"][:, -1].mean(0), marker="o", label="test")
+    b.axhline(results["n_objects"].mean(), color="k", ls=":", label="true number")
+    b.set_ylabel("segments found (mean)")
+    b.legend(fontsize=7)
+    for ax in (a, b):
+        ax.axvline(threshold, color="r", ls="--", lw=0.8)
+        ax.set_xlabel("merge threshold on R")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def amodal_figure(examples: list[dict], size: float = 2.4):
+    """Amodal masks and boxes on heavily occluded views. Each example: ``rgb (H, W, 3)``, ``pred``
+    and ``true`` amodal masks ``(H, W)`` bool, ``title``. Predicted mask tinted, its box solid, the
+    true amodal box dashed, the true amodal outline thin."""
+    from matplotlib.patches import Rectangle
+
+    from .segmentation import mask_box
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(examples), figsize=(len(examples) * size, size * 1.15), squeeze=False)
+    for ax, ex in zip(axes[0], examples):
+        img = np.asarray(ex["rgb"], dtype=np.float64).copy()
+        tint = np.array([0.95, 0.2, 0.2])
+        img[ex["pred"]] = 0.55 * img[ex["pred"]] + 0.45 * tint
+        ax.imshow(img, interpolation="nearest")
+        ax.contour(ex["true"].astype(float), levels=[0.5], colors=["yellow"], linewidths=0.8)
+        for m, style in ((ex["pred"], "-"), (ex["true"], "--")):
+            box = mask_box(m)
+            if box is not None:
+                ax.add_patch(Rectangle((box[0] - 0.5, box[1] - 0.5), box[2] - box[0], box[3] - box[1], fill=False,
+                                       ls=style, lw=1.2, color="red" if style == "-" else "yellow"))
+        ax.set_title(ex["title"], fontsize=7)
+        ax.axis("off")
+    fig.tight_layout()
+    return fig

@@ -58,7 +58,10 @@ def test_notebook_and_its_text_form_agree(path):
 
 
 def test_there_are_notebooks():
-    assert [p.name[:2] for p in NOTEBOOKS] == ["01", "02", "03"]
+    numbers = [int(p.name[:2]) for p in NOTEBOOKS]
+    # the workbook's order: 01 data, 02 unprojection, 03 training, 04 segmentation, 05 policy, 06 noise, ...
+    assert numbers[:4] == [1, 2, 3, 4] and len(set(numbers)) == len(numbers), \
+        f"notebooks must be numbered 01, 02, 03, 04, ... once each, got {[p.name for p in NOTEBOOKS]}"
     assert not (ROOT / "tools" / "nbbuild.py").exists(), "notebooks are their own source: no generator scripts"
 
 

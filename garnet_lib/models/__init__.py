@@ -13,6 +13,8 @@ frame) or ``"world"`` (compare with ``batch["occupancy_world"]``; LSM). :func:`t
 ``lstm``                    :class:`LSTMBaseline` (the paper's 1D-LSTM, RGB + depth + pose)
 ``lsm``                     :class:`LSM` from RGB (Learnt Stereo Machines, world grid)
 ``lsm_depth``               :class:`LSM` from RGB + depth + mask
+``grnn_seg``                :class:`GRNNSeg`: ``grnn`` with the segmentation embeddings and class
+                            logits trained (notebook 04; not a Table 1 row)
 ``depthnet``                :class:`DepthNetPretrain`: the depthnet alone (no occupancy output),
                             pretrained before ``grnn_learnt_depth``
 ==========================  =================================================================
@@ -27,8 +29,8 @@ import torch
 from ..config import Profile, get_profile
 from .baselines import LSM, LSTMBaseline, project_world_grid
 from .depthnet import DepthNet, DepthNetPretrain, depthnet_loss
-from .grnn import GRNN, OCCUPANCY_PRIOR
-from .losses import contrastive_embedding_loss, downsample_labels, occupancy_loss
+from .grnn import GRNN, OCCUPANCY_PRIOR, GRNNSeg
+from .losses import contrastive_embedding_loss, downsample_labels, object_class_loss, occupancy_loss
 from .memory import ConvGRU3d, MaxPoolMemory, MeanPoolMemory, build_memory, run_memory
 from .policy import PolicyNet
 from .unet import Net, UNet2d, UNet3d, set_memory_format
@@ -36,6 +38,8 @@ from .unet import Net, UNet2d, UNet3d, set_memory_format
 #: the reconstruction models (``occupancy_logits`` out); ``PRETRAIN_NAMES``: parts trained on their own
 MODEL_NAMES = ("grnn", "grnn_learnt_depth", "lstm", "lsm", "lsm_depth")
 PRETRAIN_NAMES = ("depthnet",)
+#: models trained with the segmentation and classification losses besides occupancy (notebook 04)
+SEGMENTATION_NAMES = ("grnn_seg",)
 
 
 def model_version(name: str) -> int:
@@ -45,7 +49,7 @@ def model_version(name: str) -> int:
     so old checkpoints are never silently reused for the new code.
     """
     cls = {"grnn": GRNN, "grnn_learnt_depth": GRNN, "lstm": LSTMBaseline, "lsm": LSM, "lsm_depth": LSM,
-           "depthnet": DepthNetPretrain}.get(name)
+           "grnn_seg": GRNNSeg, "depthnet": DepthNetPretrain}.get(name)
     return int(getattr(cls, "version", 1)) if cls is not None else 1
 
 
@@ -67,9 +71,11 @@ def build_model(name: str, profile: Profile | str | None = None, **kwargs) -> to
         return LSM(profile, use_depth=False, **kwargs)
     if name == "lsm_depth":
         return LSM(profile, use_depth=True, **kwargs)
+    if name == "grnn_seg":
+        return GRNNSeg(profile, **kwargs)
     if name == "depthnet":
         return DepthNetPretrain(profile, **kwargs)
-    raise ValueError(f"unknown model {name!r}; allowed: {', '.join(MODEL_NAMES + PRETRAIN_NAMES)}")
+    raise ValueError(f"unknown model {name!r}; allowed: {', '.join(MODEL_NAMES + SEGMENTATION_NAMES + PRETRAIN_NAMES)}")
 
 
 def target_for(model: torch.nn.Module, batch: dict) -> torch.Tensor:
@@ -83,7 +89,7 @@ def target_for(model: torch.nn.Module, batch: dict) -> torch.Tensor:
 
 
 __all__ = [
-    "MODEL_NAMES", "PRETRAIN_NAMES", "build_model", "model_version", "target_for", "GRNN", "DepthNet", "DepthNetPretrain", "depthnet_loss", "LSTMBaseline", "LSM",
+    "MODEL_NAMES", "PRETRAIN_NAMES", "SEGMENTATION_NAMES", "GRNNSeg", "object_class_loss", "build_model", "model_version", "target_for", "GRNN", "DepthNet", "DepthNetPretrain", "depthnet_loss", "LSTMBaseline", "LSM",
     "PolicyNet", "ConvGRU3d", "MeanPoolMemory", "MaxPoolMemory", "build_memory", "run_memory", "UNet2d",
     "UNet3d", "Net", "set_memory_format", "occupancy_loss", "contrastive_embedding_loss", "downsample_labels",
     "project_world_grid", "OCCUPANCY_PRIOR",

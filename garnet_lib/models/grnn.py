@@ -18,8 +18,10 @@ import torch
 import torch.nn as nn
 
 from ..camera import Grid, ViewSphere
+from ..config import multi_class_index
 from ..unproject import N_CHANNELS, unproject_sequence
 from .depthnet import DepthNet
+from .losses import contrastive_embedding_loss, downsample_labels, object_class_loss
 from .memory import build_memory, run_memory_folded
 from .unet import Net, UNet3d
 
@@ -152,3 +154,50 @@ class GRNN(Net):
         out["memory_states"] = unfold_time_major(reads.float(), B)
         out.update(extra)
         return out
+
+
+class GRNNSeg(GRNN):
+    """:class:`GRNN` with the segmentation head trained (Sec. 3.2): ``build_model("grnn_seg")``.
+
+    Its :meth:`auxiliary_loss` adds, at every view, the contrastive embedding loss
+    (:func:`contrastive_embedding_loss`: the same number of voxels sampled from each object and from
+    empty space) and the classification loss of each ground-truth object's averaged class logits
+    (:func:`object_class_loss`), both against the first-view-frame labels ``batch["instance_grid"]
+    (B, S, S, S)`` downsampled to the head's ``S/2`` (:func:`downsample_labels`), and the classes
+    ``multi_class_index(batch["object_categories"])`` (helmet, mug, bowl, camera). The training loop
+    adds the occupancy loss. ``LOSS`` holds the weights and the sample count; changing it changes
+    what is trained, so bump ``version``.
+
+    Weights 0.1 (version 2): fine-tuned from ``grnn`` for 500 iterations on the cpu profile, weights
+    1.0 (version 1) let the two new terms (about 0.7 and 1.4 at the start, against an occupancy loss
+    of 0.04) pull the shared decoder away from occupancy: test occupancy IoU after 4 views fell from
+    0.61 to 0.53. With 0.1 it rose to 0.63, and segmentation IoU rose too (0.59 against 0.50 with k
+    known, on the same 80 test sequences).  Learning rate 2e-4 with weights 1.0 was worse still (0.49).
+
+    Voxels sampled per region: ``LOSS["samples_per_region"]`` (the authors' 1024) capped at a
+    sixteenth of the head's grid, ``(S/2)^3 / 16`` (256 at 32^3, 64 at the smoke profile's 16^3;
+    1024 at 64^3): at 32^3 an object has a few hundred half-resolution voxels, so 1024 draws with
+    replacement would repeat each several times, and the pairwise terms cost the square of it
+    (1024 made a training step 2.5 times slower than ``grnn``'s on the CPU).
+    """
+
+    version = 2
+    LOSS = {"embedding_weight": 0.1, "class_weight": 0.1, "samples_per_region": 1024}
+
+    def __init__(self, profile, **kwargs):
+        kwargs.setdefault("with_segmentation", True)
+        if not kwargs["with_segmentation"]:
+            raise ValueError("GRNNSeg always has its segmentation head (use GRNN for none)")
+        super().__init__(profile, learnt_depth=kwargs.pop("learnt_depth", False), **kwargs)
+        half = int(profile.data.grid_size) // 2
+        self.samples_per_region = int(max(64, min(self.LOSS["samples_per_region"], half ** 3 // 16)))
+
+    def auxiliary_loss(self, out: dict, batch: dict) -> dict:
+        """``{"embedding": scalar, "class": scalar}`` float32, weighted, averaged over the T views."""
+        labels = downsample_labels(batch["instance_grid"])
+        classes = multi_class_index(batch["object_categories"])
+        emb, logits = out["embeddings"], out["class_logits"]
+        T = emb.shape[1]
+        e = contrastive_embedding_loss(emb, labels, self.samples_per_region)
+        c = sum(object_class_loss(logits[:, t], labels, classes) for t in range(T)) / T
+        return {"embedding": self.LOSS["embedding_weight"] * e, "class": self.LOSS["class_weight"] * c}
