@@ -61,11 +61,15 @@ def _normalize(obj):
 
 
 def run_config(name: str, profile: Profile, env: str, seed: int = 0, walks_per_scene: int = DEFAULT_WALKS_PER_SCENE,
-               world_size: int = 1, data_id: str | None = None, init_id: list | None = None) -> dict:
+               world_size: int = 1, data_id: str | None = None, init_id: list | None = None,
+               pose_noise: dict | None = None) -> dict:
     """The dict that identifies a training run (hashed into the checkpoint folder name).
 
     ``init_id``: the identities of the checkpoints the run starts from (see ``init_from`` of
     :func:`train_model`); absent from the dict when the run starts from scratch.
+    ``pose_noise``: ``{"sigma_deg", "mode"}`` of the egomotion noise the run trains with (see
+    ``pose_noise`` of :func:`train_model`); absent when it trains with exact poses, so the
+    identities (and hashes) of runs without it are those they always had.
     """
     prof = profile.to_dict()
     prof["train"].pop("iterations", None)  # more iterations continue the same run
@@ -84,6 +88,8 @@ def run_config(name: str, profile: Profile, env: str, seed: int = 0, walks_per_s
     }
     if init_id:
         cfg["init"] = list(init_id)
+    if pose_noise:
+        cfg["pose_noise"] = {"sigma_deg": float(pose_noise["sigma_deg"]), "mode": str(pose_noise["mode"])}
     return _normalize(cfg)
 
 

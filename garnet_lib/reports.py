@@ -457,6 +457,132 @@ def view_sensitivity_table(sens: dict, out_dir=None, name: str = "03_view_sensit
 
 
 # ---------------------------------------------------------------------------------------------
+# Table 5: egomotion noise
+# ---------------------------------------------------------------------------------------------
+
+#: Model keys of notebook 06 -> row / column labels.
+NOISE_MODEL_LABELS = {"grnn": "trained without noise", "grnn_noise": "trained with noise", "lsm": "LSM"}
+
+
+def paper_table5(path=None) -> dict:
+    """``{column: {row: IoU}}`` of the paper's Table 5 (``T5_egomotion_noise``, chair): columns
+    ``trained without noise`` / ``trained with noise``, rows ``groundtruth egomotion``,
+    ``independent egomotion noise``, ``accumulating egomotion noise``."""
+    out: dict = {}
+    for r in load_paper_tables(path):
+        if r["table"] == "T5_egomotion_noise":
+            column, row = (s.strip() for s in r["method"].split("/", 1))
+            out.setdefault(column, {})[row] = r["value"]
+    return out
+
+
+def table5_rows(table5: dict, out_dir=None, name: str = "table5", paper_csv=None) -> list[dict]:
+    """The paper's Table 5 with our numbers beside the paper's.
+
+    ``table5``: ``{model key: {row label: evaluate-results}}``
+    (:func:`garnet_lib.noise_study.table5_results`; keys of :data:`NOISE_MODEL_LABELS`). One row per
+    test condition, in the paper's order; columns per model: ours after the last view (``<key>``,
+    with the 95% interval over test scenes ``<key>_lo``/``<key>_hi``, :func:`bootstrap_ci`), the
+    mean over views (``<key>_auc``), and the paper's number (``<key>_paper``, NaN where the paper
+    has none). Writes ``<name>.csv`` (full precision) and ``<name>.md`` if ``out_dir``.
+    """
+    paper = paper_table5(paper_csv)
+    keys = list(table5)
+    conditions = list(dict.fromkeys(c for k in keys for c in table5[k]))
+    rows, n = [], None
+    for cond in conditions:
+        row = {"test": cond}
+        for k in keys:
+            res = table5[k].get(cond)
+            if res is None:
+                continue
+            iou = np.asarray(res["iou"], dtype=np.float64)
+            n = len(iou)
+            ci = bootstrap_ci(iou[:, -1], res["scene"])
+            row.update({k: ci["mean"], f"{k}_lo": ci["lo"], f"{k}_hi": ci["hi"], f"{k}_auc": float(iou.mean()),
+                        f"{k}_paper": paper.get(NOISE_MODEL_LABELS.get(k, k), {}).get(cond, math.nan)})
+        rows.append(row)
+    if out_dir is not None:
+        write_table5(rows, keys, out_dir, name, n)
+    return rows
+
+
+def table5_markdown(rows: list[dict], keys, n_sequences: int | None = None) -> str:
+    """Table-5 rows (:func:`table5_rows`) as Markdown: per model, ours ``0.62 [0.60, 0.65]`` after
+    the last view, then the paper's number where it has one."""
+    cols, heads, shown = ["test"], ["test egomotion"], []
+    for k in keys:
+        cols.append(k)
+        heads.append(f"{NOISE_MODEL_LABELS.get(k, k)}: ours")
+        if any(not math.isnan(r.get(f"{k}_paper", math.nan)) for r in rows):
+            cols.append(f"{k}_paper")
+            heads.append(f"{NOISE_MODEL_LABELS.get(k, k)}: paper")
+    for r in rows:
+        d = dict(r)
+        for k in keys:
+            if k in r:
+                d[k] = f"{fmt(r[k])} [{fmt(r[f'{k}_lo'])}, {fmt(r[f'{k}_hi'])}]"
+        shown.append(d)
+    note = ("IoU after the last view, chair test sequences" + (f" ({n_sequences})" if n_sequences else "")
+            + f"; in brackets, 95% bootstrap intervals over test scenes ({BOOTSTRAP_NOTE}). The noise is "
+            "normal, zero mean, on elevation and azimuth, zero at the first view.")
+    return markdown_table(shown, cols, heads) + "\n" + note + "\n"
+
+
+def write_table5(rows: list[dict], keys, out_dir, name: str = "table5", n_sequences: int | None = None):
+    """``<name>.csv`` (every column of :func:`table5_rows`) and ``<name>.md`` (:func:`table5_markdown`)."""
+    cols = ["test"] + [f"{k}{s}" for k in keys for s in ("", "_lo", "_hi", "_auc", "_paper")]
+    csv_path, md_path = write_table(rows, cols, out_dir, name)
+    with atomic_path(md_path, suffix=".md") as tmp:
+        tmp.write_text(table5_markdown(rows, keys, n_sequences))
+    return csv_path, md_path
+
+
+def table5_claims_table(claims: list[dict], out_dir=None, name: str = "table5_claims") -> str:
+    """:func:`garnet_lib.noise_study.table5_claims` rows as Markdown (files if ``out_dir``)."""
+    rows = []
+    for c in claims:
+        extra = (f"retains {c['retained']:.0%} of the exact-egomotion IoU" if "retained" in c and not math.isnan(c["retained"])
+                 else f"recovers {c['recovered']:.0%} of the loss" if "recovered" in c and not math.isnan(c["recovered"])
+                 else "")
+        rows.append({"claim": c["claim"], "test": c["test"], "comparison": c["comparison"],
+                     "paper": "-" if math.isnan(c["paper"]) else f"{c['paper']:+.2f}",
+                     "here": f"{c['here']:+.3f} [{c['lo']:+.3f}, {c['hi']:+.3f}]", "extra": extra,
+                     "verdict": c["verdict"]})
+    cols = ["claim", "test", "comparison", "paper", "here", "extra", "verdict"]
+    heads = ["claim (the paper's text)", "test egomotion", "IoU difference, last view", "paper", "here [95% interval]",
+             "", "here"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads)
+    return markdown_table(rows, cols, heads)
+
+
+def noise_curve_table(rows: list[dict], out_dir=None, name: str = "06_sigma_curves") -> str:
+    """:func:`garnet_lib.noise_study.degradation_rows` as Markdown (and files if ``out_dir``): IoU
+    with its interval, the paired drop from sigma 0, the fraction retained and, for models other
+    than the reference, how much more they drop than it (> 0: they degrade more)."""
+    shown = []
+    for r in rows:
+        d = {"model": NOISE_MODEL_LABELS.get(r["model"], r["model"]), "mode": r["mode"], "sigma": r["sigma"],
+             "iou": f"{r['iou']:.3f} [{r['iou_lo']:.3f}, {r['iou_hi']:.3f}]",
+             "drop": f"{r['drop']:+.3f} [{r['drop_lo']:+.3f}, {r['drop_hi']:+.3f}]",
+             "retained": "-" if math.isnan(r["retained"]) else f"{r['retained']:.0%}",
+             "vs": (f"{r['vs_reference']:+.3f} [{r['vs_reference_lo']:+.3f}, {r['vs_reference_hi']:+.3f}]"
+                    if "vs_reference" in r else "-")}
+        shown.append(d)
+    cols = ["model", "mode", "sigma", "iou", "drop", "retained", "vs"]
+    heads = ["model", "noise", "sigma (deg)", "IoU, last view [95%]", "drop from sigma 0 [95%]", "retained",
+             "drop minus ours' (trained without noise) [95%]"]
+    if out_dir is not None:
+        full = ["model", "mode", "sigma", "view", "iou", "iou_lo", "iou_hi", "drop", "drop_lo", "drop_hi", "retained",
+                "vs_reference", "vs_reference_lo", "vs_reference_hi"]
+        _, md = write_table(rows, full, out_dir, name)
+        with atomic_path(md, suffix=".md") as tmp:
+            tmp.write_text(markdown_table(shown, cols, heads, digits={"sigma": 1}))
+    return markdown_table(shown, cols, heads, digits={"sigma": 1})
+
+
+# ---------------------------------------------------------------------------------------------
 # Table 4: segmentation and classification (notebook 04)
 # ---------------------------------------------------------------------------------------------
 

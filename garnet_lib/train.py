@@ -85,11 +85,59 @@ class ShardedStream:
         return rng.permutation(self.n)
 
     def indices(self, iteration: int) -> list[int]:
+        return [index for _, index in self.draws(iteration)]
+
+    def draws(self, iteration: int) -> list[tuple[int, int]]:
+        """``(epoch, dataset index)`` of each slot of this rank's batch at ``iteration``: every index
+        is drawn once per epoch, so the pair names one draw of the stream (pose noise is keyed by it)."""
         out = []
         for k in range(self.B):
             p = (int(iteration) * self.B + k) * self.W + self.rank
-            out.append(int(self._perm(p // self.n)[p % self.n]))
+            out.append((p // self.n, int(self._perm(p // self.n)[p % self.n])))
         return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Egomotion noise while training (the paper's Table 5, notebook 06)
+# ---------------------------------------------------------------------------------------------
+
+#: Salt of the pose-noise seeds, so that they never coincide with the stream's or the walks'.
+POSE_NOISE_SALT = 0x9E5E
+
+
+def normalize_pose_noise(pose_noise) -> dict | None:
+    """``pose_noise`` of :func:`train_model` as ``{"sigma_deg": float, "mode": str}``, or ``None``
+    for exact poses (``None``, or ``sigma_deg == 0``: the noise-free run itself).
+
+    ``pose_noise``: ``{"sigma_deg": degrees >= 0, "mode": "independent" | "accumulating"}`` (``mode``
+    defaults to ``independent``, the paper's training noise). Raises ``ValueError`` otherwise.
+    """
+    from .unproject import check_noise
+
+    if pose_noise is None:
+        return None
+    if not isinstance(pose_noise, dict) or "sigma_deg" not in pose_noise \
+            or set(pose_noise) - {"sigma_deg", "mode"}:
+        raise ValueError(f"pose_noise must be a dict {{'sigma_deg': degrees, 'mode': 'independent' | "
+                         f"'accumulating'}}, got {pose_noise!r}")
+    sigma, mode = pose_noise["sigma_deg"], pose_noise.get("mode", "independent")
+    check_noise(sigma, mode)
+    return None if float(sigma) == 0.0 else {"sigma_deg": float(sigma), "mode": str(mode)}
+
+
+def training_pose_noise(pose_noise: dict, seed: int, draws, T: int) -> torch.Tensor:
+    """``(B, T, 2)`` float32 degrees of egomotion noise for one training batch (first view zero).
+
+    Row ``k`` is :func:`garnet_lib.unproject.noise_angles` of ``SeedSequence([seed, POSE_NOISE_SALT,
+    epoch, index])`` for ``draws[k] = (epoch, index)`` (:meth:`ShardedStream.draws`): fresh noise for
+    every sequence the stream draws, and a pure function of the run's seed and position, so a resumed
+    run continues with the very same noise.
+    """
+    from .unproject import noise_angles
+
+    rows = [noise_angles(np.random.default_rng(np.random.SeedSequence([int(seed), POSE_NOISE_SALT, int(e), int(i)])),
+                         1, T, pose_noise["sigma_deg"], pose_noise["mode"]) for e, i in draws]
+    return torch.cat(rows, dim=0)
 
 
 
@@ -216,7 +264,7 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
                 overrides: dict | None = None, arrays: dict | None = None, model_fn: Callable | None = None,
                 walks_per_scene: int = DEFAULT_WALKS_PER_SCENE, checkpoint_every: int | None = None,
                 ckpt_dir: str | os.PathLike | None = None, callback: Callable | None = None,
-                init_from=None):
+                init_from=None, pose_noise: dict | None = None):
     """Train (or resume, or reuse) model ``name`` on ``env``'s training split.
 
     This is also the way to *get* a trained model: with a finished checkpoint of the same run
@@ -242,6 +290,11 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
         init_from: finished checkpoints (files or folders) whose weights initialize the model
             (merged in order; e.g. a trained ``grnn`` and a pretrained ``depthnet`` for
             ``grnn_learnt_depth``); their hashes and iterations enter the run's identity.
+        pose_noise: train with egomotion noise, ``{"sigma_deg": degrees, "mode": "independent" |
+            "accumulating"}`` (:func:`normalize_pose_noise`): every training sequence gets fresh,
+            seeded noise (:func:`training_pose_noise`) as ``batch["angle_noise"]``, the error of the
+            pose the model is given (images, ground truth and the first view stay exact). It enters
+            the run's identity only when set (sigma > 0), so a noisy run never reuses a clean one.
 
     Returns ``(model, history)``: the unwrapped model in eval mode, and a dict of per-iteration
     lists ``iteration``, ``loss`` (total), ``occupancy_loss``, ``aux`` ``{term: [...]}``,
@@ -249,6 +302,7 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
     Raises ``ValueError`` (saying what is allowed) for a bad argument.
     """
     check_train_args(name, env, seed, iterations, walks_per_scene, checkpoint_every, model_fn, init_from)
+    pose_noise = normalize_pose_noise(pose_noise)
     prof = resolve_profile(profile, overrides)
     tcfg = prof.train
     iterations = int(tcfg.iterations if iterations is None else iterations)
@@ -264,7 +318,8 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
     created_group = _init_distributed(device) if distributed else False
     try:
         return _train(name, prof, env, seed, iterations, retrain, device, progress and rank == 0, arrays,
-                      model_fn, walks_per_scene, checkpoint_every, ckpt_dir, callback, ws, rank, init_from)
+                      model_fn, walks_per_scene, checkpoint_every, ckpt_dir, callback, ws, rank, init_from,
+                      pose_noise)
     finally:
         if created_group:
             import torch.distributed as dist
@@ -273,13 +328,13 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
 
 
 def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays, model_fn, walks_per_scene,
-           checkpoint_every, ckpt_dir, callback, ws, rank, init_from=None):
+           checkpoint_every, ckpt_dir, callback, ws, rank, init_from=None, pose_noise=None):
     import torch.distributed as dist
 
     tcfg = prof.train
     distributed = ws > 1
     init_state, init_id = load_init(init_from) if init_from else (None, None)
-    cfg = run_config(name, prof, env, seed, walks_per_scene, ws, data_id_of(arrays), init_id)
+    cfg = run_config(name, prof, env, seed, walks_per_scene, ws, data_id_of(arrays), init_id, pose_noise)
     h = run_hash(cfg)
     folder = Path(ckpt_dir) if ckpt_dir is not None else checkpoint_dir(cfg)
     ckpt_path = folder / "checkpoint.pt"
@@ -321,7 +376,8 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
     history["meta"] = {"name": name, "profile": prof.name, "env": env, "seed": int(seed), "hash": h,
                        "checkpoint": str(ckpt_path), "resumed_from": start, "target_iterations": iterations,
                        "world_size": ws, "device": str(device), "reused": False,
-                       "amp": tcfg.amp, "channels_last": bool(tcfg.channels_last), "init": init_id}
+                       "amp": tcfg.amp, "channels_last": bool(tcfg.channels_last), "init": init_id,
+                       "pose_noise": pose_noise}
 
     # data: rank 0 renders/caches first, the others then read the cache
     if arrays is None:
@@ -347,8 +403,12 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
     try:
         while it < iterations:
             t0 = time.perf_counter()
-            idx = stream.indices(it)
-            batch = {k: v.to(device, non_blocking=True) for k, v in collate([dataset[i] for i in idx]).items()}
+            draws = stream.draws(it)
+            idx = [i for _, i in draws]
+            batch = collate([dataset[i] for i in idx])
+            if pose_noise is not None:
+                batch["angle_noise"] = training_pose_noise(pose_noise, seed, draws, dataset.T)
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
             with autocast(device, tcfg.amp):
                 out = model_(batch)
             aux = auxiliary_losses(net, out, batch)

@@ -314,17 +314,37 @@ def _noise_checked(noise, B, T):
     return noise
 
 
+#: The kinds of egomotion noise of :func:`noise_angles` (the paper's Table 5).
+NOISE_MODES = ("independent", "accumulating")
+
+
+def check_noise(sigma_deg, mode) -> None:
+    """Raise ``ValueError`` unless ``sigma_deg`` is a finite number >= 0 (degrees) and ``mode`` one
+    of :data:`NOISE_MODES`."""
+    if mode not in NOISE_MODES:
+        raise ValueError(f"noise mode must be one of {', '.join(repr(m) for m in NOISE_MODES)}, got {mode!r}")
+    if isinstance(sigma_deg, bool) or not isinstance(sigma_deg, (int, float, np.integer, np.floating)) \
+            or not np.isfinite(sigma_deg) or sigma_deg < 0:
+        raise ValueError(f"noise sigma_deg must be a finite number of degrees >= 0, got {sigma_deg!r}")
+
+
 def noise_angles(rng, B: int, T: int, sigma_deg: float, mode: str = "independent") -> torch.Tensor:
     """``(B, T, 2)`` float32 egomotion perturbations in degrees (elevation, azimuth).
 
     The first view has zero noise (it defines the memory frame). ``independent``: each later view
     gets iid ``N(0, sigma_deg^2)`` per angle; ``accumulating``: a random walk, the cumulative sum
-    of such steps (error that grows with the sequence, as integrated odometry).
+    of such steps (error that grows with the sequence, as integrated odometry: the error at view
+    ``i`` is the error at view ``i - 1`` plus a fresh draw, so its variance is ``(i - 1) sigma^2``).
+    Both modes scale the same standard-normal draws of ``rng``, so one seed gives paired noise
+    across modes and sigmas; ``sigma_deg = 0`` gives exact zeros.
 
-    ``rng`` is a ``numpy.random.Generator``, a ``torch.Generator`` or an int seed.
+    ``rng`` is a ``numpy.random.Generator``, a ``torch.Generator`` or an int seed. Raises
+    ``ValueError`` for a negative or non-finite ``sigma_deg``, an unknown ``mode`` or ``T < 1``.
     """
-    if mode not in ("independent", "accumulating"):
-        raise ValueError(f"mode must be 'independent' or 'accumulating', got {mode!r}")
+    check_noise(sigma_deg, mode)
+    if isinstance(T, bool) or not isinstance(T, (int, np.integer)) or T < 1 or isinstance(B, bool) \
+            or not isinstance(B, (int, np.integer)) or B < 0:
+        raise ValueError(f"noise_angles needs integers B >= 0 and T >= 1, got B={B!r}, T={T!r}")
     if isinstance(rng, torch.Generator):
         steps = torch.randn(B, T - 1, 2, generator=rng, dtype=torch.float64).numpy()
     else:

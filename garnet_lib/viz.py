@@ -366,6 +366,77 @@ def learnt_depth_figure(depthnet, batch: dict, rows=(0, 1)):
 
 
 # ---------------------------------------------------------------------------------------------
+# Notebook 06: egomotion noise
+# ---------------------------------------------------------------------------------------------
+
+NOISE_CURVE_LABELS = {"grnn": "ours, trained without noise", "grnn_noise": "ours, trained with noise", "lsm": "LSM"}
+
+
+def noise_curves_figure(rows: list[dict], paper: dict | None = None, size=(9.5, 3.6)):
+    """IoU after the last view against the noise sigma (degrees), one panel per noise kind.
+
+    ``rows``: :func:`garnet_lib.noise_study.degradation_rows` (``model``, ``mode``, ``sigma``,
+    ``iou``, ``iou_lo``, ``iou_hi``): a line per model with its 95% interval shaded. ``paper``:
+    ``{model key: {mode: (sigma, IoU)}}`` points of the paper's Table 5, drawn as crosses.
+    """
+    plt = _plt()
+    modes = list(dict.fromkeys(r["mode"] for r in rows))
+    fig, axes = plt.subplots(1, len(modes), figsize=size, sharey=True, squeeze=False)
+    colors = {}
+    for ax, mode in zip(axes[0], modes):
+        for k in dict.fromkeys(r["model"] for r in rows):
+            rs = sorted((r for r in rows if r["model"] == k and r["mode"] == mode), key=lambda r: r["sigma"])
+            s = np.array([r["sigma"] for r in rs])
+            line, = ax.plot(s, [r["iou"] for r in rs], marker="o", ms=3, label=NOISE_CURVE_LABELS.get(k, k),
+                            color=colors.get(k))
+            colors[k] = line.get_color()
+            ax.fill_between(s, [r["iou_lo"] for r in rs], [r["iou_hi"] for r in rs], alpha=0.2, color=colors[k])
+            for sig, v in (paper or {}).get(k, {}).get(mode, []):
+                ax.plot([sig], [v], marker="x", ms=8, color=colors[k], ls="none")
+        ax.set_title(f"{mode} noise")
+        ax.set_xlabel("noise sigma on elevation and azimuth (degrees)")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("IoU after the last view")
+    if paper:
+        axes[0, 0].plot([], [], marker="x", ls="none", color="0.3", label="paper (Table 5)")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def noise_reconstruction_figure(recon: dict, threshold: float, size: float = 1.9):
+    """One sequence reconstructed under growing noise: its input views, then for each noise kind
+    a row of the prediction after the last view at each sigma, and the ground truth.
+
+    ``recon``: :func:`garnet_lib.noise_study.reconstructions_under_noise` (``batch`` with B = 1,
+    ``probs`` ``{mode: {sigma: (T, S, S, S)}}`` in the first view's frame).
+    """
+    plt = _plt()
+    batch, probs = recon["batch"], recon["probs"]
+    T = batch["rgb"].shape[1]
+    modes = list(probs)
+    sigmas = list(probs[modes[0]])
+    ncols = max(T, len(sigmas) + 1)
+    nrows = 1 + len(modes)
+    fig = plt.figure(figsize=(ncols * size, nrows * size))
+    for t in range(T):
+        ax = fig.add_subplot(nrows, ncols, t + 1)
+        ax.imshow(batch["rgb"][0, t].permute(1, 2, 0).numpy())
+        ax.set_xticks([]), ax.set_yticks([])
+        ax.set_title(f"input view {t + 1}", fontsize=8)
+    for r, mode in enumerate(modes):
+        for c, s in enumerate(sigmas):
+            ax = fig.add_subplot(nrows, ncols, (r + 1) * ncols + c + 1, projection="3d")
+            occ = probs[mode][s][-1].float().numpy() >= threshold
+            voxel_image(occ.astype(np.uint8), ax=ax, title=f"{mode}, σ {s:g}°",
+                        colors=np.array([[0, 0, 0], [0.55, 0.6, 0.75]]))
+        ax = fig.add_subplot(nrows, ncols, (r + 1) * ncols + len(sigmas) + 1, projection="3d")
+        voxel_image(batch["instance_grid"][0].numpy(), ax=ax, title="ground truth")
+    fig.subplots_adjust(wspace=0.02, hspace=0.15)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
 # Notebook 04: segmentation, classification, amodal 2D
 # ---------------------------------------------------------------------------------------------
 
