@@ -485,6 +485,16 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (v >= 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .config import PROFILES
 
@@ -502,6 +512,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", default=None, help="e.g. cpu, cuda, cuda:1 (default: cuda if available)")
     ap.add_argument("--walks-per-scene", type=_positive_int, default=DEFAULT_WALKS_PER_SCENE)
     ap.add_argument("--checkpoint-every", type=_positive_int, default=None)
+    ap.add_argument("--pose-noise", type=_non_negative_float, default=None, metavar="SIGMA_DEG",
+                    help="train with egomotion noise of this sigma (degrees; notebook 06)")
+    ap.add_argument("--pose-noise-mode", choices=["independent", "accumulating"], default="independent")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--report", default=None,
                     help="write <report>.rank<r>.json per rank: final loss, items seen, parameter digest")
@@ -525,7 +538,9 @@ def main(argv=None) -> int:
         net, hist = train_model(args.model, args.profile, args.env, seed=args.seed, iterations=args.iterations,
                                 retrain=args.retrain, device=args.device, progress=not args.no_progress,
                                 walks_per_scene=args.walks_per_scene, checkpoint_every=args.checkpoint_every,
-                                overrides={"train": train_over} if train_over else None)
+                                overrides={"train": train_over} if train_over else None,
+                                pose_noise=None if args.pose_noise is None else
+                                {"sigma_deg": args.pose_noise, "mode": args.pose_noise_mode})
     except (ValueError, CheckpointMismatchError, FileNotFoundError) as e:
         ap.error(str(e))
     if args.report:

@@ -350,6 +350,8 @@ def test_depthnet_pretraining_learns_and_initializes_learnt_depth(arrays):
     (["--model", "nope"], "--model: invalid choice"),
     (["--model", "grnn", "--env", "rooms"], "--env: invalid choice"),
     (["--model", "grnn", "--seed", "-1"], "--seed: expected an integer >= 0"),
+    (["--model", "grnn", "--pose-noise", "-5"], "--pose-noise: expected a finite number >= 0"),
+    (["--model", "grnn", "--pose-noise", "5", "--pose-noise-mode", "drift"], "--pose-noise-mode: invalid choice"),
 ])
 def test_cli_rejects_bad_arguments_as_argparse_does(argv, match, capsys, tmp_path, monkeypatch):
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
@@ -359,6 +361,15 @@ def test_cli_rejects_bad_arguments_as_argparse_does(argv, match, capsys, tmp_pat
     err = capsys.readouterr().err
     assert match in err and "Traceback" not in err, err
     assert not (tmp_path / "checkpoints").exists()
+
+
+def test_cli_pose_noise_reaches_the_run(tmp_path, monkeypatch, capsys):
+    """``--pose-noise 5`` trains the same run as ``train_model(pose_noise=...)``: its identity has the noise."""
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    assert main(["--model", "grnn", "--profile", "smoke", "--iterations", "1", "--no-progress", "--pose-noise", "5",
+                 "--pose-noise-mode", "accumulating"]) == 0
+    ckpt = torch.load(next((tmp_path / "checkpoints").glob("*/checkpoint.pt")), weights_only=False)
+    assert ckpt["config"]["pose_noise"] == {"sigma_deg": 5.0, "mode": "accumulating"}
 
 
 def test_cli_bad_argument_exit_status_in_a_real_process(tmp_path):
