@@ -573,3 +573,24 @@ def amodal_figure(examples: list[dict], size: float = 2.4):
         ax.axis("off")
     fig.tight_layout()
     return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# Notebook 07: results at a glance
+# ---------------------------------------------------------------------------------------------
+
+def show_saved(names) -> list[str]:
+    """Show figures other notebooks saved under :func:`garnet_lib.utils.figures_dir` inline (the very
+    files, not redrawn); returns the names that are missing (their notebook has not run)."""
+    from IPython.display import Image, display
+
+    from .utils import figures_dir
+
+    missing = []
+    for name in names:
+        path = figures_dir() / name
+        if path.exists():
+            display(Image(filename=str(path)))
+        else:
+            missing.append(name)
+    return missing

@@ -1,0 +1,286 @@
+"""Notebook 07: the paper's claims checked on the tables the other notebooks wrote.
+
+Every table a notebook writes is a CSV under ``figures/`` (:mod:`garnet_lib.reports`), with our
+numbers, their 95% bootstrap intervals over test scenes (columns ``<x>_lo``/``<x>_hi``) and the
+paper's numbers. This module reads those files back (:func:`load_tables`) and checks each claim of
+the paper's text (:data:`CLAIMS`) on them (:func:`check_claims`): nothing is typed by hand, so a
+rerun of any notebook changes the verdicts with the numbers.
+
+Verdicts, on the intervals of the rows compared:
+
+- ``holds``: every comparison the claim makes goes its way with non-overlapping 95% intervals (a
+  conservative test: the paired differences of the notebooks' own claims tables, e.g.
+  ``table1_claims.md``, resolve smaller gaps);
+- ``reversed``: every comparison goes the other way, intervals apart;
+- ``not resolved``: every interval overlaps (the means' direction is in the evidence column);
+- ``partly: k of n hold, ...``: the comparisons disagree (the evidence column says which is which);
+- ``not run``: a table the claim needs is missing (its notebook has not been executed).
+
+A comparison is a pair ``(a, b)`` of ``(mean, lo, hi)`` read from a table, claimed ``a > b``.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+#: The tables the claims read, by file stem under ``figures/``, and the notebook that writes each.
+TABLE_SOURCES = {"table1": "03_recurrent_training", "table2": "rooms (not built yet)",
+                 "table3": "05_policy_learning", "table4": "04_segmentation_clustering",
+                 "table5": "06_noise_ablations"}
+#: A gap the claims call "wide" (IoU units).
+WIDE_MARGIN = 0.10
+
+
+class MissingTable(LookupError):
+    """A claim needs a table (or a row) that no notebook has written."""
+
+
+def _num(x):
+    if x is None or x == "":
+        return math.nan
+    try:
+        return float(x)
+    except ValueError:
+        return x
+
+
+def load_tables(folder) -> dict:
+    """``{stem: [row dicts]}`` of every ``table*.csv`` in ``folder`` (numbers as floats, empty as NaN)."""
+    out = {}
+    for path in sorted(Path(folder).glob("table*.csv")):
+        with open(path, newline="") as f:
+            out[path.stem] = [{k: _num(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    return out
+
+
+def _row(tables: dict, table: str, **match) -> dict:
+    if table not in tables:
+        raise MissingTable(f"{table}.csv (written by {TABLE_SOURCES.get(table, '?')})")
+    for r in tables[table]:
+        if all(r.get(k) == v for k, v in match.items()):
+            return r
+    raise MissingTable(f"no row {match} in {table}.csv")
+
+
+def _value(row: dict, col: str) -> tuple[float, float, float]:
+    """``(mean, lo, hi)`` of column ``col`` of a row (lo = hi = mean when it has no interval)."""
+    m = float(row[col])
+    lo, hi = row.get(col + "_lo", math.nan), row.get(col + "_hi", math.nan)
+    lo = m if not isinstance(lo, float) or math.isnan(lo) else float(lo)
+    hi = m if not isinstance(hi, float) or math.isnan(hi) else float(hi)
+    return m, lo, hi
+
+
+def compare(a: tuple, b: tuple) -> str:
+    """``holds`` if ``a``'s interval is above ``b``'s, ``reversed`` if below, else ``overlap``."""
+    if a[1] > b[2]:
+        return "holds"
+    if a[2] < b[1]:
+        return "reversed"
+    return "overlap"
+
+
+def verdict(outcomes: list[str]) -> str:
+    """Combine the outcomes of a claim's comparisons (see the module docstring)."""
+    kinds = set(outcomes)
+    if kinds == {"holds"}:
+        return "holds"
+    if kinds == {"reversed"}:
+        return "reversed"
+    if kinds == {"overlap"}:
+        return "not resolved"
+    n = len(outcomes)
+    parts = [f"{outcomes.count(k)} of {n} {word}" for k, word in
+             (("holds", "hold"), ("reversed", "reversed"), ("overlap", "not resolved")) if k in kinds]
+    return "partly: " + ", ".join(parts)
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A claim of the paper's text and how to check it: ``pairs(tables) -> [(label, a, b)]``, each
+    ``a``/``b`` a ``(mean, lo, hi)`` claimed ``a > b``; ``margin``: the least gap ``a - b`` the claim
+    asks for (e.g. "by a wide margin"), checked on the means."""
+
+    text: str
+    tables: tuple
+    pairs: Callable
+    margin: float = 0.0
+
+
+def _t1(tables, method, env, view):
+    return _value(_row(tables, "table1", method=method, source="ours"), f"{env}_view_{view}")
+
+
+def _pairs_lstm(tables):
+    return [(f"view {v}", _t1(tables, "ours+gt depth", "multi", v), _t1(tables, "1D-LSTM", "multi", v))
+            for v in range(1, 5)]
+
+
+def _pairs_lsm_first(tables):
+    out = [("view 1: LSM over ours", _t1(tables, "LSM", "single", 1), _t1(tables, "ours+gt depth", "single", 1))]
+    out += [(f"view {v}: ours over LSM", _t1(tables, "ours+gt depth", "single", v), _t1(tables, "LSM", "single", v))
+            for v in range(2, 5)]
+    return out
+
+
+def _pairs_grows(tables):
+    out = []
+    for env in ("single", "multi"):
+        for v in range(1, 4):
+            out.append((f"{env}: view {v + 1} over {v}", _t1(tables, "ours+gt depth", env, v + 1),
+                        _t1(tables, "ours+gt depth", env, v)))
+    return out
+
+
+def _pairs_learnt(tables):
+    out = [(f"view {v}: gt over learnt depth", _t1(tables, "ours+gt depth", "multi", v),
+            _t1(tables, "ours+learnt depth", "multi", v)) for v in range(1, 5)]
+    out += [(f"view {v}: learnt depth over LSM", _t1(tables, "ours+learnt depth", "multi", v),
+             _t1(tables, "LSM", "multi", v)) for v in range(1, 5)]
+    return out
+
+
+def _t4(tables, metric_prefix, view):
+    for r in tables.get("table4", []):
+        if r["source"] == "ours" and str(r["metric"]).startswith(metric_prefix):
+            return _value(r, f"view_{view}")
+    raise MissingTable(f"no row {metric_prefix!r} in table4.csv (written by {TABLE_SOURCES['table4']})")
+
+
+def _pairs_seg(tables):
+    if "table4" not in tables:
+        raise MissingTable(f"table4.csv (written by {TABLE_SOURCES['table4']})")
+    out = [("segmentation IoU, view 4 over view 1", _t4(tables, "3D segmentation IoU, k known", 4),
+            _t4(tables, "3D segmentation IoU, k known", 1)),
+           ("classification, view 4 over view 1", _t4(tables, "classification accuracy, k known", 4),
+            _t4(tables, "classification accuracy, k known", 1)),
+           ("classification, view 4 over the majority class", _t4(tables, "classification accuracy, k known", 4),
+            _t4(tables, "majority-class accuracy", 4))]
+    return out
+
+
+def _t5(tables, test, col):
+    r = _row(tables, "table5", test=test)
+    return _value(r, col)
+
+
+def _pairs_noise(tables):
+    exact, ind, acc = "groundtruth egomotion", "independent egomotion noise", "accumulating egomotion noise"
+    out = [(f"trained without noise: exact over {k.split()[0]}", _t5(tables, exact, "grnn"), _t5(tables, k, "grnn"))
+           for k in (ind, acc)]
+    out += [(f"{k.split()[0]} noise: trained with over without", _t5(tables, k, "grnn_noise"), _t5(tables, k, "grnn"))
+            for k in (ind, acc)]
+    return out
+
+
+def _pairs_table3(tables):
+    """Table 3 (notebook 05): rows ``setting``/``policy``, columns ``view_2..4`` (percent IoU increase)."""
+    if "table3" not in tables:
+        raise MissingTable(f"table3.csv (written by {TABLE_SOURCES['table3']})")
+
+    def get(setting, policy, view):
+        for r in tables["table3"]:
+            if r.get("setting") == setting and r.get("policy") == policy and r.get("source", "ours") == "ours":
+                return _value(r, f"view_{view}")
+        raise MissingTable(f"no row ({setting}, {policy}) in table3.csv")
+
+    out = []
+    for setting in sorted({r["setting"] for r in tables["table3"] if r.get("source", "ours") == "ours"}):
+        out += [(f"{setting}: active over {b}, view 4", get(setting, "active", 4), get(setting, b, 4))
+                for b in ("random", "oneway")]
+        out += [(f"{setting}: oracle over active, view 4", get(setting, "oracle", 4), get(setting, "active", 4)),
+                (f"{setting}: 1-step greedy over active, view 2", get(setting, "1-step greedy", 2),
+                 get(setting, "active", 2)),
+                (f"{setting}: active over 1-step greedy, view 4", get(setting, "active", 4),
+                 get(setting, "1-step greedy", 4))]
+    return out
+
+
+def _pairs_rooms(tables):
+    if "table2" not in tables:
+        raise MissingTable(f"table2.csv (written by {TABLE_SOURCES['table2']})")
+    return [(f"view {v}", _value(_row(tables, "table2", method="ours", source="ours"), f"view_{v}"),
+             _value(_row(tables, "table2", method="1D-LSTM", source="ours"), f"view_{v}")) for v in range(1, 5)]
+
+
+#: The paper's claims, as issue 15 lists them, each checked on the tables.
+CLAIMS = [
+    Claim("ours beats the 1D-LSTM by a wide margin on two-object scenes at every view", ("table1",), _pairs_lstm,
+          WIDE_MARGIN),
+    Claim("LSM is better on the first view of single objects, ours from the second view on", ("table1",),
+          _pairs_lsm_first),
+    Claim("our IoU grows with every view", ("table1",), _pairs_grows),
+    Claim("learned depth is slightly below true depth and still above LSM on two-object scenes", ("table1",),
+          _pairs_learnt),
+    Claim("the active policy beats random and oneway, stays below the oracle, and overtakes 1-step greedy "
+          "by the fourth view", ("table3",), _pairs_table3),
+    Claim("segmentation IoU and classification accuracy grow with views; classification is far above the "
+          "majority class", ("table4",), _pairs_seg),
+    Claim("egomotion noise degrades IoU, and training with noise recovers part of it", ("table5",), _pairs_noise),
+    Claim("ours beats the 1D-LSTM on the room sub-scenes", ("table2",), _pairs_rooms),
+]
+
+
+def check_claims(tables: dict, claims=None) -> list[dict]:
+    """One row per claim: ``claim``, ``table``, ``evidence`` (each comparison: the gap of the means
+    and its outcome), ``verdict`` (see the module docstring). A claim with a ``margin`` holds only if
+    every gap is at least the margin too (else ``holds, but narrowly`` when the intervals agree)."""
+    rows = []
+    for c in claims or CLAIMS:
+        try:
+            pairs = c.pairs(tables)
+        except MissingTable as e:
+            rows.append({"claim": c.text, "table": ", ".join(c.tables), "evidence": f"missing: {e}",
+                         "verdict": "not run"})
+            continue
+        outcomes, evidence = [], []
+        for label, a, b in pairs:
+            o = compare(a, b)
+            outcomes.append(o)
+            evidence.append(f"{label}: {a[0] - b[0]:+.2f} ({'intervals overlap' if o == 'overlap' else o})")
+        v = verdict(outcomes)
+        if v == "holds" and c.margin and min(a[0] - b[0] for _, a, b in pairs) < c.margin:
+            v = f"holds, but not by {c.margin:.2f} everywhere"
+        rows.append({"claim": c.text, "table": ", ".join(c.tables), "evidence": "; ".join(evidence), "verdict": v})
+    return rows
+
+
+def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
+    """The ``run_costs.csv`` rows of one profile (``garnet_lib.reports.read_run_costs``), in notebook
+    order, with minutes and GB, and a total row."""
+    rows = sorted(run_costs, key=lambda r: r["notebook"]) if order is None else \
+        [r for n in order for r in run_costs if r["notebook"] == n]
+    out = [{"notebook": r["notebook"], "profile": r["profile"], "minutes": float(r["wall_s"]) / 60.0,
+            "peak_gb": max(float(r["peak_rss_mb"]), float(r["peak_child_rss_mb"])) / 1024.0,
+            "finished_utc": r["finished_utc"], "details": r.get("details", "")} for r in rows]
+    if out:
+        out.append({"notebook": "total", "profile": out[0]["profile"], "minutes": sum(r["minutes"] for r in out),
+                    "peak_gb": max(r["peak_gb"] for r in out), "finished_utc": "", "details": ""})
+    return out
+
+
+def claims_table(tables: dict, out_dir=None, name: str = "results_claims") -> str:
+    """:func:`check_claims` as Markdown (and ``<name>.csv``/``.md`` in ``out_dir`` when given)."""
+    from .reports import markdown_table, write_table
+
+    rows = check_claims(tables)
+    cols = ["claim", "table", "verdict", "evidence"]
+    heads = ["the paper's claim", "table", "here", "evidence: gap of the means (our 95% intervals)"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads)
+    return markdown_table(rows, cols, heads)
+
+
+def costs_table(run_costs: list[dict], profile: str, order=None, out_dir=None, name: str = "results_costs") -> str:
+    """:func:`cost_rows` of ``profile`` as Markdown (files in ``out_dir`` when given)."""
+    from .reports import markdown_table, write_table
+
+    rows = cost_rows([r for r in run_costs if r["profile"] == profile], order)
+    cols = ["notebook", "minutes", "peak_gb", "finished_utc", "details"]
+    heads = ["notebook", "wall time (min)", "peak memory (GB)", "finished (UTC)", "what ran"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads, digits={"minutes": 1, "peak_gb": 1})
+    return markdown_table(rows, cols, heads, digits={"minutes": 1, "peak_gb": 1})

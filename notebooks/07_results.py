@@ -1,0 +1,96 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
+#   kernelspec:
+#     display_name: garnet (.venv)
+#     language: python
+#     name: garnet
+# ---
+
+# %% [markdown] tags=[]
+# # 07 · Results at a glance: every table, the paper's claims, what it cost
+#
+# This notebook trains nothing. It reads back the tables that notebooks 03-06 wrote under `figures/`,
+# each with our numbers, their 95% bootstrap intervals over test scenes and the paper's numbers. It
+# then checks the claims of the paper's text on them (`garnet_lib.results`) and lists what every
+# notebook's run cost. Every verdict is computed from the tables, so rerunning a notebook updates it.
+#
+# The verdicts compare the 95% intervals of the rows involved. *holds* means every comparison goes the
+# claimed way with the intervals apart. *reversed* means every comparison goes the other way. *not
+# resolved* means the intervals overlap. *partly* means the comparisons disagree; the evidence column
+# says which is which. *not run* means the table does not exist yet. Comparing intervals is
+# conservative: the notebooks' own claims tables (`table1_claims.md`, `table4_claims.md`,
+# `table5_claims.md`) use paired differences over the same test sequences, which resolve smaller gaps.
+
+# %% tags=[]
+import os
+
+from IPython.display import Markdown, display
+
+from garnet_lib import reports, results, viz
+from garnet_lib.utils import figures_dir
+
+# %% tags=["parameters"]
+PROFILE = os.environ.get("GARNET_PROFILE", "cpu")  # the profile whose run costs are listed
+TABLES = ["table1", "table2", "table3", "table4", "table5"]  # the paper's tables, in its order
+KEY_FIGURES = ["03_iou_per_view.png", "05_iou_per_view.png", "04_table4.png", "06_sigma_curves.png"]
+NOTEBOOK_ORDER = ["01_data_rendering", "02_unprojection_walkthrough", "03_recurrent_training",
+                  "04_segmentation_clustering", "05_policy_learning", "06_noise_ablations", "07_results"]
+
+# %% tags=[]
+cost = reports.RunCost("07_results", PROFILE)
+tables = results.load_tables(figures_dir())
+print(f"tables found in {figures_dir().name}/: {', '.join(tables) or 'none'}")
+for name in TABLES:
+    if name not in tables:
+        print(f"{name}: not written yet ({results.TABLE_SOURCES[name]})")
+
+# %% [markdown] tags=[]
+# ## The paper's claims
+
+# %% tags=[]
+display(Markdown(results.claims_table(tables, out_dir=figures_dir())))
+
+# %% [markdown] tags=[]
+# ## The tables, ours beside the paper's
+# Table 1 (notebook 03): IoU after 1-4 views. Table 2 (room sub-scenes) is not built yet. Table 3
+# (notebook 05): the active policy. Table 4 (notebook 04): segmentation and classification. Table 5
+# (notebook 06): egomotion noise.
+
+# %% tags=[]
+for name in TABLES:
+    path = figures_dir() / f"{name}.md"
+    display(Markdown(f"### {name}\n\n" + (path.read_text() if path.exists() else
+                                          f"*not written yet ({results.TABLE_SOURCES[name]})*")))
+
+# %% [markdown] tags=[]
+# ## Key figures
+# The figures as the notebooks saved them: IoU per view (notebook 03, and the policies of notebook 05),
+# Table 4 against the number of views (notebook 04), and IoU against the egomotion noise (notebook 06).
+
+# %% tags=[]
+missing = viz.show_saved(KEY_FIGURES)
+print("not drawn yet:", ", ".join(missing) if missing else "none")
+
+# %% [markdown] tags=[]
+# ## What it cost
+# Each notebook records its wall time and its peak resident memory in `figures/run_costs.csv` when it
+# finishes (`garnet_lib.reports.RunCost`). These are the last runs on this machine, whether they
+# trained from empty checkpoints or reused cached ones: the *what ran* column says which. The aims are
+# the whole `cpu` profile under 120 minutes from a fresh clone, under 10 with checkpoints cached, and
+# every notebook under 4 GB.
+
+# %% tags=[]
+display(Markdown(results.costs_table(reports.read_run_costs(), PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
+
+# %% tags=[]
+cost.finish(details=f"{len(tables)} tables read")
+print(cost)

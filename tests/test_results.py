@@ -1,0 +1,113 @@
+"""The results notebook's verdicts, checked against hand-made tables written as the notebooks write them."""
+import csv
+
+import pytest
+
+from garnet_lib import results
+
+
+def _write(folder, name, rows):
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    with open(folder / f"{name}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _t1_row(method, single, multi, half=0.01):
+    r = {"method": method, "source": "ours"}
+    for env, vals in (("single", single), ("multi", multi)):
+        for v, x in enumerate(vals, 1):
+            r[f"{env}_view_{v}"], r[f"{env}_view_{v}_lo"], r[f"{env}_view_{v}_hi"] = x, x - half, x + half
+    return r
+
+
+def table1(tmp_path, lsm_first=0.70):
+    rows = [_t1_row("ours+gt depth", [0.60, 0.70, 0.75, 0.80], [0.50, 0.60, 0.65, 0.70]),
+            _t1_row("ours+learnt depth", [0.50] * 4, [0.45, 0.55, 0.60, 0.65]),
+            _t1_row("1D-LSTM", [0.40] * 4, [0.20, 0.30, 0.35, 0.45]),
+            _t1_row("LSM", [lsm_first, 0.60, 0.62, 0.64], [0.30, 0.35, 0.40, 0.45]),
+            {"method": "LSM", "source": "paper", "single_view_1": 0.99}]
+    _write(tmp_path, "table1", rows)
+
+
+def by_claim(rows):
+    return {r["claim"][:30]: r for r in rows}
+
+
+def test_table1_claims_follow_the_numbers(tmp_path):
+    table1(tmp_path)
+    got = by_claim(results.check_claims(results.load_tables(tmp_path)))
+    # ours - LSTM on multi: 0.30, 0.30, 0.30, 0.25 >= 0.10 with intervals apart
+    assert got["ours beats the 1D-LSTM by a wi"]["verdict"] == "holds"
+    # LSM 0.70 > ours 0.60 at view 1, ours above from view 2
+    assert got["LSM is better on the first vie"]["verdict"] == "holds"
+    assert got["our IoU grows with every view"]["verdict"] == "holds"
+    assert got["learned depth is slightly belo"]["verdict"] == "holds"
+    assert got["the active policy beats random"]["verdict"] == "not run"
+    assert "table3.csv" in got["the active policy beats random"]["evidence"]
+
+
+def test_a_reversed_first_view_and_a_narrow_margin_are_reported(tmp_path):
+    table1(tmp_path, lsm_first=0.40)  # ours above LSM at view 1 as well: the first comparison reverses
+    got = by_claim(results.check_claims(results.load_tables(tmp_path)))
+    assert got["LSM is better on the first vie"]["verdict"] == "partly: 3 of 4 hold, 1 of 4 reversed"
+    assert "view 1: LSM over ours: -0.20 (reversed)" in got["LSM is better on the first vie"]["evidence"]
+    rows = [_t1_row("ours+gt depth", [0.6] * 4, [0.50, 0.60, 0.65, 0.70]),
+            _t1_row("1D-LSTM", [0.4] * 4, [0.45, 0.55, 0.60, 0.65], half=0.001)]
+    _write(tmp_path, "table1", rows)
+    got = by_claim(results.check_claims(results.load_tables(tmp_path)))
+    assert got["ours beats the 1D-LSTM by a wi"]["verdict"] == "holds, but not by 0.10 everywhere"
+    assert got["learned depth is slightly belo"]["verdict"] == "not run"  # a missing row, not a crash
+
+
+def test_overlapping_intervals_are_not_resolved():
+    a, b = (0.52, 0.45, 0.60), (0.50, 0.44, 0.58)
+    assert results.compare(a, b) == "overlap"
+    assert results.compare((0.7, 0.65, 0.75), b) == "holds"
+    assert results.compare(b, (0.7, 0.65, 0.75)) == "reversed"
+    assert results.verdict(["overlap", "overlap"]) == "not resolved"
+    assert results.verdict(["holds", "overlap", "reversed"]) == "partly: 1 of 3 hold, 1 of 3 reversed, 1 of 3 not resolved"
+
+
+def test_tables_4_and_5_and_3(tmp_path):
+    t4 = []
+    for metric, vals in (("3D segmentation IoU, k known", [0.5, 0.55, 0.58, 0.60]),
+                         ("classification accuracy, k known", [0.6, 0.7, 0.8, 0.9]),
+                         ("majority-class accuracy (always the commonest training class)", [0.3] * 4)):
+        r = {"metric": metric, "source": "ours"}
+        for v, x in enumerate(vals, 1):
+            r[f"view_{v}"], r[f"view_{v}_lo"], r[f"view_{v}_hi"] = x, x - 0.02, x + 0.02
+        t4.append(r)
+    _write(tmp_path, "table4", t4)
+    t5 = [{"test": test, "grnn": g, "grnn_lo": g - 0.01, "grnn_hi": g + 0.01, "grnn_noise": n,
+           "grnn_noise_lo": n - 0.01, "grnn_noise_hi": n + 0.01}
+          for test, g, n in (("groundtruth egomotion", 0.7, 0.69), ("independent egomotion noise", 0.6, 0.65),
+                             ("accumulating egomotion noise", 0.5, 0.6))]
+    _write(tmp_path, "table5", t5)
+    t3 = []
+    for policy, v2, v4 in (("random", 10, 20), ("oneway", 12, 25), ("1-step greedy", 30, 35), ("active", 25, 40),
+                           ("oracle", 35, 50)):
+        t3.append({"setting": "multi_object", "policy": policy, "source": "ours", "view_2": v2, "view_2_lo": v2 - 1,
+                   "view_2_hi": v2 + 1, "view_4": v4, "view_4_lo": v4 - 1, "view_4_hi": v4 + 1})
+    t3.append({"setting": "multi_object", "policy": "active", "source": "paper", "view_2": 0, "view_4": 0})
+    _write(tmp_path, "table3", t3)
+    got = by_claim(results.check_claims(results.load_tables(tmp_path)))
+    assert got["segmentation IoU and classific"]["verdict"] == "holds"
+    assert got["egomotion noise degrades IoU, "]["verdict"] == "holds"
+    assert got["the active policy beats random"]["verdict"] == "holds"
+    assert got["ours beats the 1D-LSTM on the "]["verdict"] == "not run"
+
+
+def test_costs_table_totals(tmp_path):
+    rows = [{"notebook": "02_b", "profile": "cpu", "wall_s": "120", "peak_rss_mb": "1024", "peak_child_rss_mb": "10",
+             "finished_utc": "x", "details": ""},
+            {"notebook": "01_a", "profile": "cpu", "wall_s": "60", "peak_rss_mb": "512", "peak_child_rss_mb": "2048",
+             "finished_utc": "y", "details": ""},
+            {"notebook": "01_a", "profile": "smoke", "wall_s": "6", "peak_rss_mb": "1", "peak_child_rss_mb": "1",
+             "finished_utc": "z", "details": ""}]
+    out = results.cost_rows([r for r in rows if r["profile"] == "cpu"])
+    assert [r["notebook"] for r in out] == ["01_a", "02_b", "total"]
+    assert out[-1]["minutes"] == pytest.approx(3.0) and out[-1]["peak_gb"] == pytest.approx(2.0)
+    md = results.costs_table(rows, "cpu", out_dir=tmp_path)
+    assert "| total |" in md and (tmp_path / "results_costs.csv").exists()
