@@ -107,8 +107,9 @@ def cluster_voxels(embeddings, occupied, k: int, seed: int | None = None) -> np.
         embeddings: ``(E, S, S, S)`` per-voxel embeddings (see :func:`upsample_to`);
         occupied: ``(S, S, S)`` bool, the voxels to cluster; k: the number of clusters.
     Returns:
-        ``(S, S, S)`` int64 labels: 0 for discarded voxels, ``1..k`` the clusters (all zeros when no
-        voxel is occupied: an empty prediction). ``ValueError`` when ``k`` exceeds the number of
+        ``(S, S, S)`` int64 labels: 0 for discarded voxels, ``1..m`` the clusters, ``m <= k`` (fewer
+        when the embeddings have fewer than ``k`` distinct values), numbered in C order of first
+        appearance; all zeros when no voxel is occupied (an empty prediction). ``ValueError`` when ``k`` exceeds the number of
         occupied voxels or the shapes disagree.
     """
     emb, occ = _np(embeddings), _np(occupied).astype(bool)
@@ -120,7 +121,7 @@ def cluster_voxels(embeddings, occupied, k: int, seed: int | None = None) -> np.
     if n == 0:
         return out
     out[occ] = kmeans(emb[:, occ].T, k, seed) + 1
-    return out
+    return relabel(out)
 
 
 def relabel(labels: np.ndarray) -> np.ndarray:

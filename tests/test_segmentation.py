@@ -285,3 +285,49 @@ def test_table4_rows_and_merge_table(tmp_path):
     assert mt.count("\n") == 2 + 3
     exact = list(csv.DictReader(open(tmp_path / "04_merge_threshold.csv")))
     assert [float(r["exact"]) for r in exact] == [0.0, 1.0, 0.0]
+
+
+class _Oracle(torch.nn.Module):
+    """A 'model' that returns the ground truth: occupancy logits +-10 from ``occupancy``, embeddings
+    one-hot of the instance labels, class logits one-hot of each object's class (both at full
+    resolution: the pipeline takes any resolution that divides the grid's)."""
+
+    output_frame = "reference"
+
+    def forward(self, batch):
+        B, T = batch["rgb"].shape[:2]
+        occ = batch["occupancy"][:, None].expand(B, T, 1, *batch["occupancy"].shape[-3:])
+        half = batch["instance_grid"].long()
+        emb = torch.nn.functional.one_hot(half, 4).permute(0, 4, 1, 2, 3).float() * 3.0
+        cls = multi_class_index(batch["object_categories"])
+        lut = torch.cat([torch.zeros(B, 1, dtype=torch.long), cls.clamp(min=0)], 1)
+        per_voxel = torch.gather(lut, 1, half.reshape(B, -1)).reshape(half.shape)
+        logits = torch.nn.functional.one_hot(per_voxel, 4).permute(0, 4, 1, 2, 3).float() * 5.0
+        rep = lambda x: x[:, None].expand(B, T, *x.shape[1:])  # noqa: E731
+        return {"occupancy_logits": occ * 20.0 - 10.0, "embeddings": rep(emb), "class_logits": rep(logits)}
+
+
+def _two_object_dataset():
+    from garnet_lib.experiments import test_dataset
+    from garnet_lib.testing import synthetic_batch  # noqa: F401  (the smoke data are rendered once per cache)
+
+    return test_dataset(get_profile("smoke"), "multi", walks_per_scene=1)
+
+
+def test_evaluation_of_a_perfect_model_scores_one(tmp_path, monkeypatch):
+    """Fed the ground truth, the whole Table 4 pipeline scores 1 (k known), classifies every object,
+    and its amodal masks equal the cast ground truth; the visible masks agree with the renderer's up
+    to the 16^3 voxelization."""
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    smoke = get_profile("smoke")
+    test = _two_object_dataset()
+    res = sg.evaluate_segmentation(_Oracle(), test, 0.4, max_items=3)
+    assert np.allclose(res["occupancy_iou"], 1.0)
+    assert np.allclose(res["seg_iou_known"], 1.0) and np.allclose(res["accuracy_known"], 1.0)
+    assert res["sweep_seg_iou"].shape == (3, smoke.data.seq_len, len(sg.default_thresholds()))
+    am = sg.evaluate_amodal(_Oracle(), test, ViewSphere.from_config(smoke.data), Grid.from_config(smoke.data),
+                            max_items=2)
+    assert len(am["item"]) == 2 * smoke.data.seq_len * 2
+    assert np.allclose(am["amodal_mask_iou"], 1.0) and np.allclose(am["amodal_box_iou"], 1.0)
+    assert 0.5 < am["visible_mask_iou"].mean() < 1.0
+    assert ((am["occlusion"] >= 0) & (am["occlusion"] <= 1)).all()
