@@ -16,7 +16,9 @@ Verdicts, on the intervals of the rows compared:
 - ``partly: k of n hold, ...``: the comparisons disagree (the evidence column says which is which);
 - ``not run``: a table the claim needs is missing (its notebook has not been executed).
 
-A comparison is a pair ``(a, b)`` of ``(mean, lo, hi)`` read from a table, claimed ``a > b``.
+A comparison is a pair ``(a, b)`` of ``(mean, lo, hi)`` read from a table, claimed ``a > b``. Table 3
+has no intervals over scenes in its own CSV (the active policy's spread is over seeds); its claims
+are read from notebook 05's paired verdicts, ``table3_claims.csv``.
 """
 from __future__ import annotations
 
@@ -28,7 +30,8 @@ from typing import Callable
 
 #: The tables the claims read, by file stem under ``figures/``, and the notebook that writes each.
 TABLE_SOURCES = {"table1": "03_recurrent_training", "table2": "rooms (not built yet)",
-                 "table3": "05_policy_learning", "table4": "04_segmentation_clustering",
+                 "table3": "05_policy_learning", "table3_claims": "05_policy_learning",
+                 "table4": "04_segmentation_clustering",
                  "table5": "06_noise_ablations"}
 #: A gap the claims call "wide" (IoU units).
 WIDE_MARGIN = 0.10
@@ -177,25 +180,23 @@ def _pairs_noise(tables):
 
 
 def _pairs_table3(tables):
-    """Table 3 (notebook 05): rows ``setting``/``policy``, columns ``view_2..4`` (percent IoU increase)."""
-    if "table3" not in tables:
-        raise MissingTable(f"table3.csv (written by {TABLE_SOURCES['table3']})")
-
-    def get(setting, policy, view):
-        for r in tables["table3"]:
-            if r.get("setting") == setting and r.get("policy") == policy and r.get("source", "ours") == "ours":
-                return _value(r, f"view_{view}")
-        raise MissingTable(f"no row ({setting}, {policy}) in table3.csv")
-
+    """Table 3's claims as notebook 05 checked them (``table3_claims.csv``: per setting and claim, the
+    paired IoU difference with its 95% interval over test scenes and its verdict). Returns
+    ``(label, outcome, gap)`` triples: the outcome is that verdict (``not resolved`` as ``overlap``)."""
+    if "table3_claims" not in tables:
+        raise MissingTable(f"table3_claims.csv (written by {TABLE_SOURCES['table3']})")
+    wanted = ("active > random", "active > oneway", "active < oracle (exhaustive)",
+              "active below 1-step greedy at view 2", "active above 1-step greedy by the last view")
     out = []
-    for setting in sorted({r["setting"] for r in tables["table3"] if r.get("source", "ours") == "ours"}):
-        out += [(f"{setting}: active over {b}, view 4", get(setting, "active", 4), get(setting, b, 4))
-                for b in ("random", "oneway")]
-        out += [(f"{setting}: oracle over active, view 4", get(setting, "oracle", 4), get(setting, "active", 4)),
-                (f"{setting}: 1-step greedy over active, view 2", get(setting, "1-step greedy", 2),
-                 get(setting, "active", 2)),
-                (f"{setting}: active over 1-step greedy, view 4", get(setting, "active", 4),
-                 get(setting, "1-step greedy", 4))]
+    for r in tables["table3_claims"]:
+        if r["claim"] not in wanted:
+            continue
+        gap = float(str(r["here"]).split()[0])
+        outcome = {"holds": "holds", "reversed": "reversed"}.get(r["verdict"], "overlap")
+        out.append((f"{r['setting']}: {r['claim']} (view {int(r['view'])})", outcome, gap))
+    missing = set(wanted) - {r["claim"] for r in tables["table3_claims"]}
+    if missing:
+        raise MissingTable(f"claims {sorted(missing)} in table3_claims.csv")
     return out
 
 
@@ -216,7 +217,7 @@ CLAIMS = [
     Claim("learned depth is slightly below true depth and still above LSM on two-object scenes", ("table1",),
           _pairs_learnt),
     Claim("the active policy beats random and oneway, stays below the oracle, and overtakes 1-step greedy "
-          "by the fourth view", ("table3",), _pairs_table3),
+          "by the fourth view", ("table3_claims",), _pairs_table3),
     Claim("segmentation IoU and classification accuracy grow with views; classification is far above the "
           "majority class", ("table4",), _pairs_seg),
     Claim("egomotion noise degrades IoU, and training with noise recovers part of it", ("table5",), _pairs_noise),
@@ -236,13 +237,15 @@ def check_claims(tables: dict, claims=None) -> list[dict]:
             rows.append({"claim": c.text, "table": ", ".join(c.tables), "evidence": f"missing: {e}",
                          "verdict": "not run"})
             continue
-        outcomes, evidence = [], []
+        outcomes, evidence, gaps = [], [], []
         for label, a, b in pairs:
-            o = compare(a, b)
+            # (label, a, b): compare the intervals; (label, outcome, gap): a notebook's paired verdict
+            o, gap = (a, float(b)) if isinstance(a, str) else (compare(a, b), a[0] - b[0])
             outcomes.append(o)
-            evidence.append(f"{label}: {a[0] - b[0]:+.2f} ({'intervals overlap' if o == 'overlap' else o})")
+            gaps.append(gap)
+            evidence.append(f"{label}: {gap:+.2f} ({'intervals overlap' if o == 'overlap' else o})")
         v = verdict(outcomes)
-        if v == "holds" and c.margin and min(a[0] - b[0] for _, a, b in pairs) < c.margin:
+        if v == "holds" and c.margin and min(gaps) < c.margin:
             v = f"holds, but not by {c.margin:.2f} everywhere"
         rows.append({"claim": c.text, "table": ", ".join(c.tables), "evidence": "; ".join(evidence), "verdict": v})
     return rows

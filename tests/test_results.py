@@ -45,7 +45,7 @@ def test_table1_claims_follow_the_numbers(tmp_path):
     assert got["our IoU grows with every view"]["verdict"] == "holds"
     assert got["learned depth is slightly belo"]["verdict"] == "holds"
     assert got["the active policy beats random"]["verdict"] == "not run"
-    assert "table3.csv" in got["the active policy beats random"]["evidence"]
+    assert "table3_claims.csv" in got["the active policy beats random"]["evidence"]
 
 
 def test_a_reversed_first_view_and_a_narrow_margin_are_reported(tmp_path):
@@ -85,18 +85,24 @@ def test_tables_4_and_5_and_3(tmp_path):
           for test, g, n in (("groundtruth egomotion", 0.7, 0.69), ("independent egomotion noise", 0.6, 0.65),
                              ("accumulating egomotion noise", 0.5, 0.6))]
     _write(tmp_path, "table5", t5)
-    t3 = []
-    for policy, v2, v4 in (("random", 10, 20), ("oneway", 12, 25), ("1-step greedy", 30, 35), ("active", 25, 40),
-                           ("oracle", 35, 50)):
-        t3.append({"setting": "multi_object", "policy": policy, "source": "ours", "view_2": v2, "view_2_lo": v2 - 1,
-                   "view_2_hi": v2 + 1, "view_4": v4, "view_4_lo": v4 - 1, "view_4_hi": v4 + 1})
-    t3.append({"setting": "multi_object", "policy": "active", "source": "paper", "view_2": 0, "view_4": 0})
-    _write(tmp_path, "table3", t3)
+    t3 = [{"setting": st, "claim": c, "view": v, "here": f"{g:+.3f} [{g - 0.01:+.3f}, {g + 0.01:+.3f}]", "seeds": "3/3",
+           "verdict": "holds"}
+          for st in ("single_object", "multi_object")
+          for c, v, g in (("active > random", 4, 0.05), ("active > oneway", 4, 0.04),
+                          ("active < oracle (exhaustive)", 4, 0.03), ("active < oracle (100 walks)", 4, 0.01),
+                          ("active below 1-step greedy at view 2", 2, 0.02),
+                          ("active above 1-step greedy by the last view", 4, 0.01))]
+    _write(tmp_path, "table3_claims", t3)
     got = by_claim(results.check_claims(results.load_tables(tmp_path)))
     assert got["segmentation IoU and classific"]["verdict"] == "holds"
     assert got["egomotion noise degrades IoU, "]["verdict"] == "holds"
     assert got["the active policy beats random"]["verdict"] == "holds"
+    assert got["the active policy beats random"]["evidence"].count("(holds)") == 10  # the 100-walk oracle is not asked
     assert got["ours beats the 1D-LSTM on the "]["verdict"] == "not run"
+    t3[0]["verdict"], t3[1]["verdict"] = "reversed", "not resolved"
+    _write(tmp_path, "table3_claims", t3)
+    got = by_claim(results.check_claims(results.load_tables(tmp_path)))
+    assert got["the active policy beats random"]["verdict"] == "partly: 8 of 10 hold, 1 of 10 reversed, 1 of 10 not resolved"
 
 
 def test_costs_table_totals(tmp_path):
