@@ -53,6 +53,26 @@ def synthetic_batch(profile, B: int = 2, T: int = 3, seed: int = 0) -> dict:
             "instance_grid": inst, "object_categories": torch.tensor([[0, 1]] * B)}
 
 
+def synthetic_arrays(profile, n: int = 12, seed: int = 0, categories=("chair",)) -> dict:
+    """Arrays shaped as :meth:`garnet_lib.data.SplitCache.load` returns them, without rendering:
+    random RGB, blobs of instance pixels with a depth in [1.6, 2.4], a ball as ground truth in every
+    frame, and scene ``i`` holding one object of ``categories[i % len(categories)]``."""
+    from .config import CATEGORIES
+
+    rng = np.random.default_rng(seed)
+    H, S, V = profile.data.image_size, profile.data.grid_size, ViewSphere.from_config(profile.data).n_views
+    inst = (rng.random((n, V, H, H)) < 0.3).astype(np.uint8)
+    c = np.linspace(-1, 1, S)
+    ball = (c[:, None, None] ** 2 + c[None, :, None] ** 2 + c[None, None, :] ** 2) < 0.4
+    cats = np.array([[CATEGORIES.index(categories[i % len(categories)]), -1] for i in range(n)], np.int8)
+    return {"rgb": rng.integers(0, 255, (n, V, H, H, 3), dtype=np.uint8),
+            "depth": (inst * rng.uniform(1.6, 2.4, (n, V, H, H))).astype(np.float16),
+            "instance": inst,
+            "labels": np.broadcast_to(ball, (n, V, S, S, S)).astype(np.uint8),
+            "labels_world": np.broadcast_to(ball, (n, S, S, S)).astype(np.uint8),
+            "categories": cats}
+
+
 # ---------------------------------------------------------------------------------------------
 # An analytic scene: a textured sphere
 # ---------------------------------------------------------------------------------------------

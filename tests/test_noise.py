@@ -19,25 +19,14 @@ from garnet_lib.models import build_model
 from garnet_lib.testing import synthetic_batch
 from garnet_lib.train import ShardedStream, normalize_pose_noise, train_model, training_pose_noise
 from garnet_lib.unproject import NOISE_MODES, noise_angles, unproject_sequence
+from garnet_lib.testing import synthetic_arrays as _synthetic_arrays
 
 PROFILE = get_profile("smoke")
 SPHERE, GRID = ViewSphere.from_config(PROFILE.data), Grid.from_config(PROFILE.data)
 
 
 def synthetic_arrays(n=6, seed=0) -> dict:
-    """data.py-shaped arrays (random blobs; a ball as ground truth), scenes of chairs and cars."""
-    rng = np.random.default_rng(seed)
-    H, S, V = PROFILE.data.image_size, PROFILE.data.grid_size, SPHERE.n_views
-    inst = (rng.random((n, V, H, H)) < 0.3).astype(np.uint8)
-    c = np.linspace(-1, 1, S)
-    ball = (c[:, None, None] ** 2 + c[None, :, None] ** 2 + c[None, None, :] ** 2) < 0.4
-    cats = np.array([[CATEGORIES.index("chair" if i % 2 == 0 else "car"), -1] for i in range(n)], np.int8)
-    return {"rgb": rng.integers(0, 255, (n, V, H, H, 3), dtype=np.uint8),
-            "depth": (inst * rng.uniform(1.6, 2.4, (n, V, H, H))).astype(np.float16),
-            "instance": inst,
-            "labels": np.broadcast_to(ball, (n, V, S, S, S)).astype(np.uint8),
-            "labels_world": np.broadcast_to(ball, (n, S, S, S)).astype(np.uint8),
-            "categories": cats}
+    return _synthetic_arrays(PROFILE, n, seed, categories=("chair", "car"))
 
 
 @pytest.fixture(scope="module")
@@ -46,11 +35,8 @@ def arrays():
 
 
 @pytest.fixture(autouse=True)
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "cache"))
-    for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
-        monkeypatch.delenv(k, raising=False)
-    return tmp_path / "cache"
+def cache(isolated_cache):
+    return isolated_cache
 
 
 # ---------------------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from garnet_lib.checkpoints import (CheckpointMismatchError, checkpoint_dir, par
                                     run_config)
 from garnet_lib.train import ShardedStream, main, train_model
 from garnet_lib.viz import plot_history
+from garnet_lib.testing import synthetic_arrays as _synthetic_arrays
 
 PROFILE = get_profile("smoke")
 FP32 = {"amp": "off"}
@@ -59,18 +60,7 @@ def tiny_fn(name, profile):
 
 
 def synthetic_arrays(n=12, seed=0) -> dict:
-    """data.py-shaped arrays (random blobs) if the renderer cannot be imported."""
-    rng = np.random.default_rng(seed)
-    H, S, V = PROFILE.data.image_size, PROFILE.data.grid_size, 54
-    inst = (rng.random((n, V, H, H)) < 0.3).astype(np.uint8)
-    c = np.linspace(-1, 1, S)
-    ball = (c[:, None, None] ** 2 + c[None, :, None] ** 2 + c[None, None, :] ** 2) < 0.4
-    return {"rgb": rng.integers(0, 255, (n, V, H, H, 3), dtype=np.uint8),
-            "depth": (inst * rng.uniform(1.6, 2.4, (n, V, H, H))).astype(np.float16),
-            "instance": inst,
-            "labels": np.broadcast_to(ball, (n, V, S, S, S)).astype(np.uint8),
-            "labels_world": np.broadcast_to(ball, (n, S, S, S)).astype(np.uint8),
-            "categories": np.tile(np.array([0, -1], np.int8), (n, 1))}
+    return _synthetic_arrays(PROFILE, n, seed)
 
 
 @pytest.fixture(scope="module")
@@ -86,11 +76,8 @@ def arrays(tmp_path_factory):
 
 
 @pytest.fixture(autouse=True)
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "cache"))
-    for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
-        monkeypatch.delenv(k, raising=False)
-    return tmp_path / "cache"
+def cache(isolated_cache):
+    return isolated_cache
 
 
 def run(arrays, iterations, name="tiny", seed=0, train=None, **kw):
