@@ -130,6 +130,18 @@ class ViewSphere:
         """The views reached by the 8 actions (in action order; duplicates at the edges)."""
         return [self.move(view, k) for k in range(len(ACTIONS))]
 
+    def action_mask(self, view: int) -> np.ndarray:
+        """``(8,)`` bool: which of :data:`ACTIONS` stay on the sphere from ``view``.
+
+        A move whose elevation part would leave the top or bottom ring is *masked* (False): it is
+        the move that :meth:`move` would clamp (into a repeat of the view, or into a duplicate of a
+        pure azimuth move). The unmasked moves reach distinct views, all different from ``view``:
+        8 from a middle ring, 5 from the top or bottom ring. The active policy (notebook 05)
+        chooses among these only.
+        """
+        e, _ = self.view_coords(view)
+        return np.array([0 <= e + de < self.n_elev for de, _ in ACTIONS], dtype=bool)
+
     def distinct_neighbors(self, view: int) -> list[int]:
         """The distinct views other than ``view`` that one move reaches, in first-action order."""
         return list(dict.fromkeys(v for v in self.neighbors(view) if v != int(view)))

@@ -741,3 +741,155 @@ def table4_claims(results: dict, majority: dict, out_dir=None, name: str = "tabl
     if out_dir is not None:
         write_table(rows, cols, out_dir, name, heads)
     return markdown_table(rows, cols, heads)
+
+
+# ---------------------------------------------------------------------------------------------
+# Table 3: active view selection
+# ---------------------------------------------------------------------------------------------
+
+#: Table 3's rows: our method key -> the paper's label (``None``: a row the paper does not report).
+TABLE3_METHODS = {"random": None, "oneway": None, "greedy": "1-step greedy", "active": "active",
+                  "oracle-100": "oracle", "oracle": None}
+TABLE3_LABELS = {"random": "random (notebook 03's walks)", "oneway": "oneway (best direction on val)",
+                 "greedy": "1-step greedy", "active": "active (ours, REINFORCE)",
+                 "oracle-100": "oracle, best of 100 walks (the paper's)", "oracle": "oracle, exhaustive"}
+
+
+def paper_table3(path=None) -> dict:
+    """``{env: {paper method: ((4,) percent, (4,) std)}}`` of Table 3 (``T3_pct_iou_increase``)."""
+    out: dict = {}
+    inv = {v: k for k, v in ENV_SETTINGS.items()}
+    for r in load_paper_tables(path):
+        if r["table"] != "T3_pct_iou_increase":
+            continue
+        d = out.setdefault(inv[r["setting"]], {}).setdefault(r["method"], (np.full(4, np.nan), np.full(4, np.nan)))
+        d[0][r["view"] - 1], d[1][r["view"] - 1] = r["value"], r["std"]
+    return out
+
+
+def _table3_method(res: dict, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """Percent increase ``(T,)`` and its std over seeds (NaN for a baseline) of a method."""
+    from .policy import percent_increase
+
+    if key == "active":
+        per_seed = np.stack([percent_increase(res["iou"][k]) for k in res["active"]])
+        return per_seed.mean(0), per_seed.std(0, ddof=1) if len(per_seed) > 1 else np.full(per_seed.shape[1], np.nan)
+    v = percent_increase(res["iou"][key])
+    return v, np.full(len(v), np.nan)
+
+
+def table3_rows(results: dict, out_dir=None, name: str = "table3", paper_csv=None) -> list[dict]:
+    """Table 3 beside the paper's: ``results`` ``{env: evaluate_test(...)}``. Percent increase of the
+    mean IoU after views 2..T over the single-view IoU; the active policy as mean ± std (sample std,
+    ddof 1) over its seeds. Writes ``<name>.csv`` (numbers) and ``<name>.md``; returns the rows."""
+    paper = paper_table3(paper_csv)
+    rows, md = [], []
+    for env, res in results.items():
+        T = next(iter(res["iou"].values())).shape[1]
+        for key, pk in TABLE3_METHODS.items():
+            if key != "active" and key not in res["iou"]:
+                continue
+            mean, std = _table3_method(res, key)
+            pm, ps = paper.get(env, {}).get(pk, (np.full(4, np.nan), np.full(4, np.nan))) if pk else (
+                np.full(4, np.nan), np.full(4, np.nan))
+            row = {"setting": ENV_SETTINGS[env], "method": TABLE3_LABELS[key]}
+            cells = {"setting": ENV_SETTINGS[env], "method": TABLE3_LABELS[key]}
+            for t in range(1, T):
+                row[f"view{t + 1}"], row[f"view{t + 1}_std"] = float(mean[t]), float(std[t])
+                row[f"paper_view{t + 1}"] = float(pm[t]) if t < 4 else math.nan
+                row[f"paper_view{t + 1}_std"] = float(ps[t]) if t < 4 else math.nan
+                cells[f"v{t + 1}"] = f"{mean[t]:.1f}%" + ("" if math.isnan(std[t]) else f" ± {std[t]:.1f}")
+                cells[f"p{t + 1}"] = "-" if t >= 4 or math.isnan(pm[t]) else (
+                    f"{pm[t]:.1f}%" + ("" if math.isnan(ps[t]) else f" ± {ps[t]:.1f}"))
+            rows.append(row)
+            md.append(cells)
+    T = max(int(k[4:]) for r in rows for k in r if k.startswith("view") and not k.endswith("std"))
+    if out_dir is not None:
+        cols = ["setting", "method"] + [f"{p}view{t}{s}" for t in range(2, T + 1) for p in ("", "paper_")
+                                        for s in ("", "_std")]
+        write_table(rows, cols, out_dir, name)
+        mcols = ["setting", "method"] + [f"v{t}" for t in range(2, T + 1)] + [f"p{t}" for t in range(2, T + 1)]
+        heads = ["setting", "method"] + [f"view {t} (ours)" for t in range(2, T + 1)] + [
+            f"view {t} (paper)" for t in range(2, T + 1)]
+        with atomic_path(Path(out_dir) / f"{name}.md", suffix=".md") as tmp:
+            tmp.write_text(markdown_table(md, mcols, heads))
+    return rows
+
+
+def table3_markdown(out_dir, name: str = "table3") -> str:
+    """The Markdown of a written Table 3."""
+    return (Path(out_dir) / f"{name}.md").read_text()
+
+
+#: The paper's claims about Table 3: (claim, better method, worse method, view (1-based; -1 last)).
+TABLE3_CLAIMS = [
+    ("active > random", "active", "random", -1),
+    ("active > oneway", "active", "oneway", -1),
+    ("active < oracle (exhaustive)", "oracle", "active", -1),
+    ("active < oracle (100 walks)", "oracle-100", "active", -1),
+    ("active below 1-step greedy at view 2", "greedy", "active", 2),
+    ("active above 1-step greedy by the last view", "active", "greedy", -1),
+]
+
+
+def table3_claims(results: dict, out_dir=None, name: str = "table3_claims") -> str:
+    """Check :data:`TABLE3_CLAIMS` per environment on the paired IoU difference (better minus worse)
+    at the claim's view, the active policy averaged over seeds, with its 95% bootstrap interval over
+    test scenes (:func:`garnet_lib.metrics.bootstrap_ci`): holds (above 0), reversed (below 0), not
+    resolved (contains 0); and on how many seeds the mean difference has the claimed sign."""
+    rows = []
+    for env, res in results.items():
+        act = np.mean([res["iou"][k] for k in res["active"]], axis=0)
+
+        def get(k, seed=None):
+            return (res["iou"][seed] if seed else act) if k == "active" else res["iou"][k]
+
+        for claim, hi, lo, view in TABLE3_CLAIMS:
+            t = act.shape[1] - 1 if view == -1 else view - 1
+            diff = get(hi)[:, t] - get(lo)[:, t]
+            ci = bootstrap_ci(diff, res["scene"])
+            seeds = sum(float((get(hi, s)[:, t] - get(lo, s)[:, t]).mean()) > 0 for s in res["active"])
+            verdict = "holds" if ci["lo"] > 0 else "reversed" if ci["hi"] < 0 else "not resolved"
+            rows.append({"setting": ENV_SETTINGS[env], "claim": claim, "view": t + 1,
+                         "here": f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]",
+                         "seeds": f"{seeds}/{len(res['active'])}", "verdict": verdict})
+    cols = ["setting", "claim", "view", "here", "seeds", "verdict"]
+    heads = ["setting", "claim", "view", "IoU difference [95% interval over scenes]", "seeds agreeing", "verdict"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads)
+    return markdown_table(rows, cols, heads)
+
+
+def worst_first_view_table(results: dict, out_dir=None, name: str = "05_worst_first_view") -> str:
+    """Mean IoU after the last view per method: averaged over all first views, and over each
+    scene's worst first view (the one whose final IoU is lowest for that method); active: mean ±
+    std over seeds."""
+    from .policy import worst_first_view
+
+    rows = []
+    for env, res in results.items():
+        for key in TABLE3_METHODS:
+            keys = res["active"] if key == "active" else [key]
+            mean = np.array([res["iou"][k][:, -1].mean() for k in keys])
+            worst = np.array([worst_first_view(res["iou"][k], res["scene"])[-1] for k in keys])
+            sd = (lambda a: f" ± {a.std(ddof=1):.3f}" if len(a) > 1 else "")
+            rows.append({"setting": ENV_SETTINGS[env], "method": TABLE3_LABELS[key],
+                         "mean": f"{mean.mean():.3f}{sd(mean)}", "worst": f"{worst.mean():.3f}{sd(worst)}"})
+    cols = ["setting", "method", "mean", "worst"]
+    heads = ["setting", "method", "IoU after the last view, mean over first views",
+             "IoU after the last view, each scene's worst first view"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads)
+    return markdown_table(rows, cols, heads)
+
+
+def oneway_table(choices: dict, out_dir=None, name: str = "05_oneway_val") -> str:
+    """The val-split IoU after the last view of each oneway direction, per environment."""
+    from .camera import ACTION_NAMES
+
+    rows = [{"setting": ENV_SETTINGS[env], **{n: float(c["final_iou"][k]) for k, n in enumerate(ACTION_NAMES)},
+             "chosen": c["name"]} for env, c in choices.items()]
+    cols = ["setting", *ACTION_NAMES, "chosen"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, digits=3)
+    return markdown_table(rows, cols, digits=3)

@@ -576,6 +576,115 @@ def amodal_figure(examples: list[dict], size: float = 2.4):
 
 
 # ---------------------------------------------------------------------------------------------
+# Notebook 05: active view selection
+# ---------------------------------------------------------------------------------------------
+
+POLICY_STYLE = {"random": ("0.55", "--"), "oneway": ("tab:brown", "--"), "greedy": ("tab:green", "-."),
+                "oracle-100": ("tab:purple", ":"), "oracle": ("k", ":"), "active": ("tab:red", "-")}
+
+
+def _episode_groups(res: dict) -> dict:
+    """``{panel title: episode mask}``: two-object scenes, or one panel per single-object category."""
+    from .policy import category_of
+
+    cats = np.array(category_of(res["categories"]))
+    return {c: cats == c for c in dict.fromkeys(cats)}
+
+
+def policy_iou_curves(results: dict, size=(3.2, 2.8)):
+    """Mean IoU after each view per policy, one panel per group (two-object scenes, each single-object
+    category). ``results`` ``{env: evaluate_test(...)}``; the active policy's line is the mean over
+    seeds with the seeds' range shaded."""
+    plt = _plt()
+    panels = [(env, title, m) for env, res in results.items() for title, m in _episode_groups(res).items()]
+    fig, axes = plt.subplots(1, len(panels), figsize=(size[0] * len(panels), size[1]), squeeze=False)
+    for ax, (env, title, m) in zip(axes[0], panels):
+        res = results[env]
+        T = res["iou"]["random"].shape[1]
+        x = np.arange(1, T + 1)
+        for key, (color, ls) in POLICY_STYLE.items():
+            if key == "active":
+                per = np.stack([res["iou"][k][m].mean(0) for k in res["active"]])
+                ax.fill_between(x, per.min(0), per.max(0), color=color, alpha=0.2, lw=0)
+                ax.plot(x, per.mean(0), color=color, ls=ls, marker="o", label=f"active ({len(per)} seeds)")
+            else:
+                ax.plot(x, res["iou"][key][m].mean(0), color=color, ls=ls, marker=".", label=key)
+        ax.set_title(f"{title} ({int(m.sum())} episodes)", fontsize=9)
+        ax.set_xlabel("views")
+        ax.set_xticks(x)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("IoU")
+    axes[0, -1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return fig
+
+
+def reward_curves(histories: dict, smooth: int = 10, size=(4.6, 3.2)):
+    """Mean episode return (sum of IoU gains) against training episodes, per environment: the mean
+    over seeds (moving average of ``smooth`` updates) with the seeds' range shaded.
+    ``histories`` ``{env: {seed: history}}``."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(histories), figsize=(size[0] * len(histories), size[1]), squeeze=False)
+    for ax, (env, hs) in zip(axes[0], histories.items()):
+        curves = np.stack([_smooth(h["return"], smooth) for h in hs.values()])
+        x = np.asarray(next(iter(hs.values()))["episodes"])
+        ax.fill_between(x, curves.min(0), curves.max(0), color="tab:red", alpha=0.2, lw=0, label="range over seeds")
+        ax.plot(x, curves.mean(0), color="tab:red", label=f"mean of {len(curves)} seeds")
+        ax.set_title(f"{env}: REINFORCE training", fontsize=9)
+        ax.set_xlabel("episodes")
+        ax.set_ylabel("return (IoU gain over 3 moves)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def trajectories_figure(res: dict, dataset, episodes, policies=("oneway", "active_seed0"), size: float = 1.15):
+    """Trajectories on the view sphere (azimuth across, elevation up; the grid of the 3 x 18 views)
+    and the views each policy saw, for the test ``episodes`` (indices into ``res``)."""
+    plt = _plt()
+    sphere = dataset.sphere
+    T = res["views"][policies[0]].shape[1]
+    ncols = 4 + len(policies) * T
+    fig = plt.figure(figsize=(ncols * size, len(episodes) * size * 1.15))
+    gs = fig.add_gridspec(len(episodes), ncols)
+    colors = ["tab:brown", "tab:red", "tab:blue", "tab:green"]
+    for r, i in enumerate(episodes):
+        ax = fig.add_subplot(gs[r, :4])
+        ea = np.array([sphere.view_coords(v) for v in range(sphere.n_views)])
+        ax.scatter(ea[:, 1], ea[:, 0], s=6, c="0.8")
+        for k, name in enumerate(policies):
+            e, a = np.array([sphere.view_coords(v) for v in res["views"][name][i]]).T
+            # unwrap azimuth so a step across 0/360 is drawn as one step
+            a = a.astype(float)
+            for t in range(1, len(a)):
+                d = (a[t] - a[t - 1] + sphere.n_azim / 2) % sphere.n_azim - sphere.n_azim / 2
+                a[t] = a[t - 1] + d
+            off = (k - (len(policies) - 1) / 2) * 0.08
+            ax.plot(a, e + off, "-o", color=colors[k % 4], ms=3, lw=1.2,
+                    label=f"{name}: IoU {res['iou'][name][i, 0]:.2f}→{res['iou'][name][i, -1]:.2f}")
+            ax.plot(a[0], e[0] + off, "s", color="k", ms=4)
+        ax.set_yticks(range(sphere.n_elev), [f"{x:.0f}°" for x in sphere.elevations], fontsize=6)
+        ax.set_xlabel("azimuth step (20°)", fontsize=6)
+        ax.tick_params(labelsize=6)
+        ax.set_ylim(-0.5, sphere.n_elev - 0.5)
+        ax.legend(fontsize=5, loc="upper left", bbox_to_anchor=(0, -0.35), frameon=False)
+        ax.set_title(f"scene {res['scene'][i]}, first view {res['first_view'][i]}", fontsize=7)
+        for k, name in enumerate(policies):
+            for t, v in enumerate(res["views"][name][i]):
+                axi = fig.add_subplot(gs[r, 4 + k * T + t])
+                axi.imshow(dataset.a["rgb"][res["scene"][i], v])
+                axi.set_xticks([])
+                axi.set_yticks([])
+                for sp in axi.spines.values():
+                    sp.set_color(colors[k % 4])
+                    sp.set_linewidth(2)
+                axi.set_title(f"{name.split('_')[0]} {t + 1}: {res['iou'][name][i, t]:.2f}", fontsize=6)
+    fig.tight_layout()
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
 # Notebook 07: results at a glance
 # ---------------------------------------------------------------------------------------------
 
