@@ -41,7 +41,7 @@ from garnet_lib.utils import figures_dir
 # %% tags=["parameters"]
 PROFILE = os.environ.get("GARNET_PROFILE", "cpu")  # the profile whose run costs are listed
 TABLES = ["table1", "table2", "table3", "table4", "table5"]  # the paper's tables, in its order
-KEY_FIGURES = ["03_iou_per_view.png", "05_iou_per_view.png", "04_table4.png", "06_sigma_curves.png"]
+KEY_FIGURES = ["03_iou_per_view.png", "05_iou_curves.png", "04_table4.png", "06_sigma_curves.png"]
 NOTEBOOK_ORDER = ["01_data_rendering", "02_unprojection_walkthrough", "03_recurrent_training",
                   "04_segmentation_clustering", "05_policy_learning", "06_noise_ablations", "07_results"]
 
@@ -58,6 +58,21 @@ for name in TABLES:
 
 # %% tags=[]
 display(Markdown(results.claims_table(tables, out_dir=figures_dir())))
+
+# %% [markdown] tags=[]
+# **What the claims table says, in the committed cpu run.**
+# - **Holds.** Ours beats the 1D-LSTM on two-object scenes by 0.32-0.40 at every view. Learnt depth stays
+#   below true depth and above LSM at every view.
+# - **Reversed.** On the first view of single objects, LSM is 0.28 *below* ours, not above; from view 2 on,
+#   ours leads as the paper says. Our active policy never overtakes 1-step greedy by view 4 (greedy
+#   stays 0.02-0.03 IoU ahead).
+# - **Only partly resolved by non-overlapping intervals.** The growth of our IoU from view to view, the
+#   growth of classification accuracy, and the gain from training with noise go the claimed way in the
+#   means, but their intervals overlap. Paired tests resolve two of them. Notebook 04's puts the growth of
+#   classification accuracy at +0.03 [+0.02, +0.05] (`table4_claims.md`). Notebook 06's puts the gain
+#   under accumulating noise at +0.040 [+0.027, +0.054]; under independent noise it stays unresolved
+#   (`table5_claims.md`). Table 1's view-to-view growth has no paired test yet.
+# - **Not run.** The room sub-scenes (Table 2) do not exist yet.
 
 # %% [markdown] tags=[]
 # ## The tables, ours beside the paper's
