@@ -9,6 +9,7 @@ occupancy loss that decides when a baseline stops training. The IoU maths is :mo
 from __future__ import annotations
 
 from contextlib import contextmanager
+from functools import partial
 
 import numpy as np
 import torch
@@ -217,3 +218,14 @@ def reference_frame_probs(model, batch: dict, grid: Grid) -> torch.Tensor:
     if getattr(getattr(model, "module", model), "output_frame", "reference") == "world":
         probs = world_to_reference(probs, batch["angles"], grid)
     return probs
+
+
+def evaluate_reference(model, dataset, threshold: float, grid: Grid, **kwargs) -> dict:
+    """:func:`evaluate` in the first view's frame, against the same ground truth for every model: a
+    world-grid model (``output_frame == "world"``, LSM) is scored on its probabilities resampled
+    there (:func:`reference_frame_probs`); ``kwargs`` go to :func:`evaluate` (device: the model's)."""
+    kwargs.setdefault("device", _device_of(model))
+    if getattr(model, "output_frame", "reference") == "world":
+        return evaluate(partial(reference_frame_probs, model, grid=grid), dataset, threshold, frame="reference",
+                        **kwargs)
+    return evaluate(model, dataset, threshold, **kwargs)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import time
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ import torch
 
 from .camera import Grid
 from .data import ViewSequenceDataset, collate, get_split
-from .evaluation import evaluate, reference_frame_probs, validation_loss, world_to_reference  # noqa: F401
+from .evaluation import evaluate, evaluate_reference, reference_frame_probs, validation_loss, world_to_reference  # noqa: F401
 from .utils import atomic_path
 
 #: Test sequences: their own seed, so that every model sees the very same walks.
@@ -185,10 +184,7 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
                      device=next(model.parameters()).device)
         if getattr(model, "output_frame", "reference") == "world":
             out["results"][name + "@world"] = evaluate(model, test, **score)
-            out["results"][name] = evaluate(partial(reference_frame_probs, model, grid=grid), test,
-                                            frame="reference", **score)
-        else:
-            out["results"][name] = evaluate(model, test, **score)
+        out["results"][name] = evaluate_reference(model, test, grid=grid, **score)
         out["histories"][name] = history
         out["models"][name] = model
     for label, fn in (extra_methods or {}).items():

@@ -136,6 +136,13 @@ def bootstrap_ci(values, scene, n_boot: int | None = None, seed: int | None = No
     return {k: float(x[0]) for k, x in out.items()} if one_d else out
 
 
+def verdict(lo: float, hi: float) -> str:
+    """The verdict of a claimed positive difference from its confidence interval ``[lo, hi]``:
+    ``holds`` (above 0), ``reversed`` (below 0) or ``not resolved`` (it contains 0). The one rule of
+    every claims table."""
+    return "holds" if lo > 0 else "reversed" if hi < 0 else "not resolved"
+
+
 def per_category(results: dict) -> dict:
     """``{category name: (T,) mean IoU}``; a scene counts once for each of its categories."""
     out = {}

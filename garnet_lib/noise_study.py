@@ -27,7 +27,6 @@ every sigma and kind), :func:`table5_results`, :func:`table5_claims`, :func:`deg
 from __future__ import annotations
 
 import math
-from functools import partial
 
 import numpy as np
 import torch
@@ -36,8 +35,8 @@ from torch.utils.data import Dataset
 from .camera import Grid
 from .config import CATEGORIES
 from .data import collate
-from .evaluation import evaluate, reference_frame_probs
-from .metrics import bootstrap_ci
+from .evaluation import evaluate_reference, reference_frame_probs
+from .metrics import bootstrap_ci, verdict
 from .progress import progress_bar
 from .unproject import NOISE_MODES, check_noise, noise_angles
 
@@ -159,12 +158,7 @@ def evaluate_noisy(model, dataset, sigma_deg: float, mode: str, threshold: float
     """:func:`garnet_lib.evaluation.evaluate` of ``model`` on ``dataset`` under the fixed test noise
     ``(sigma_deg, mode)`` (:class:`NoisyPoses`), scored in the exact first view's frame (a
     world-grid model, LSM, is resampled there with the true first pose: :func:`reference_frame_probs`)."""
-    noisy = NoisyPoses(dataset, sigma_deg, mode, seed)
-    device = next(model.parameters()).device
-    if getattr(model, "output_frame", "reference") == "world":
-        return evaluate(partial(reference_frame_probs, model, grid=grid), noisy, threshold=threshold,
-                        batch_size=batch_size, device=device, frame="reference")
-    return evaluate(model, noisy, threshold=threshold, batch_size=batch_size, device=device)
+    return evaluate_reference(model, NoisyPoses(dataset, sigma_deg, mode, seed), threshold, grid, batch_size=batch_size)
 
 
 def noise_sweep(models: dict, dataset, sigmas, threshold: float, grid: Grid, modes=NOISE_MODES,
@@ -221,10 +215,6 @@ def _paired(a: dict, b: dict, view: int) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(a["iou"])[:, view] - np.asarray(b["iou"])[:, view], np.asarray(a["scene"])
 
 
-def _verdict(ci: dict) -> str:
-    return "holds" if ci["lo"] > 0 else "reversed" if ci["hi"] < 0 else "not resolved"
-
-
 def table5_claims(table5: dict, paper: dict | None = None) -> list[dict]:
     """The paper's two claims about Table 5, checked on ours after the last view.
 
@@ -253,7 +243,7 @@ def table5_claims(table5: dict, paper: dict | None = None) -> list[dict]:
     def row(claim, test, comparison, diff, scene, paper_diff, **extra):
         ci = bootstrap_ci(diff, scene)
         rows.append({"claim": claim, "test": test, "comparison": comparison, "here": ci["mean"], "lo": ci["lo"],
-                     "hi": ci["hi"], "paper": paper_diff, "verdict": _verdict(ci), **extra})
+                     "hi": ci["hi"], "paper": paper_diff, "verdict": verdict(ci["lo"], ci["hi"]), **extra})
 
     for label, mode in TABLE5_CONDITIONS[1:]:
         d, sc = _paired(clean[gt], clean[label], last)

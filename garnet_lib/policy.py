@@ -197,13 +197,21 @@ class ActiveEnv:
         """Unprojected ``views`` of ``scene`` in the frame of ``ref_view``: ``(n, 7, S, S, S)``
         float32, and their images ``(n, 3, H, W)`` in [0, 1]."""
         views = [int(v) for v in views]
-        b = self.dataset.sample(int(scene), [int(ref_view)] + views)
-        n = len(views)
-        ref = b["angles"][:1].expand(n, 2)
+        return self._unprojected(self.dataset.sample(int(scene), [int(ref_view)] + views), 1)
+
+    def _unprojected(self, b: dict, first: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Views ``first..`` of a sample ``b`` (:meth:`ViewSequenceDataset.sample`) unprojected in the
+        frame of its view 0: ``((n, 7, S, S, S), (n, 3, H, W))`` on the device."""
+        rgb, n = b["rgb"][first:], b["rgb"].shape[0] - first
         with torch.autocast("cpu", enabled=False):
-            x = unproject_to_reference(b["rgb"][1:], b["depth"][1:], b["mask"][1:], ref, b["angles"][1:],
-                                       self.sphere, self.grid)
-        return x.to(self.device), b["rgb"][1:].to(self.device)
+            x = unproject_to_reference(rgb, b["depth"][first:], b["mask"][first:], b["angles"][:1].expand(n, 2),
+                                       b["angles"][first:], self.sphere, self.grid)
+        return x.to(self.device), rgb.to(self.device)
+
+    def image(self, scene: int, view: int) -> torch.Tensor:
+        """The RGB image ``(3, H, W)`` in [0, 1] of ``view`` of ``scene`` (what the policy sees), on the device."""
+        return torch.from_numpy(self.dataset.a["rgb"][int(scene), int(view)]).permute(2, 0, 1).float().div_(255.0) \
+            .to(self.device)
 
     def advance(self, x: torch.Tensor, state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """One GRU step for each row: ``x (B, 7, S^3)``, ``state (B, C, S^3)`` or None (first view)
@@ -234,10 +242,10 @@ class ActiveEnv:
         xs, rgbs, occ, ref = [], [], [], []
         for s, v in zip(scenes, first_views):
             self._check_episode(s, v)
-            x, rgb = self.view_inputs(s, [v], v)
+            b = self.dataset.sample(int(s), [int(v)])
+            x, rgb = self._unprojected(b, 0)
             xs.append(x)
             rgbs.append(rgb)
-            b = self.dataset.sample(int(s), [int(v)])
             occ.append(b["occupancy"])
             ref.append(b["angles"][0])
         occupancy = torch.stack(occ).to(self.device)
@@ -290,7 +298,7 @@ class ActiveEnv:
                 k += 1
             else:  # a revisit: no new observation, reward exactly 0
                 ep.ious[b].append(last)
-                rgb[b] = self.view_inputs(ep.scenes[b], [new_views[b]], ep.views[b][0])[1][0]
+                rgb[b] = self.image(ep.scenes[b], new_views[b])
             ep.views[b].append(int(new_views[b]))
         ep.rgb = rgb
         return rewards

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import BOOTSTRAP, area_under_curve, bootstrap_ci, mean_per_view, per_category
+from .metrics import BOOTSTRAP, area_under_curve, bootstrap_ci, mean_per_view, per_category, verdict
 from .utils import atomic_path
 
 BOOTSTRAP_NOTE = f"{BOOTSTRAP['n_boot']} resamples, seed {BOOTSTRAP['seed']}"
@@ -136,16 +136,24 @@ def load_paper_tables(path=None) -> list[dict]:
     return rows
 
 
+def paper_per_view(table: str, path=None, n_views: int = 4) -> dict:
+    """``{(setting, method): ((n_views,) values, (n_views,) stds)}`` of the per-view rows of one of
+    the paper's tables (``paper_tables.csv``'s ``table`` column); views it lacks are NaN."""
+    out: dict = {}
+    for r in load_paper_tables(path):
+        if r["table"] == table and r["view"] is not None:
+            vals, stds = out.setdefault((r["setting"], r["method"]), (np.full(n_views, np.nan), np.full(n_views, np.nan)))
+            vals[r["view"] - 1], stds[r["view"] - 1] = r["value"], r["std"]
+    return out
+
+
 def paper_table1(path=None) -> dict:
     """``{env: {paper method label: (4,) IoU}}`` of Table 1 (``T1_iou_random_views``)."""
     out: dict = {}
     inv = {v: k for k, v in ENV_SETTINGS.items()}
-    for r in load_paper_tables(path):
-        if r["table"] != "T1_iou_random_views":
-            continue
-        env = inv[r["setting"]]
-        out.setdefault(env, {}).setdefault(r["method"], [math.nan] * 4)[r["view"] - 1] = r["value"]
-    return {e: {m: np.array(v) for m, v in d.items()} for e, d in out.items()}
+    for (setting, method), (vals, _) in paper_per_view("T1_iou_random_views", path).items():
+        out.setdefault(inv[setting], {})[method] = vals
+    return out
 
 
 def table1_rows(results: dict, out_dir=None, name: str = "table1", n_views: int = 4,
@@ -398,15 +406,15 @@ def table1_claims(results: dict, out_dir=None, name: str = "table1_claims", pape
             verdicts, here, there = [], [], []
             for v in views:
                 lo, hi = ci["lo"][v - 1], ci["hi"][v - 1]
-                verdicts.append("holds" if lo > 0 else "reversed" if hi < 0 else "not resolved")
+                verdicts.append(verdict(lo, hi))
                 here.append(f"{v}: {ci['mean'][v - 1]:+.2f} [{lo:+.2f}, {hi:+.2f}]")
                 if pa is not None and pb is not None:
                     there.append(f"{v}: {pa[v - 1] - pb[v - 1]:+.2f}")
             kinds = list(dict.fromkeys(verdicts))
-            verdict = kinds[0] if len(kinds) == 1 else "; ".join(
+            summary = kinds[0] if len(kinds) == 1 else "; ".join(
                 f"{k} at view {', '.join(str(v) for v, x in zip(views, verdicts) if x == k)}" for k in kinds)
             rows.append({"claim": claim, "env": env, "comparison": f"{label(a)} − {label(b)}",
-                         "paper": "; ".join(there) or "-", "here": "; ".join(here), "verdict": verdict})
+                         "paper": "; ".join(there) or "-", "here": "; ".join(here), "verdict": summary})
     cols = ["claim", "env", "comparison", "paper", "here", "verdict"]
     heads = ["claim (the paper's text)", "env", "IoU difference", "paper, per view", "here, per view [95% interval]",
              "here"]
@@ -598,15 +606,9 @@ TABLE4_ROWS = {
 
 def paper_table4(path=None) -> dict:
     """``{paper method: (4,) values}`` of Table 4, and ``"majority-class accuracy"``: a float."""
-    out: dict = {}
-    for r in load_paper_tables(path):
-        if r["table"] != "T4_seg_cls":
-            continue
-        if r["view"] is None:
-            out[r["method"]] = r["value"]
-        else:
-            out.setdefault(r["method"], [math.nan] * 4)[r["view"] - 1] = r["value"]
-    return {k: (np.array(v) if isinstance(v, list) else v) for k, v in out.items()}
+    out = {method: vals for (_, method), (vals, _) in paper_per_view("T4_seg_cls", path).items()}
+    out.update({r["method"]: r["value"] for r in load_paper_tables(path) if r["table"] == "T4_seg_cls" and r["view"] is None})
+    return out
 
 
 def _ci_cell(ci: dict, t: int) -> str:
@@ -733,9 +735,9 @@ def table4_claims(results: dict, majority: dict, out_dir=None, name: str = "tabl
             there = (f"{paper[pk][3] - paper['majority-class accuracy']:+.2f}"
                      if pk in paper and "majority-class accuracy" in paper else "-")
             what = f"view {v.shape[1]} − majority class ({majority['accuracy']:.2f})"
-        verdict = "holds" if ci["lo"] > 0 else "reversed" if ci["hi"] < 0 else "not resolved"
         rows.append({"claim": claim, "difference": what, "paper": there,
-                     "here": f"{ci['mean']:+.2f} [{ci['lo']:+.2f}, {ci['hi']:+.2f}]", "verdict": verdict})
+                     "here": f"{ci['mean']:+.2f} [{ci['lo']:+.2f}, {ci['hi']:+.2f}]",
+                     "verdict": verdict(ci["lo"], ci["hi"])})
     cols = ["claim", "difference", "paper", "here", "verdict"]
     heads = ["claim (the paper's text)", "difference", "paper", "here [95% interval]", "here"]
     if out_dir is not None:
@@ -759,11 +761,8 @@ def paper_table3(path=None) -> dict:
     """``{env: {paper method: ((4,) percent, (4,) std)}}`` of Table 3 (``T3_pct_iou_increase``)."""
     out: dict = {}
     inv = {v: k for k, v in ENV_SETTINGS.items()}
-    for r in load_paper_tables(path):
-        if r["table"] != "T3_pct_iou_increase":
-            continue
-        d = out.setdefault(inv[r["setting"]], {}).setdefault(r["method"], (np.full(4, np.nan), np.full(4, np.nan)))
-        d[0][r["view"] - 1], d[1][r["view"] - 1] = r["value"], r["std"]
+    for (setting, method), pair in paper_per_view("T3_pct_iou_increase", path).items():
+        out.setdefault(inv[setting], {})[method] = pair
     return out
 
 
@@ -849,10 +848,9 @@ def table3_claims(results: dict, out_dir=None, name: str = "table3_claims") -> s
             diff = get(hi)[:, t] - get(lo)[:, t]
             ci = bootstrap_ci(diff, res["scene"])
             seeds = sum(float((get(hi, s)[:, t] - get(lo, s)[:, t]).mean()) > 0 for s in res["active"])
-            verdict = "holds" if ci["lo"] > 0 else "reversed" if ci["hi"] < 0 else "not resolved"
             rows.append({"setting": ENV_SETTINGS[env], "claim": claim, "view": t + 1,
                          "here": f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]",
-                         "seeds": f"{seeds}/{len(res['active'])}", "verdict": verdict})
+                         "seeds": f"{seeds}/{len(res['active'])}", "verdict": verdict(ci["lo"], ci["hi"])})
     cols = ["setting", "claim", "view", "here", "seeds", "verdict"]
     heads = ["setting", "claim", "view", "IoU difference [95% interval over scenes]", "seeds agreeing", "verdict"]
     if out_dir is not None:

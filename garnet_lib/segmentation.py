@@ -37,13 +37,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from .camera import Grid, ViewSphere, relative_rotation_torch
 from .config import multi_class_index
-from .data import collate
 from .metrics import per_view_iou
-from .progress import progress_bar
 from .utils import import_open3d
 
 #: Voxels whose predicted occupancy is below this are discarded before clustering (the paper's 0.5).
@@ -326,7 +323,7 @@ def evaluate_segmentation(model, dataset, occupancy_threshold: float, batch_size
     ``sweep_seg_iou``/``sweep_n_found (N, T, K)``, ``n_objects (N,)``, ``object_classes (N, n)``,
     ``scene (N,)``.
     """
-    from .evaluation import _device_of, _inference
+    from .evaluation import _batches, _device_of, _inference
 
     device = _device_of(model, device)
     thresholds = np.asarray(default_thresholds() if merge_thresholds is None else merge_thresholds, dtype=np.float64)
@@ -336,15 +333,13 @@ def evaluate_segmentation(model, dataset, occupancy_threshold: float, batch_size
     res = {k: [] for k in keys}
     scenes, n_objects, classes_all = [], [], []
     with _inference(model):
-        for s0 in progress_bar(range(0, n, batch_size), desc="segment", disable=not progress):
-            items = [dataset[i] for i in range(s0, min(n, s0 + batch_size))]
-            batch = {k: v.to(device) for k, v in collate(items).items()}
+        for count, batch in _batches(dataset, n, batch_size, device, progress, desc="segment"):
             out = model(batch)
             probs = torch.sigmoid(out["occupancy_logits"].float())
             res["occupancy_iou"].append(per_view_iou(probs, batch["occupancy"], occupancy_threshold).numpy())
             emb, logits = _np(out["embeddings"].float()), _np(out["class_logits"].float())
             gts, cls = _np(batch["instance_grid"]), multi_class_index(_np(batch["object_categories"]))
-            for b in range(len(items)):
+            for b in range(count):
                 row = {k: [] for k in keys if k != "occupancy_iou"}
                 n_obj = int(gts[b].max())
                 for t in range(probs.shape[1]):
@@ -499,7 +494,7 @@ def project_segments(labels, ref_angles, cur_angles, sphere: ViewSphere, grid: G
     m = int(lab.max(initial=0))
     amodal = np.zeros((m, image_size, image_size), dtype=bool)
     everything = o3d.t.geometry.RaycastingScene()
-    gid_to_seg = {}
+    seg_of_geometry = {}  # geometry id -> segment
     for s in range(1, m + 1):
         v, t = voxel_box_mesh(lab == s, grid, sphere.radius, R)
         if not len(t):
@@ -507,14 +502,14 @@ def project_segments(labels, ref_angles, cur_angles, sphere: ViewSphere, grid: G
         one = o3d.t.geometry.RaycastingScene()
         one.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(t))
         amodal[s - 1] = np.isfinite(one.cast_rays(rays)["t_hit"].numpy())
-        gid_to_seg[int(everything.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(t)))] = s
+        seg_of_geometry[int(everything.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(t)))] = s
     visible = np.zeros((image_size, image_size), dtype=np.int64)
-    if gid_to_seg:
+    if seg_of_geometry:
         hit = everything.cast_rays(rays)
-        gid = hit["geometry_ids"].numpy().astype(np.int64)
         ok = np.isfinite(hit["t_hit"].numpy())
-        lut = {k: v for k, v in gid_to_seg.items()}
-        visible[ok] = np.vectorize(lut.get)(gid[ok])
+        lut = np.zeros(max(seg_of_geometry) + 1, dtype=np.int64)
+        lut[list(seg_of_geometry)] = list(seg_of_geometry.values())
+        visible[ok] = lut[hit["geometry_ids"].numpy().astype(np.int64)[ok]]
     return {"amodal": amodal, "visible": visible}
 
 
@@ -561,19 +556,18 @@ def evaluate_amodal(model, dataset, sphere: ViewSphere, grid: Grid, batch_size: 
     true amodal mask not visible in the rendering. Returns ``{column: (R,) array}`` for the
     :data:`AMODAL_COLUMNS`, one row per (sequence, view, object).
     """
-    from .evaluation import _device_of, _inference
+    from .evaluation import _batches, _device_of, _inference
 
     device = _device_of(model, device)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
     rows = {k: [] for k in AMODAL_COLUMNS}
+    s0 = 0
     with _inference(model):
-        for s0 in progress_bar(range(0, n, batch_size), desc="amodal", disable=not progress):
-            items = [dataset[i] for i in range(s0, min(n, s0 + batch_size))]
-            batch = {k: v.to(device) for k, v in collate(items).items()}
+        for count, batch in _batches(dataset, n, batch_size, device, progress, desc="amodal"):
             out = model(batch)
             probs = _np(torch.sigmoid(out["occupancy_logits"].float()))
             emb = _np(out["embeddings"].float())
-            for b in range(len(items)):
+            for b in range(count):
                 gt = _np(batch["instance_grid"][b])
                 n_obj = int(gt.max())
                 pred = segment(emb[b, -1], probs[b, -1, 0], n_objects=n_obj, seed=seed)
@@ -597,6 +591,7 @@ def evaluate_amodal(model, dataset, sphere: ViewSphere, grid: Grid, batch_size: 
                                 mask_iou(pv, true_visible), box_iou(mask_box(pv), mask_box(true_visible)))
                         for k, v in zip(AMODAL_COLUMNS, vals):
                             rows[k].append(v)
+            s0 += count
     return {k: np.asarray(v) for k, v in rows.items()}
 
 

@@ -365,3 +365,12 @@ def test_table1_claims_verdicts_follow_the_paired_intervals():
     res["single"]["lsm"]["item"] = np.arange(n)[::-1]
     with pytest.raises(ValueError, match="same test sequences"):
         table1_claims(res)
+
+
+def test_verdict_of_an_interval():
+    from garnet_lib.metrics import verdict
+
+    assert verdict(0.01, 0.2) == "holds"
+    assert verdict(-0.3, -0.01) == "reversed"
+    assert verdict(-0.01, 0.02) == "not resolved"
+    assert verdict(0.0, 0.1) == "not resolved"  # an interval touching 0 does not resolve it
