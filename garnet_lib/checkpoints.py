@@ -30,7 +30,7 @@ import torch.nn as nn
 
 from .camera import WALK_RULE
 from .config import Profile, config_hash, get_profile
-from .data import dataset_dir
+from .data import data_identity
 from .models import model_version
 from .utils import arrays_digest, atomic_path, cache_root
 
@@ -84,7 +84,7 @@ def run_config(name: str, profile: Profile, env: str, seed: int = 0, walks_per_s
         "walk_rule": WALK_RULE,
         "world_size": int(world_size),
         # the data cache's folder name: its config hash and the generating code's digest
-        "data": data_id or f"cache:{dataset_dir(profile.name, profile.data, DATA_SEED).name}",
+        "data": data_id or data_identity(profile, env, DATA_SEED),
     }
     if init_id:
         cfg["init"] = list(init_id)
@@ -102,6 +102,31 @@ def checkpoint_dir(cfg: dict) -> Path:
     """The folder of a run, ``cache_root()/checkpoints/<profile>-<env>-<model>-<hash>``, from its
     :func:`run_config`: the one place a checkpoint path is built."""
     return cache_root() / "checkpoints" / f"{cfg['profile']['name']}-{cfg['env']}-{cfg['model']}-{run_hash(cfg)}"
+
+
+def find_runs(name: str, profile: Profile, env: str, seed: int = 0) -> list[tuple[dict, Path]]:
+    """Finished plain runs of model ``name`` on ``env`` with ``profile``, whatever their ``train``
+    settings: ``[(stored config, checkpoint file)]``, the most recently written first.
+
+    "Plain": trained on the profile's cached data, from scratch, with exact poses and the default
+    walks, i.e. its stored config equals :func:`run_config` of ``profile`` with the run's own
+    ``train`` section. This finds, e.g., notebook 03's tuned 1D-LSTM without repeating its tuning.
+    """
+    found = []
+    for folder in sorted((cache_root() / "checkpoints").glob(f"{profile.name}-{env}-{name}-*")):
+        path = folder / "checkpoint.pt"
+        state = load_checkpoint(path) if path.exists() else None
+        if state is None or not state.get("done"):
+            continue
+        train = dict(state["config"].get("profile", {}).get("train", {}))
+        try:
+            prof = resolve_profile(profile, {"train": {k: v for k, v in train.items() if k != "iterations"}})
+        except (ValueError, TypeError):
+            continue
+        want = run_config(name, prof, env, seed)
+        if _normalize(state["config"]) == want and checkpoint_dir(want) == folder:
+            found.append((state["config"], path, path.stat().st_mtime))
+    return [(cfg, path) for cfg, path, _ in sorted(found, key=lambda t: -t[2])]
 
 
 def data_id_of(arrays: dict | None) -> str | None:

@@ -21,7 +21,9 @@ import os
 from dataclasses import dataclass, field, replace
 
 PROFILES = ("smoke", "cpu", "paper")
-ENVIRONMENTS = ("single", "multi")
+ENVIRONMENTS = ("single", "multi")  # the environments of Table 1 (notebooks 01 and 03 loop over them)
+ROOMS = "rooms"  # the cluttered room sub-scenes, the stand-in for SUNCG (Table 2, notebook 07)
+ALL_ENVIRONMENTS = ENVIRONMENTS + (ROOMS,)  # every environment a data set, a training or a test can name
 SINGLE_CATEGORIES = ("chair", "car", "airplane")
 MULTI_CATEGORIES = ("helmet", "mug", "bowl", "camera")
 CATEGORIES = SINGLE_CATEGORIES + MULTI_CATEGORIES
@@ -197,6 +199,54 @@ def _paper() -> Profile:
 
 
 _BUILDERS = {"smoke": _smoke, "cpu": _cpu, "paper": _paper}
+
+
+@dataclass(frozen=True)
+class RoomConfig:
+    """The ``rooms`` environment (:mod:`garnet_lib.rooms`): counts and sampling ranges.
+
+    Kept out of :class:`Profile` on purpose: a profile's fields name every cached data set and
+    checkpoint of the other environments, which must not change when the rooms do. Its own hash
+    (with :data:`garnet_lib.data.ROOMS_GENERATOR_VERSION`) names the rooms' cache folder.
+    Lengths are in units of the memory grid's side (``DataConfig.grid_extent``); a sub-scene is the
+    cube ``[-E/2, E/2]^3`` around the object of interest.
+    """
+
+    n_train: int = 200
+    n_test: int = 50
+    n_val: int = 10
+    object_size: tuple = (0.38, 0.5)  # largest side of the object of interest
+    clutter: tuple = (4, 7)  # pieces of clutter per room, inclusive (fewer when no place is left)
+    clutter_size: tuple = (0.22, 0.6)  # largest side of a piece of clutter
+    clutter_distance: tuple = (0.3, 0.8)  # horizontal distance of a piece's center from the object's
+    walls: tuple = (0.25, 0.45, 0.3)  # probabilities of 0, 1, 2 walls
+    wall_distance: tuple = (0.42, 0.65)  # horizontal distance of a wall from the object's center
+    wall_height: float = 1.6
+    room_half_size: float = 2.5  # the floor's half side where no wall bounds it
+    gap: float = 0.02  # least horizontal gap between two footprints, and between a footprint and a wall
+
+    def __post_init__(self):
+        for name in ("n_train", "n_test", "n_val"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"rooms.{name} must be an integer >= 1, got {v!r}")
+        for name in ("object_size", "clutter_size", "clutter_distance", "wall_distance", "clutter"):
+            v = getattr(self, name)
+            if len(v) != 2 or not 0 <= v[0] <= v[1]:
+                raise ValueError(f"rooms.{name} must be a range (low, high) with 0 <= low <= high, got {v!r}")
+        if len(self.walls) != 3 or min(self.walls) < 0 or abs(sum(self.walls) - 1) > 1e-9:
+            raise ValueError(f"rooms.walls must be 3 probabilities (0, 1, 2 walls) summing to 1, got {self.walls!r}")
+
+
+ROOM_CONFIGS = {"smoke": RoomConfig(n_train=10, n_test=4, n_val=2), "cpu": RoomConfig(),
+                "paper": RoomConfig(n_train=1500, n_test=300, n_val=100)}
+
+
+def room_config(profile_name: str) -> RoomConfig:
+    """The :class:`RoomConfig` of a profile (by name)."""
+    if profile_name not in ROOM_CONFIGS:
+        raise ValueError(f"unknown profile {profile_name!r}; allowed profiles: {', '.join(PROFILES)}")
+    return ROOM_CONFIGS[profile_name]
 
 
 def get_profile(name: str | None = None) -> Profile:

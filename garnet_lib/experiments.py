@@ -344,3 +344,55 @@ def run_segmentation(profile, seed: int = 0, iterations: int | None = None, retr
     return {"model": model.eval(), "history": history, "init_history": base, "test": test, "results": results,
             "val_results": val_results, "merge_threshold": float(merge_threshold), "amodal": amodal,
             "majority": majority, "seconds": {"train": t_train, "evaluate": time.perf_counter() - t1}}
+
+
+def run_rooms(profile, seed: int = 0, iterations: int | None = None, lstm_iterations: int | None = None,
+              init_env: str = "multi", eval_walks: int = 2, retrain: bool = False, progress: bool = True) -> dict:
+    """Notebook 07: Table 2, ours and the 1D-LSTM on the room sub-scenes (:mod:`garnet_lib.rooms`).
+
+    Both models start from their runs on ``init_env`` (notebook 03's two-object models) and are
+    fine-tuned on the rooms' training split, on random walks of distinct nearby views:
+
+    - ours (``grnn``) from notebook 03's run (trained here first if it is missing), for
+      ``iterations`` (default 2/5 of the profile's ``train.iterations``), with its own recipe;
+    - the 1D-LSTM from notebook 03's finished run (:func:`garnet_lib.checkpoints.find_runs`, the
+      newest if there are several), with that run's learning rate and positive weight (notebook 03's
+      tuning), for ``lstm_iterations`` (default 4x ours': its step is about 4x cheaper, so it gets
+      about ours' wall-clock time, the rule of notebook 03).
+
+    Both are scored on the same fixed test sequences of the rooms (:func:`test_dataset`), in the
+    first view's frame. Raises ``FileNotFoundError`` when no finished 1D-LSTM run on ``init_env``
+    exists (run notebook 03 first).
+    Returns ``{"results": {name: evaluate-dict}, "histories", "models", "test", "lstm_recipe",
+    "init": {name: checkpoint}, "seconds": {name: wall seconds of training, 0 when reused}}``.
+    """
+    from .checkpoints import find_runs, resolve_profile
+    from .config import ROOMS
+    from .train import train_model
+
+    prof = resolve_profile(profile)
+    it = int(iterations if iterations is not None else max(1, 2 * prof.train.iterations // 5))
+    lstm_it = int(lstm_iterations if lstm_iterations is not None else 4 * it)
+    test = test_dataset(prof, ROOMS, seed=seed, walks_per_scene=eval_walks)
+    _, base = train_model("grnn", prof, env=init_env, seed=seed, progress=progress)
+    lstm_runs = find_runs("lstm", prof, init_env, seed)
+    if not lstm_runs:
+        raise FileNotFoundError(f"no finished 1D-LSTM run on {init_env!r} for profile {prof.name!r}: execute "
+                                f"notebook 03 first (its 1D-LSTM is the starting point of the rooms' one)")
+    lstm_cfg, lstm_path = lstm_runs[0]
+    recipe = {k: lstm_cfg["profile"]["train"][k] for k in ("lr", "pos_weight")}
+    init = {"grnn": base["meta"]["checkpoint"], "lstm": str(lstm_path)}
+    plan = {"grnn": (it, None), "lstm": (lstm_it, {"train": recipe})}
+    out = {"results": {}, "histories": {}, "models": {}, "seconds": {}, "test": test, "lstm_recipe": recipe,
+           "init": init}
+    grid = Grid.from_config(prof.data)
+    for name, (n_it, over) in plan.items():
+        t0 = time.perf_counter()
+        model, history = train_model(name, prof, env=ROOMS, seed=seed, iterations=n_it, retrain=retrain,
+                                     progress=progress, overrides=over, init_from=[init[name]])
+        out["seconds"][name] = 0.0 if history.get("meta", {}).get("reused") else time.perf_counter() - t0
+        out["results"][name] = evaluate_reference(model.eval(), test, grid=grid, threshold=prof.train.iou_threshold,
+                                                  batch_size=prof.train.batch_size, progress=progress)
+        out["histories"][name] = history
+        out["models"][name] = model
+    return out

@@ -25,15 +25,23 @@ o3d = import_open3d
 
 @dataclass
 class RayScene:
-    """A built ``RaycastingScene`` and the per-geometry colors and instance ids."""
+    """A built ``RaycastingScene`` and the per-geometry colors and instance ids.
+
+    ``walls``: one ``RaycastingScene`` per one-sided wall of the scene (each alone, so that a ray
+    passing through one wall's back can still hit the front of another); wall ``w`` has the color
+    ``colors[G + w]`` and instance 0. Geometry ids of ``scene`` are ``0..G-1``; the last row of
+    ``colors`` is the background.
+    """
 
     scene: object
-    colors: np.ndarray  # (G + 1, 3): color of geometry g, last row = background
-    instance: np.ndarray  # (G + 1,) uint8: instance id of geometry g (0 = table/background)
+    colors: np.ndarray  # (G + n_walls + 1, 3): color of geometry g, then of each wall, last row = background
+    instance: np.ndarray  # (G + n_walls + 1,) uint8: instance id (0 = table, floor, walls, background)
+    walls: list = None
 
 
 def build_ray_scene(scene, background=(0.92, 0.92, 0.92)) -> RayScene:
-    """Add every part of every object (and the table) to one ``RaycastingScene``."""
+    """Add every part of every object, the table and the surroundings to one ``RaycastingScene``,
+    and each one-sided wall to one of its own (see :class:`garnet_lib.scenes.Scene`)."""
     rs = o3d().t.geometry.RaycastingScene()
     colors, inst = [], []
     for obj in scene.objects:
@@ -41,13 +49,20 @@ def build_ray_scene(scene, background=(0.92, 0.92, 0.92)) -> RayScene:
             rs.add_triangles(to_o3d_mesh(part.mesh))
             colors.append(part.color)
             inst.append(obj.instance_id)
-    if scene.table is not None:
-        rs.add_triangles(to_o3d_mesh(scene.table.mesh))
-        colors.append(scene.table.color)
+    for part in ([scene.table] if scene.table is not None else []) + list(getattr(scene, "surroundings", [])):
+        rs.add_triangles(to_o3d_mesh(part.mesh))
+        colors.append(part.color)
+        inst.append(0)
+    walls = []
+    for part in getattr(scene, "walls", []):
+        w = o3d().t.geometry.RaycastingScene()
+        w.add_triangles(to_o3d_mesh(part.mesh))
+        walls.append(w)
+        colors.append(part.color)
         inst.append(0)
     colors.append(background)
     inst.append(0)
-    return RayScene(rs, np.asarray(colors, dtype=np.float32), np.asarray(inst, dtype=np.uint8))
+    return RayScene(rs, np.asarray(colors, dtype=np.float32), np.asarray(inst, dtype=np.uint8), walls)
 
 
 def camera_rays(sphere: ViewSphere, views, image_size: int) -> np.ndarray:
@@ -94,11 +109,19 @@ def render_views(scene, sphere: ViewSphere, image_size: int, views=None, light: 
     t = hit["t_hit"].numpy()
     gid = hit["geometry_ids"].numpy().astype(np.int64)
     n = hit["primitive_normals"].numpy()
+    d = rays[..., 3:]
+    first_wall = len(rs.colors) - 1 - len(rs.walls or [])
+    for w, wall in enumerate(rs.walls or []):  # one-sided: a hit counts only on the face toward the camera
+        wh = wall.cast_rays(core.Tensor(rays))
+        tw, nw = wh["t_hit"].numpy(), wh["primitive_normals"].numpy()
+        front = np.isfinite(tw) & (np.sum(nw * d, -1) < 0) & ~(tw >= t)
+        t = np.where(front, tw, t)
+        gid = np.where(front, first_wall + w, gid)
+        n = np.where(front[..., None], nw, n)
     valid = np.isfinite(t)
     gid = np.where(valid, gid, len(rs.colors) - 1)
     depth = np.where(valid, t, 0.0).astype(np.float32)
 
-    d = rays[..., 3:]
     n = np.where((np.sum(n * d, -1, keepdims=True) > 0), -n, n)  # face the camera
     n = np.where(valid[..., None], n, 0.0)
     L = np.asarray(light.direction, dtype=np.float32)
@@ -124,8 +147,9 @@ def render_views(scene, sphere: ViewSphere, image_size: int, views=None, light: 
 
 
 def surface_visibility(scene, sphere: ViewSphere, n_points: int = 2000, seed: int = 0,
-                       ray_scene: RayScene | None = None) -> dict:
-    """How much of each object's surface each view sees.
+                       ray_scene: RayScene | None = None, objects=None) -> dict:
+    """How much of each object's surface each view sees (``objects``: the indices into
+    ``scene.objects`` to measure, default all; one-sided walls are not part of this test).
 
     Samples ``n_points`` points on each object's surface (area-weighted, on the union's outside:
     points inside another part of the same object are discarded) and tests, for every view, whether
@@ -140,10 +164,11 @@ def surface_visibility(scene, sphere: ViewSphere, n_points: int = 2000, seed: in
     core = o3d().core
     V = sphere.n_views
     centers = np.stack([sphere.camera_center(v) for v in range(V)])
-    vis = np.zeros((V, scene.n_objects))
-    alone = np.zeros((V, scene.n_objects))
+    which_objects = list(range(scene.n_objects)) if objects is None else [int(k) for k in objects]
+    vis = np.zeros((V, len(which_objects)))
+    alone = np.zeros((V, len(which_objects)))
     per_point = []
-    for k, obj in enumerate(scene.objects):
+    for k, obj in enumerate(scene.objects[i] for i in which_objects):
         merged = trimesh.util.concatenate([p.mesh for p in obj.shape.parts])
         pts, fidx = trimesh.sample.sample_surface(merged, n_points * 2, seed=int(rng.integers(2**31)))
         normals = merged.face_normals[fidx]

@@ -381,6 +381,43 @@ TABLE1_CLAIMS = [
 ]
 
 
+def paired_claim_row(claim: str, env: str, a: tuple, b: tuple, views, paper_a=None, paper_b=None) -> dict:
+    """One row of a claims table: ``a = (label, evaluate-results)`` better than ``b`` at ``views``?
+
+    The per-view IoU difference ``a - b``, paired over the same test sequences, with its 95%
+    bootstrap interval over test scenes; a view *holds* when the interval lies above 0, is *reversed*
+    below, *not resolved* otherwise (:func:`garnet_lib.metrics.verdict`). ``paper_a``/``paper_b``:
+    the paper's per-view numbers of the two rows, shown beside. Raises ``ValueError`` when the two
+    were not scored on the same sequences.
+    """
+    (la, ra), (lb, rb) = a, b
+    if not np.array_equal(ra["item"], rb["item"]) or not np.array_equal(ra["views"], rb["views"]):
+        raise ValueError(f"{la} and {lb} on {env} were not scored on the same test sequences")
+    diff = np.asarray(ra["iou"], dtype=np.float64) - np.asarray(rb["iou"], dtype=np.float64)
+    ci = bootstrap_ci(diff, ra["scene"])
+    verdicts, here, there = [], [], []
+    for v in views:
+        lo, hi = ci["lo"][v - 1], ci["hi"][v - 1]
+        verdicts.append(verdict(lo, hi))
+        here.append(f"{v}: {ci['mean'][v - 1]:+.2f} [{lo:+.2f}, {hi:+.2f}]")
+        if paper_a is not None and paper_b is not None:
+            there.append(f"{v}: {paper_a[v - 1] - paper_b[v - 1]:+.2f}")
+    kinds = list(dict.fromkeys(verdicts))
+    summary = kinds[0] if len(kinds) == 1 else "; ".join(
+        f"{k} at view {', '.join(str(v) for v, x in zip(views, verdicts) if x == k)}" for k in kinds)
+    return {"claim": claim, "env": env, "comparison": f"{la} − {lb}", "paper": "; ".join(there) or "-",
+            "here": "; ".join(here), "verdict": summary}
+
+
+def _claims_markdown(rows: list[dict], out_dir, name: str) -> str:
+    cols = ["claim", "env", "comparison", "paper", "here", "verdict"]
+    heads = ["claim (the paper's text)", "env", "IoU difference", "paper, per view", "here, per view [95% interval]",
+             "here"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads)
+    return markdown_table(rows, cols, heads)
+
+
 def table1_claims(results: dict, out_dir=None, name: str = "table1_claims", paper_csv=None) -> str:
     """Check :data:`TABLE1_CLAIMS` on our results: a Markdown table (and files if ``out_dir``).
 
@@ -398,29 +435,9 @@ def table1_claims(results: dict, out_dir=None, name: str = "table1_claims", pape
             ra, rb = results.get(env, {}).get(a), results.get(env, {}).get(b)
             if ra is None or rb is None:
                 continue
-            if not np.array_equal(ra["item"], rb["item"]) or not np.array_equal(ra["views"], rb["views"]):
-                raise ValueError(f"{a} and {b} on {env} were not scored on the same test sequences")
-            diff = np.asarray(ra["iou"], dtype=np.float64) - np.asarray(rb["iou"], dtype=np.float64)
-            ci = bootstrap_ci(diff, ra["scene"])
             pa, pb = paper.get(env, {}).get(label(a)), paper.get(env, {}).get(label(b))
-            verdicts, here, there = [], [], []
-            for v in views:
-                lo, hi = ci["lo"][v - 1], ci["hi"][v - 1]
-                verdicts.append(verdict(lo, hi))
-                here.append(f"{v}: {ci['mean'][v - 1]:+.2f} [{lo:+.2f}, {hi:+.2f}]")
-                if pa is not None and pb is not None:
-                    there.append(f"{v}: {pa[v - 1] - pb[v - 1]:+.2f}")
-            kinds = list(dict.fromkeys(verdicts))
-            summary = kinds[0] if len(kinds) == 1 else "; ".join(
-                f"{k} at view {', '.join(str(v) for v, x in zip(views, verdicts) if x == k)}" for k in kinds)
-            rows.append({"claim": claim, "env": env, "comparison": f"{label(a)} − {label(b)}",
-                         "paper": "; ".join(there) or "-", "here": "; ".join(here), "verdict": summary})
-    cols = ["claim", "env", "comparison", "paper", "here", "verdict"]
-    heads = ["claim (the paper's text)", "env", "IoU difference", "paper, per view", "here, per view [95% interval]",
-             "here"]
-    if out_dir is not None:
-        write_table(rows, cols, out_dir, name, heads)
-    return markdown_table(rows, cols, heads)
+            rows.append(paired_claim_row(claim, env, (label(a), ra), (label(b), rb), views, pa, pb))
+    return _claims_markdown(rows, out_dir, name)
 
 
 def training_table(histories: dict, out_dir=None, name: str = "03_training") -> str:
@@ -891,3 +908,78 @@ def oneway_table(choices: dict, out_dir=None, name: str = "05_oneway_val") -> st
     if out_dir is not None:
         write_table(rows, cols, out_dir, name, digits=3)
     return markdown_table(rows, cols, digits=3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Notebook 07: Table 2, the room sub-scenes (the stand-in for SUNCG)
+# ---------------------------------------------------------------------------------------------
+
+#: model name -> the paper's row label in Table 2.
+TABLE2_LABELS = {"lstm": "1D-LSTM", "grnn": "ours"}
+TABLE2_NOTE = ("The paper's rows are SUNCG sub-scenes; ours are the workbook's procedural rooms "
+               "(`garnet_lib.rooms`), since SUNCG has been withdrawn: the two are not the same data.")
+
+
+def paper_table2(path=None) -> dict:
+    """``{paper method label: (4,) IoU}`` of Table 2 (``T2_iou_suncg``)."""
+    return {method: vals for (_, method), (vals, _) in paper_per_view("T2_iou_suncg", path).items()}
+
+
+def table2_rows(results: dict, out_dir=None, name: str = "table2", paper_csv=None, n_views: int = 4) -> list[dict]:
+    """Table 2 with our numbers beside the paper's: ``results = {model: evaluate-results}`` (``lstm``,
+    ``grnn``). Rows ``(method, source)``, source ``paper`` (SUNCG) or ``ours`` (rooms), columns
+    ``view_1..view_n`` and ``auc`` with 95% bootstrap intervals over test scenes (``*_lo``/``*_hi``)
+    on our rows. Writes ``<name>.csv`` and ``<name>.md`` if ``out_dir``."""
+    paper = paper_table2(paper_csv)
+    rows = []
+    for model, method in TABLE2_LABELS.items():
+        if method in paper:
+            pv = np.asarray(paper[method], dtype=np.float64)
+            row = {"method": method, "source": "paper", **{f"view_{t + 1}": float(pv[t]) for t in range(n_views)},
+                   "auc": float(pv[:n_views].mean())}
+            rows.append(row)
+        res = results.get(model)
+        if res is None:
+            continue
+        iou = np.asarray(res["iou"], dtype=np.float64)
+        ci, ci_auc = bootstrap_ci(iou, res["scene"]), bootstrap_ci(iou.mean(axis=1), res["scene"])
+        row = {"method": method, "source": "ours"}
+        for t in range(n_views):
+            row.update({f"view_{t + 1}": float(iou[:, t].mean()), f"view_{t + 1}_lo": float(ci["lo"][t]),
+                        f"view_{t + 1}_hi": float(ci["hi"][t])})
+        row.update(auc=float(iou[:, :n_views].mean()), auc_lo=float(ci_auc["lo"]), auc_hi=float(ci_auc["hi"]))
+        rows.append(row)
+    if out_dir is not None:
+        cols = ["method", "source"] + [f"view_{t + 1}" for t in range(n_views)] + ["auc"]
+        ci_cols = [f"{c}_{side}" for c in cols[2:] for side in ("lo", "hi")]
+        _, md_path = write_table(rows, cols + ci_cols, out_dir, name)
+        with atomic_path(md_path, suffix=".md") as tmp:
+            tmp.write_text(table2_markdown(rows, n_views))
+    return rows
+
+
+def table2_markdown(rows: list[dict], n_views: int = 4) -> str:
+    """Markdown of :func:`table2_rows`: a number with an interval reads ``0.32 [0.30, 0.34]``."""
+    cols = ["method", "source"] + [f"view_{t + 1}" for t in range(n_views)] + ["auc"]
+    heads = ["method", "source"] + [f"view-{t + 1}" for t in range(n_views)] + ["AUC"]
+    shown = []
+    for r in rows:
+        d = dict(r, source="paper (SUNCG)" if r["source"] == "paper" else "ours (rooms)")
+        for c in cols[2:]:
+            if r.get(f"{c}_lo") is not None:
+                d[c] = f"{fmt(r[c])} [{fmt(r[c + '_lo'])}, {fmt(r[c + '_hi'])}]"
+        shown.append(d)
+    return (markdown_table(shown, cols, heads) + "\nMean IoU over the test sequences; in brackets, 95% bootstrap "
+            f"intervals over test scenes ({BOOTSTRAP_NOTE}). {TABLE2_NOTE}\n")
+
+
+def table2_claims(results: dict, out_dir=None, name: str = "table2_claims", paper_csv=None) -> str:
+    """The paper's claim on Table 2, ours better than the 1D-LSTM at every view, checked on the
+    paired per-view differences (:func:`paired_claim_row`)."""
+    paper = paper_table2(paper_csv)
+    rows = []
+    if "grnn" in results and "lstm" in results:
+        rows.append(paired_claim_row("ours beats the 1D-LSTM on the room sub-scenes", "rooms",
+                                     ("ours", results["grnn"]), ("1D-LSTM", results["lstm"]), (1, 2, 3, 4),
+                                     paper.get("ours"), paper.get("1D-LSTM")))
+    return _claims_markdown(rows, out_dir, name)

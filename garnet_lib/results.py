@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Callable
 
 #: The tables the claims read, by file stem under ``figures/``, and the notebook that writes each.
-TABLE_SOURCES = {"table1": "03_recurrent_training", "table2": "rooms (not built yet)",
+TABLE_SOURCES = {"table1": "03_recurrent_training", "table2": "07_room_scenes",
                  "table3": "05_policy_learning", "table3_claims": "05_policy_learning",
                  "table4": "04_segmentation_clustering",
                  "table5": "06_noise_ablations"}

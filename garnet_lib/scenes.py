@@ -43,10 +43,23 @@ class SceneObject:
 
 @dataclass
 class Scene:
+    """Objects (the ground truth) and what is rendered around them but is not ground truth.
+
+    ``table``, ``surroundings`` (e.g. a room's floor) and ``walls`` are rendered with instance id 0
+    (background, mask 0) and never voxelized. ``walls`` are one-sided: each is seen only from the
+    side its face normals point to (a room seen from outside through its walls, as a cutaway), see
+    :func:`garnet_lib.render.render_views`. ``n_of_interest``: the first objects whose categories
+    are the recognition targets (``None``: all of them; a room has one object of interest, the
+    rest is clutter).
+    """
+
     kind: str
     objects: list[SceneObject]
     table: Part | None = None
     params: dict = field(default_factory=dict)
+    surroundings: list[Part] = field(default_factory=list)
+    walls: list[Part] = field(default_factory=list)
+    n_of_interest: int | None = None
 
     @property
     def n_objects(self) -> int:
@@ -55,6 +68,11 @@ class Scene:
     @property
     def categories(self) -> list[str]:
         return [o.category for o in self.objects]
+
+    @property
+    def categories_of_interest(self) -> list[str]:
+        """The categories of the objects of interest (the first ``n_of_interest`` objects)."""
+        return self.categories[: self.n_of_interest]
 
     def bounds(self) -> np.ndarray:
         """(2, 3) min/max over the objects (the table excluded)."""
@@ -66,7 +84,7 @@ def _rot_z(deg: float) -> np.ndarray:
     return trimesh.transformations.rotation_matrix(np.deg2rad(deg), [0, 0, 1])
 
 
-def _place(shape: Shape, size: float, yaw_deg: float, xy: np.ndarray, bottom_z: float) -> Shape:
+def place(shape: Shape, size: float, yaw_deg: float, xy: np.ndarray, bottom_z: float) -> Shape:
     """Scale a unit-cube shape to ``size``, rotate about Z, put its AABB bottom at ``bottom_z``."""
     T = _rot_z(yaw_deg) @ np.diag([size, size, size, 1.0])
     s = shape.transformed(T)
@@ -122,7 +140,7 @@ def make_scene(kind: str, rng: np.random.Generator, extent: float = 1.0, categor
         yaw = float(rng.uniform(0, 360))
         h = shape.bounds()[1, 2] - shape.bounds()[0, 2]
         bottom = -h * size / 2.0
-        objects = [SceneObject(_place(shape, size, yaw, np.zeros(2), bottom), cat, 1)]
+        objects = [SceneObject(place(shape, size, yaw, np.zeros(2), bottom), cat, 1)]
         params = {"size": size, "yaw": yaw}
         table_z = bottom
     else:
@@ -136,7 +154,7 @@ def make_scene(kind: str, rng: np.random.Generator, extent: float = 1.0, categor
         sizes = [base * float(rng.uniform(0.92, 1.08)) for _ in picks]  # similar sizes
         yaws = [float(rng.uniform(0, 360)) for _ in picks]
         while True:  # push the pair apart along the line until their footprints do not overlap
-            objects = [SceneObject(_place(shapes[i], sizes[i], yaws[i], dists[i] * u * (1 if i == 0 else -1), table_z),
+            objects = [SceneObject(place(shapes[i], sizes[i], yaws[i], dists[i] * u * (1 if i == 0 else -1), table_z),
                                    picks[i], i + 1) for i in range(2)]
             b0, b1 = objects[0].shape.bounds(), objects[1].shape.bounds()
             gap = np.maximum(b0[0, :2] - b1[1, :2], b1[0, :2] - b0[1, :2]).max()

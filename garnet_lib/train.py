@@ -59,7 +59,7 @@ import torch.nn as nn
 from .checkpoints import (DATA_SEED, DEFAULT_WALKS_PER_SCENE, CheckpointMismatchError, apply_init,  # noqa: F401
                           checkpoint_dir, data_id_of, load_checkpoint, load_init, parameter_digest,
                           resolve_profile, run_config, run_hash, save_checkpoint, set_rng_state, unwrap)
-from .config import ENVIRONMENTS, Profile
+from .config import ALL_ENVIRONMENTS, Profile
 from .data import ViewSequenceDataset, collate, get_split
 from .models import MODEL_NAMES, PRETRAIN_NAMES, SEGMENTATION_NAMES, target_for
 from .models.losses import occupancy_loss
@@ -247,8 +247,8 @@ def check_train_args(name, env: str, seed, iterations, walks_per_scene, checkpoi
     if model_fn is None and name not in MODEL_NAMES + SEGMENTATION_NAMES + PRETRAIN_NAMES:
         raise ValueError(f"unknown model {name!r}; allowed: {', '.join(MODEL_NAMES + SEGMENTATION_NAMES + PRETRAIN_NAMES)} "
                          f"(or pass model_fn to train a model of your own)")
-    if env not in ENVIRONMENTS:
-        raise ValueError(f"unknown environment {env!r}; allowed: {', '.join(ENVIRONMENTS)}")
+    if env not in ALL_ENVIRONMENTS:
+        raise ValueError(f"unknown environment {env!r}; allowed: {', '.join(ALL_ENVIRONMENTS)}")
     _check_int(seed, "seed", 0)
     _check_int(iterations, "iterations", 0, allow_none=True)
     _check_int(walks_per_scene, "walks_per_scene", 1)
@@ -500,7 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = argparse.ArgumentParser(prog="python -m garnet_lib.train", description=__doc__.split("\n")[0])
     ap.add_argument("--model", required=True, choices=MODEL_NAMES + SEGMENTATION_NAMES + PRETRAIN_NAMES)
-    ap.add_argument("--env", default="single", choices=list(ENVIRONMENTS))
+    ap.add_argument("--env", default="single", choices=list(ALL_ENVIRONMENTS))
     ap.add_argument("--profile", default=None, choices=list(PROFILES),
                     help="default $GARNET_PROFILE or cpu")
     ap.add_argument("--seed", type=_non_negative_int, default=0)

@@ -333,6 +333,26 @@ def visibility_figure(vis: dict):
     return fig
 
 
+def occlusion_figure(study: dict, sphere: ViewSphere, threshold: float = 20.0):
+    """How much the clutter hides a room's object of interest (``study`` as
+    :func:`garnet_lib.rooms.occlusion_study` returns): the histogram over (room, view) pairs, and the
+    mean hidden share per view of the sphere (3 elevations x 18 azimuths)."""
+    plt = _plt()
+    hidden = 100 * (study["visible_alone"] - study["visible"])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.2), gridspec_kw={"width_ratios": [1, 1.4]})
+    axes[0].hist(hidden.ravel(), bins=25)
+    axes[0].axvline(threshold, color="k", ls="--", lw=0.8)
+    axes[0].set(xlabel="% of the object of interest's surface hidden by the clutter", ylabel="(room, view) pairs",
+                title="rooms: occlusion by clutter")
+    per_view = hidden.mean(0).reshape(sphere.n_elev, sphere.n_azim)
+    im = axes[1].imshow(per_view, aspect="auto", cmap="viridis", origin="lower")
+    axes[1].set(xlabel="azimuth index", ylabel="elevation", yticks=range(sphere.n_elev),
+                yticklabels=[f"{e:g}°" for e in sphere.elevations], title="mean % hidden, per view")
+    fig.colorbar(im, ax=axes[1], fraction=0.04)
+    fig.tight_layout()
+    return fig
+
+
 # ---------------------------------------------------------------------------------------------
 # Learnt depth (notebook 03)
 # ---------------------------------------------------------------------------------------------

@@ -335,7 +335,7 @@ def test_depthnet_pretraining_learns_and_initializes_learnt_depth(arrays):
     (["--model", "grnn", "--lr", "abc"], "--lr: expected a positive number"),
     (["--model", "grnn", "--lr", "-1"], "--lr: expected a positive finite number"),
     (["--model", "nope"], "--model: invalid choice"),
-    (["--model", "grnn", "--env", "rooms"], "--env: invalid choice"),
+    (["--model", "grnn", "--env", "room"], "--env: invalid choice"),
     (["--model", "grnn", "--seed", "-1"], "--seed: expected an integer >= 0"),
     (["--model", "grnn", "--pose-noise", "-5"], "--pose-noise: expected a finite number >= 0"),
     (["--model", "grnn", "--pose-noise", "5", "--pose-noise-mode", "drift"], "--pose-noise-mode: invalid choice"),
