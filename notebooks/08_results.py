@@ -16,9 +16,9 @@
 # ---
 
 # %% [markdown] tags=[]
-# # 07 · Results at a glance: every table, the paper's claims, what it cost
+# # 08 · Results at a glance: every table, the paper's claims, what it cost
 #
-# This notebook trains nothing. It reads back the tables that notebooks 03-06 wrote under `figures/`,
+# This notebook trains nothing. It reads back the tables that notebooks 03-07 wrote under `figures/`,
 # each with our numbers, their 95% bootstrap intervals over test scenes and the paper's numbers. It
 # then checks the claims of the paper's text on them (`garnet_lib.results`) and lists what every
 # notebook's run cost. Every verdict is computed from the tables, so rerunning a notebook updates it.
@@ -41,12 +41,14 @@ from garnet_lib.utils import figures_dir
 # %% tags=["parameters"]
 PROFILE = os.environ.get("GARNET_PROFILE", "cpu")  # the profile whose run costs are listed
 TABLES = ["table1", "table2", "table3", "table4", "table5"]  # the paper's tables, in its order
-KEY_FIGURES = ["03_iou_per_view.png", "05_iou_curves.png", "04_table4.png", "06_sigma_curves.png"]
+KEY_FIGURES = ["03_iou_per_view.png", "07_iou_per_view.png", "05_iou_curves.png", "04_table4.png",
+               "06_sigma_curves.png"]
 NOTEBOOK_ORDER = ["01_data_rendering", "02_unprojection_walkthrough", "03_recurrent_training",
-                  "04_segmentation_clustering", "05_policy_learning", "06_noise_ablations", "07_results"]
+                  "04_segmentation_clustering", "05_policy_learning", "06_noise_ablations", "07_room_scenes",
+                  "08_results"]
 
 # %% tags=[]
-cost = reports.RunCost("07_results", PROFILE)
+cost = reports.RunCost("08_results", PROFILE)
 tables = results.load_tables(figures_dir())
 print(f"tables found in {figures_dir().name}/: {', '.join(tables) or 'none'}")
 for name in TABLES:
@@ -62,7 +64,8 @@ display(Markdown(results.claims_table(tables, out_dir=figures_dir())))
 # %% [markdown] tags=[]
 # **What the claims table says, in the committed cpu run.**
 # - **Holds.** Ours beats the 1D-LSTM on two-object scenes by 0.32-0.40 at every view. Learnt depth stays
-#   below true depth and above LSM at every view.
+#   below true depth and above LSM at every view. On the room sub-scenes (notebook 07's procedural
+#   stand-in for SUNCG), ours beats the 1D-LSTM by 0.31-0.39 at every view.
 # - **Reversed.** On the first view of single objects, LSM is 0.28 *below* ours, not above; from view 2 on,
 #   ours leads as the paper says. Our active policy never overtakes 1-step greedy by view 4 (greedy
 #   stays 0.02-0.03 IoU ahead).
@@ -72,11 +75,11 @@ display(Markdown(results.claims_table(tables, out_dir=figures_dir())))
 #   classification accuracy at +0.03 [+0.02, +0.05] (`table4_claims.md`). Notebook 06's puts the gain
 #   under accumulating noise at +0.040 [+0.027, +0.054]; under independent noise it stays unresolved
 #   (`table5_claims.md`). Table 1's view-to-view growth has no paired test yet.
-# - **Not run.** The room sub-scenes (Table 2) do not exist yet.
 
 # %% [markdown] tags=[]
 # ## The tables, ours beside the paper's
-# Table 1 (notebook 03): IoU after 1-4 views. Table 2 (room sub-scenes) is not built yet. Table 3
+# Table 1 (notebook 03): IoU after 1-4 views. Table 2 (notebook 07): the room sub-scenes, the stand-in
+# for SUNCG (the paper's rows are SUNCG, ours procedural rooms). Table 3
 # (notebook 05): the active policy. Table 4 (notebook 04): segmentation and classification. Table 5
 # (notebook 06): egomotion noise.
 
@@ -88,7 +91,8 @@ for name in TABLES:
 
 # %% [markdown] tags=[]
 # ## Key figures
-# The figures as the notebooks saved them: IoU per view (notebook 03, and the policies of notebook 05),
+# The figures as the notebooks saved them: IoU per view (notebook 03, the rooms of notebook 07, and the
+# policies of notebook 05),
 # Table 4 against the number of views (notebook 04), and IoU against the egomotion noise (notebook 06).
 
 # %% tags=[]
