@@ -65,15 +65,28 @@ def _check(env: str, split: str) -> None:
 
 def make_split_scene(data_cfg: DataConfig, env: str, split: str, index: int, seed: int = 0,
                      room_cfg: RoomConfig | None = None):
-    """Scene ``index`` of ``env``/``split`` (``room_cfg``: the rooms' config, default :class:`RoomConfig`)."""
+    """Scene ``index`` of ``env``/``split`` (``room_cfg``: the rooms' config, default :class:`RoomConfig`).
+
+    Objects are procedural, or models of the local ShapeNetCore that ``$GARNET_SHAPENET`` names
+    (:func:`garnet_lib.shapes.shapenet_source`, split by model so train and test never share one)."""
+    from functools import partial
+
+    from .shapes import make_shape, shapenet_source
+
     rng = scene_rng(seed, env, split, index)
+    source = shapenet_source()
+    shape_fn = make_shape if source is None else partial(_shapenet_make, source, split)
     if env == ROOMS:
         from .rooms import make_room_scene
 
-        return make_room_scene(rng, room_cfg or RoomConfig(), extent=data_cfg.grid_extent)
+        return make_room_scene(rng, room_cfg or RoomConfig(), extent=data_cfg.grid_extent, shape_fn=shape_fn)
     from .scenes import make_scene
 
-    return make_scene(env, rng, extent=data_cfg.grid_extent)
+    return make_scene(env, rng, extent=data_cfg.grid_extent, shape_fn=shape_fn)
+
+
+def _shapenet_make(source, split, category, rng):
+    return source.make(category, rng, split)
 
 
 def generate_scene_record(data_cfg: DataConfig, env: str, split: str, index: int, seed: int = 0,
@@ -120,8 +133,20 @@ GENERATOR_VERSION = 1
 ROOMS_GENERATOR_VERSION = 1
 
 
+def data_source() -> dict:
+    """Where the objects come from, for the cache key: ``{}`` (procedural) or the identity of the
+    local ShapeNetCore that ``$GARNET_SHAPENET`` names (:meth:`garnet_lib.shapes.ShapeNetSource.identity`)."""
+    from .shapes import shapenet_source
+
+    source = shapenet_source()
+    return {} if source is None else source.identity()
+
+
 def dataset_dir(profile_name: str, data_cfg: DataConfig, seed: int, root: Path | None = None) -> Path:
-    key = config_hash(data_cfg, {"seed": seed, "format": FORMAT_VERSION, "generator": GENERATOR_VERSION})
+    """``<cache>/data/<profile>-<hash>``: the hash covers the data config, the seed, the format, the
+    generator's version and, only when ``$GARNET_SHAPENET`` is set, the ShapeNet models used."""
+    key = config_hash(data_cfg, {"seed": seed, "format": FORMAT_VERSION, "generator": GENERATOR_VERSION,
+                                 **data_source()})
     return Path(root or cache_root()) / "data" / f"{profile_name}-{key}"
 
 
@@ -157,6 +182,9 @@ class SplitCache:
     def _expected_manifest_head(self) -> dict:
         head = {"format": FORMAT_VERSION, "env": self.env, "split": self.split, "seed": self.seed,
                 "n_scenes": self.n_scenes, "data_config": asdict(self.data_cfg)}
+        source = data_source()
+        if source:
+            head["source"] = source
         if self.room_cfg is not None:
             head.update(rooms=asdict(self.room_cfg), rooms_generator=ROOMS_GENERATOR_VERSION)
         return head

@@ -145,10 +145,12 @@ def _apart(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
 
 
 def make_room_scene(rng: np.random.Generator, cfg: RoomConfig = RoomConfig(), extent: float = 1.0,
-                    categories=None) -> Scene:
+                    categories=None, shape_fn=make_shape) -> Scene:
     """A random room sub-scene (see the module docstring), deterministic in ``rng``.
 
-    ``categories`` restricts the object of interest's category (default: all seven).
+    ``categories`` restricts the object of interest's category (default: all seven);
+    ``shape_fn(category, rng)`` makes the objects of the seven categories (default procedural; the
+    furniture is always procedural).
     Returns a :class:`garnet_lib.scenes.Scene` of kind ``rooms``: ``objects[0]`` is the object of
     interest (instance 1, ``n_of_interest = 1``), then the clutter; ``surroundings`` the floor;
     ``walls`` 0-2 one-sided quads; ``params`` what was sampled (``n_walls``, ``wall_distances``,
@@ -166,7 +168,7 @@ def make_room_scene(rng: np.random.Generator, cfg: RoomConfig = RoomConfig(), ex
     # the room's frame: the object of interest near the origin, walls along +x and +y
     cat = cats[int(rng.integers(len(cats)))]
     size = float(rng.uniform(*cfg.object_size)) * E
-    shape = make_shape(cat, rng)
+    shape = shape_fn(cat, rng)
     h = float(shape.bounds()[1, 2] - shape.bounds()[0, 2]) * size
     center = rng.uniform(-CENTER_JITTER, CENTER_JITTER, 3) * E
     floor_z = center[2] - h / 2
@@ -184,7 +186,7 @@ def make_room_scene(rng: np.random.Generator, cfg: RoomConfig = RoomConfig(), ex
         kind = CLUTTER_KINDS[int(rng.integers(len(CLUTTER_KINDS)))]
         if kind == "object":
             ccat = CATEGORIES[int(rng.integers(len(CATEGORIES)))]
-            raw = make_shape(ccat, rng)
+            raw = shape_fn(ccat, rng)
         else:
             ccat, raw = kind, {"table": _table_piece, "shelf": _shelf_piece, "box": _box_piece}[kind](rng)
         csize = float(rng.uniform(*cfg.clutter_size)) * E
@@ -208,7 +210,7 @@ def make_room_scene(rng: np.random.Generator, cfg: RoomConfig = RoomConfig(), ex
             ocat = MULTI_CATEGORIES[int(rng.integers(len(MULTI_CATEGORIES)))]
             top = placed.bounds()
             small = min(float(rng.uniform(0.3, 0.5)) * csize, 0.8 * float((top[1, :2] - top[0, :2]).min()))
-            on = place(make_shape(ocat, rng), small, float(rng.uniform(0, 360)), (top[0, :2] + top[1, :2]) / 2,
+            on = place(shape_fn(ocat, rng), small, float(rng.uniform(0, 360)), (top[0, :2] + top[1, :2]) / 2,
                        float(top[1, 2]) + 1e-3)
             pieces.append(SceneObject(on, ocat, len(pieces) + 1))
             kinds.append(ocat)

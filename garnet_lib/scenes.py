@@ -120,10 +120,12 @@ def _fit_to_grid(objects: list[SceneObject], table: Part | None, extent: float) 
 
 
 def make_scene(kind: str, rng: np.random.Generator, extent: float = 1.0, categories=None,
-               with_table: bool = True) -> Scene:
+               with_table: bool = True, shape_fn=make_shape) -> Scene:
     """A random scene of ``kind`` (``single`` or ``multi``), deterministic in ``rng``.
 
-    ``categories`` restricts the categories drawn from (default: the kind's categories).
+    ``categories`` restricts the categories drawn from (default: the kind's categories);
+    ``shape_fn(category, rng) -> Shape`` makes each object (default the procedural
+    :func:`garnet_lib.shapes.make_shape`; e.g. a :class:`garnet_lib.shapes.ShapeNetSource`'s ``make``).
     """
     if kind not in SCENE_KINDS:
         raise ValueError(f"unknown scene kind {kind!r}; allowed kinds: {', '.join(SCENE_KINDS)}")
@@ -135,7 +137,7 @@ def make_scene(kind: str, rng: np.random.Generator, extent: float = 1.0, categor
 
     if kind == "single":
         cat = cats[rng.integers(len(cats))]
-        shape = make_shape(cat, rng)
+        shape = shape_fn(cat, rng)
         size = float(rng.uniform(0.75, 0.9)) * extent
         yaw = float(rng.uniform(0, 360))
         h = shape.bounds()[1, 2] - shape.bounds()[0, 2]
@@ -150,7 +152,7 @@ def make_scene(kind: str, rng: np.random.Generator, extent: float = 1.0, categor
         theta = float(rng.uniform(-90, 90))
         u = np.array([np.cos(np.deg2rad(theta)), np.sin(np.deg2rad(theta))])
         table_z = -0.2 * extent
-        shapes = [make_shape(cat, rng) for cat in picks]
+        shapes = [shape_fn(cat, rng) for cat in picks]
         sizes = [base * float(rng.uniform(0.92, 1.08)) for _ in picks]  # similar sizes
         yaws = [float(rng.uniform(0, 360)) for _ in picks]
         while True:  # push the pair apart along the line until their footprints do not overlap

@@ -32,6 +32,7 @@ partial revolutions and sweeps are built by :func:`_loft`.
 from __future__ import annotations
 
 import copy
+import hashlib
 import os
 from dataclasses import dataclass, field
 
@@ -53,6 +54,8 @@ __all__ = [
     "normalize_to_unit_cube",
     "load_shapenet",
     "list_shapenet",
+    "ShapeNetSource",
+    "shapenet_source",
 ]
 
 SHAPENET_SYNSETS = {
@@ -233,6 +236,82 @@ def load_shapenet(root, synset: str, model_id: str, color=None) -> Shape:
         "watertight": bool(mesh.is_watertight),
     }
     return normalize_to_unit_cube(Shape(category, [Part("model", mesh, rgb)], params))
+
+
+#: The environment variable that points the workbook at a local ShapeNetCore v2 (see
+#: :class:`ShapeNetSource`); unset, every shape is procedural.
+SHAPENET_ENV = "GARNET_SHAPENET"
+#: A model's split is fixed by its id: ``sha256(model_id) % 10`` in ``test`` -> test split, in ``val``
+#: -> val split, any other bucket -> train, so the splits never share a model.
+SHAPENET_BUCKETS = {"test": (0, 1), "val": (2,)}
+#: The palette a ShapeNet model of each category is painted from (its materials are not read).
+SHAPENET_PALETTES = {"chair": "fabric", "car": "car_paint", "airplane": "aircraft", "helmet": "helmet",
+                     "mug": "ceramic", "bowl": "ceramic", "camera": "camera"}
+
+
+class ShapeNetSource:
+    """The models of a local ShapeNetCore v2 as a drop-in for :func:`make_shape` in scene generation.
+
+    ``root`` holds ``<synset>/<model_id>/models/model_normalized.obj`` (:data:`SHAPENET_LAYOUT`).
+    :meth:`make` draws a model of a category for a split with the scene's generator, loads it in our
+    frame normalized to the unit cube (:func:`load_shapenet`) and paints it one color of the
+    category's palette. Models are split by id (:data:`SHAPENET_BUCKETS`), so train, val and test
+    scenes never share a model. :meth:`identity` (a digest of the model ids found per category) names
+    the data cache, so ShapeNet data never reuses the procedural cache or its checkpoints.
+    ShapeNet meshes are often not watertight: the voxelizer then takes a majority vote of several rays
+    (:mod:`garnet_lib.voxels`).
+    """
+
+    def __init__(self, root):
+        self.root = os.fspath(root)
+        if not os.path.isdir(self.root):
+            raise FileNotFoundError(f"{SHAPENET_ENV}={self.root!r} is not a folder; expected a ShapeNetCore v2 root "
+                                    f"laid out as {SHAPENET_LAYOUT}")
+        self._ids: dict = {}
+
+    def model_ids(self, category: str, split: str | None = None) -> list[str]:
+        """Sorted model ids of ``category`` (all, or those of ``split``: train, val or test)."""
+        if category not in self._ids:
+            try:
+                self._ids[category] = list_shapenet(self.root, category)
+            except FileNotFoundError:
+                self._ids[category] = []
+        ids = self._ids[category]
+        if split is None:
+            return list(ids)
+        if split not in ("train", "val", "test"):
+            raise ValueError(f"unknown split {split!r}; allowed: train, val, test")
+        held = {b for v in SHAPENET_BUCKETS.values() for b in v}
+
+        def bucket(m):
+            return int(hashlib.sha256(m.encode()).hexdigest(), 16) % 10
+
+        if split == "train":
+            return [m for m in ids if bucket(m) not in held]
+        return [m for m in ids if bucket(m) in SHAPENET_BUCKETS[split]]
+
+    def make(self, category: str, rng: np.random.Generator, split: str = "train") -> Shape:
+        """One model of ``category`` for ``split``, drawn with ``rng``; a clear error when there is none."""
+        ids = self.model_ids(category, split)
+        if not ids:
+            raise FileNotFoundError(
+                f"no ShapeNet {category!r} model for the {split!r} split under {self.root!r} "
+                f"({len(self.model_ids(category))} models of the synset {SHAPENET_SYNSETS[category]} in all; "
+                f"a model's split is sha256(model_id) % 10 in {SHAPENET_BUCKETS}, the rest trains)")
+        model = ids[int(rng.integers(len(ids)))]
+        return load_shapenet(self.root, category, model, color=_color(rng, SHAPENET_PALETTES[category]))
+
+    def identity(self) -> dict:
+        """What names the data cache: a digest of the model ids per category (not the folder's path)."""
+        listing = {c: self.model_ids(c) for c in CATEGORIES}
+        digest = hashlib.sha256(repr(sorted(listing.items())).encode()).hexdigest()[:16]
+        return {"shapenet": digest, "models": {c: len(v) for c, v in listing.items()}}
+
+
+def shapenet_source() -> "ShapeNetSource | None":
+    """The :class:`ShapeNetSource` of ``$GARNET_SHAPENET``, or ``None`` (procedural shapes) when unset."""
+    root = os.environ.get(SHAPENET_ENV)
+    return ShapeNetSource(root) if root else None
 
 
 def _read_obj_mesh(path: str) -> trimesh.Trimesh:

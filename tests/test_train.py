@@ -375,7 +375,7 @@ def test_cli_bad_argument_exit_status_in_a_real_process(tmp_path):
     ({"iterations": -5}, "iterations must be an integer >= 0"),
     ({"iterations": 2.5}, "iterations must be an integer"),
     ({"seed": -1}, "seed must be an integer >= 0"),
-    ({"env": "rooms"}, "unknown environment 'rooms'"),
+    ({"env": "room"}, "unknown environment 'room'"),
     ({"walks_per_scene": 0}, "walks_per_scene must be an integer >= 1"),
     ({"checkpoint_every": 0}, "checkpoint_every must be an integer >= 1"),
     ({"overrides": {"train": {"batch_size": 0}}}, "train.batch_size must be an integer >= 1"),
