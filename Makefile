@@ -41,15 +41,17 @@ sync: env
 	$(VENV)/bin/jupytext --sync $(NOTEBOOKS)
 
 # The cpu profile executes the committed notebooks in place (outputs are the latest run);
-# any other profile writes executed copies to build/<profile>/ (git-ignored). The profile reaches
+# any other profile writes executed copies to build/<profile>/ (git-ignored), and its figures, tables
+# and run costs to build/<profile>/figures/ (GARNET_FIGURES), so figures/ keeps the cpu run's. The profile reaches
 # the notebooks through GARNET_PROFILE, not `papermill -p`: an injected-parameters cell would be
 # committed and would then override the smoke profile of the nbval tests. Figures are saved under
 # figures/ and shown inline (garnet_lib.viz.save); Agg keeps the saved files byte-stable.
 reproduce: env sync
 	@for nb in $(NOTEBOOKS); do \
-		if [ "$(PROFILE)" = cpu ]; then out=$$nb; else mkdir -p build/$(PROFILE); out=build/$(PROFILE)/$$(basename $$nb); fi; \
+		if [ "$(PROFILE)" = cpu ]; then out=$$nb; figs=$(CURDIR)/figures; \
+		else mkdir -p build/$(PROFILE); out=build/$(PROFILE)/$$(basename $$nb); figs=$(CURDIR)/build/$(PROFILE)/figures; fi; \
 		echo "== $$nb ($(PROFILE)) -> $$out"; \
-		GARNET_PROFILE=$(PROFILE) MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $$nb $$out; \
+		GARNET_PROFILE=$(PROFILE) GARNET_FIGURES=$$figs MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $$nb $$out; \
 		if [ "$$out" = "$$nb" ]; then $(VENV)/bin/jupytext --sync $$nb >/dev/null; fi; \
 	done
 
