@@ -247,23 +247,30 @@ class SplitCache:
         return self
 
     def load(self, workers: int = 2, progress: bool = True) -> dict:
-        """All arrays of the split, concatenated over shards; a corrupted shard triggers regeneration."""
+        """All arrays of the split, concatenated over shards; a corrupted shard triggers regeneration.
+
+        Each shard is checked against its digest and copied into arrays allocated once for the whole
+        split, then dropped, so loading needs the split's memory plus one shard's (not twice the split's)."""
         for attempt in range(2):
             self.ensure(workers=workers, progress=progress)
             man = json.loads(self.manifest_path.read_text())
-            parts, ok = [], True
+            out, ok, n = None, True, sum(sh["count"] for sh in man["shards"])
             for sh in man["shards"]:
                 try:
                     arrays, digest = _load_shard(self.path / sh["file"])
                 except Exception:
                     ok = False
                     break
-                if digest != sh["digest"]:
+                if digest != sh["digest"] or len(next(iter(arrays.values()))) != sh["count"]:
                     ok = False
                     break
-                parts.append(arrays)
-            if ok:
-                return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+                if out is None:
+                    out = {k: np.empty((n,) + v.shape[1:], dtype=v.dtype) for k, v in arrays.items()}
+                for k, v in arrays.items():
+                    out[k][sh["first"]: sh["first"] + sh["count"]] = v
+                del arrays
+            if ok and out is not None:
+                return out
             self.manifest_path.unlink(missing_ok=True)  # corrupted: regenerate once
         raise RuntimeError(f"cache at {self.path} could not be regenerated into a valid state")
 

@@ -770,16 +770,21 @@ def reconstruction_model(profile, env_name: str) -> tuple[torch.nn.Module, str]:
     return model.eval(), reconstruction_id(hist)
 
 
-def make_envs(profile, model, env_name: str, amp: str = "auto") -> dict:
-    """``{"train", "val", "test"}`` :class:`ActiveEnv` of ``env_name``'s three splits (the cached
-    data of the profile; the test split is :func:`garnet_lib.experiments.test_dataset`'s)."""
+def make_envs(profile, model, env_name: str, amp: str = "auto", splits=("train", "val", "test")) -> dict:
+    """``{split: ActiveEnv}`` for the ``splits`` of ``env_name`` (the cached data of the profile;
+    the test split is :func:`garnet_lib.experiments.test_dataset`'s, the val split
+    :func:`garnet_lib.experiments.val_dataset`'s). Each split's arrays stay in memory while its
+    environment lives (a cpu training split is about 1-1.5 GB): ask only for the splits needed now."""
     from .data import get_split
     from .experiments import test_dataset, val_dataset
 
-    train = ViewSequenceDataset(get_split(profile, env_name, "train").load(progress=False), profile.data)
+    bad = [x for x in splits if x not in ("train", "val", "test")]
+    if bad or not splits:
+        raise ValueError(f"make_envs: splits must be some of train, val, test; got {splits!r}")
     thr = profile.train.iou_threshold
-    return {"train": ActiveEnv(model, train, thr, amp), "val": ActiveEnv(model, val_dataset(profile, env_name), thr, amp),
-            "test": ActiveEnv(model, test_dataset(profile, env_name), thr, amp)}
+    build = {"train": lambda: ViewSequenceDataset(get_split(profile, env_name, "train").load(progress=False), profile.data),
+             "val": lambda: val_dataset(profile, env_name), "test": lambda: test_dataset(profile, env_name)}
+    return {x: ActiveEnv(model, build[x](), thr, amp) for x in splits}
 
 
 def train_policies(env: ActiveEnv, profile, env_name: str, seeds, recon_id: str, cfg: PolicyConfig,

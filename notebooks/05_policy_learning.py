@@ -67,7 +67,7 @@ import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import policy, reports, viz
+from garnet_lib import data, policy, reports, viz
 from garnet_lib.config import get_profile
 from garnet_lib.utils import figures_dir, seed_everything
 
@@ -114,9 +114,9 @@ print(f"test: {budget['test_scenes']} scenes x {budget['first_views']} first vie
 
 # %% tags=[]
 recon = {env: policy.reconstruction_model(profile, env) for env in ENVS}
-envs = {env: policy.make_envs(profile, recon[env][0], env) for env in ENVS}
+envs = {env: policy.make_envs(profile, recon[env][0], env, splits=("val", "test")) for env in ENVS}
 for env in ENVS:
-    print(f"{env}: grnn {recon[env][1]}; scenes train {envs[env]['train'].dataset.n_scenes}, "
+    print(f"{env}: grnn {recon[env][1]}; scenes train {data.get_split(profile, env, 'train').n_scenes}, "
           f"val {envs[env]['val'].dataset.n_scenes}, test {envs[env]['test'].dataset.n_scenes}")
 
 # %% [markdown] tags=[]
@@ -127,8 +127,11 @@ for env in ENVS:
 # leaves no file under the real name.
 
 # %% tags=[]
-policies = {env: policy.train_policies(envs[env]["train"], profile, env, POLICY_SEEDS, recon[env][1], cfg)
-            for env in ENVS}
+policies = {}
+for env in ENVS:  # one environment's training scenes in memory at a time
+    train_env = policy.make_envs(profile, recon[env][0], env, splits=("train",))["train"]
+    policies[env] = policy.train_policies(train_env, profile, env, POLICY_SEEDS, recon[env][1], cfg)
+    del train_env
 for env in ENVS:
     for s, (_, h) in policies[env].items():
         print(f"{env} seed {s}: {h['episodes'][-1]} episodes, {'reused' if h['meta']['reused'] else 'trained'} "

@@ -280,3 +280,16 @@ def test_bad_inputs_raise_clear_errors(env):
         P.search_tree(env, 0, 3).lookup([1, 1, 1])
     with pytest.raises(ValueError, match="seed"):
         P.train_policy(env, PROFILE, "multi", -1, "r@0", save=False, progress=False)
+
+
+def test_make_envs_builds_only_the_splits_asked_for(cache):
+    from garnet_lib.config import get_profile
+    from garnet_lib.policy import make_envs
+
+    smoke = get_profile("smoke")
+    with pytest.raises(ValueError, match="splits must be some of"):
+        make_envs(smoke, None, "multi", splits=("nope",))
+    from garnet_lib.models import build_model
+
+    envs = make_envs(smoke, build_model("grnn", smoke).eval(), "multi", splits=("val",))
+    assert set(envs) == {"val"} and envs["val"].dataset.n_scenes == smoke.data.n_val["multi"]
