@@ -14,6 +14,16 @@ with ``state_dtype="float32"`` (the blend ``u h + (1 - u) c`` is then evaluated 
 compute dtype with ``state_dtype="compute"`` (what the models use: measured at 32^3, the state then
 differs from an fp32 run by <= 0.003 after 8 views instead of 0.002, the logits no more than with an
 fp32 state, and a training step is ~12% faster because no dtype conversions are needed).
+
+Speed (``ConvGRU3d(elementwise="fused")``, the default; the same parameters and equations): the
+element-wise part of a step runs in two hand-written autograd functions (:class:`_GateReset`,
+:class:`_TanhBlend`) whose tensors are all densely laid out (a channel slice of a channels_last_3d
+tensor is strided, and bf16 ``sigmoid``/``lerp`` on such slices are several times slower than on
+dense tensors), ``tanh`` is evaluated through float32 (bitwise the same bf16 result, faster than
+the bf16 kernel here), and the first view of a sequence, whose state is zero, convolves ``x``
+alone with the input slices of the weights (the state's half of both convolutions is zero, and
+the reset gate multiplies a zero state). ``elementwise="autograd"`` keeps the straightforward
+formulation (autograd through plain torch ops) as the reference.
 """
 from __future__ import annotations
 
@@ -23,13 +33,133 @@ import torch.nn.functional as F
 
 MEMORIES = ("gru", "mean", "max")
 GRU_NORMS = ("layer", "group", "none")
+GRU_ELEMENTWISE = ("fused", "autograd")
+
+
+def _format_of(x: torch.Tensor):
+    """``x``'s memory format: ``torch.channels_last_3d`` or ``torch.contiguous_format``."""
+    channels_last = x.dim() == 5 and x.shape[1] > 1 and x.stride(1) == 1
+    return torch.channels_last_3d if channels_last else torch.contiguous_format
 
 
 def _like(x: torch.Tensor, shape, fill: float = 0.0) -> torch.Tensor:
     """A float32 tensor of ``shape`` on ``x``'s device, in ``x``'s memory format (channels_last_3d too)."""
-    channels_last = x.dim() == 5 and x.shape[1] > 1 and x.stride(1) == 1
-    fmt = torch.channels_last_3d if channels_last else torch.contiguous_format
-    return torch.full(shape, fill, dtype=torch.float32, device=x.device).contiguous(memory_format=fmt)
+    return torch.full(shape, fill, dtype=torch.float32, device=x.device).contiguous(memory_format=_format_of(x))
+
+
+def _sigmoid_backward(grad: torch.Tensor, y: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """``grad * y * (1 - y)`` (``y = sigmoid(x)``), into ``out`` (which may be a strided view) if given."""
+    if out is None:
+        return torch.ops.aten.sigmoid_backward(grad, y)
+    return torch.ops.aten.sigmoid_backward.grad_input(grad, y, grad_input=out)
+
+
+def _tanh(a: torch.Tensor) -> torch.Tensor:
+    """``tanh(a)`` in ``a``'s dtype. A bf16 input is evaluated in float32 and rounded once, which
+    is what the bf16 kernel computes (bitwise equal, checked in tests/test_models.py) but ~2x faster
+    on this CPU (measured: 1.0 against 2.3 ms for (4, 16, 32^3))."""
+    if a.dtype in (torch.bfloat16, torch.float16):
+        return torch.tanh(a.float()).to(a.dtype)
+    return torch.tanh(a)
+
+
+class _CatChannels(torch.autograd.Function):
+    """``torch.cat([a, b], dim=1)`` whose backward hands back *dense* gradients (laid out like the
+    inputs) instead of channel slices of the output's: bf16 additions that accumulate a strided
+    slice run ~8x slower on this CPU than dense ones (measured: 3.8 against 0.47 ms at
+    (4, 16, 32^3)), and the GRU's inputs receive several gradients (``x`` two, ``h`` three)."""
+
+    @staticmethod
+    def forward(ctx, a, b):
+        ctx.split = a.shape[1]
+        return torch.cat([a, b], dim=1)
+
+    @staticmethod
+    def backward(ctx, g):
+        fmt = _format_of(g)
+        return g[:, :ctx.split].contiguous(memory_format=fmt), g[:, ctx.split:].contiguous(memory_format=fmt)
+
+
+class _SplitChannels(torch.autograd.Function):
+    """``t (B, C, ...) -> (t[:, :k], t[:, k:])`` as dense tensors laid out like ``t`` (the inverse of
+    :class:`_CatChannels`; its backward is one ``cat``)."""
+
+    @staticmethod
+    def forward(ctx, t, k: int):
+        fmt = _format_of(t)
+        return t[:, :k].contiguous(memory_format=fmt), t[:, k:].contiguous(memory_format=fmt)
+
+    @staticmethod
+    def backward(ctx, ga, gb):
+        return torch.cat([ga, gb], dim=1), None
+
+
+class _GateReset(torch.autograd.Function):
+    """``g (B, 2 hidden, ...)`` gate pre-activations, ``h (B, hidden, ...)`` the state in the
+    input's dtype -> ``(u, q)``: the update gate ``u = sigmoid(g[:, :hidden])`` in ``g``'s dtype as a
+    dense tensor laid out like ``h``, and the reset state ``q = sigmoid(g[:, hidden:]) * h`` (type
+    promotion: float32 for a float32 ``h``).
+
+    One dense ``sigmoid`` over ``g``, both gates copied to dense tensors; the backward writes the
+    two halves of ``dg`` in place."""
+
+    @staticmethod
+    def forward(ctx, g, h):
+        C = h.shape[1]
+        s = torch.sigmoid(g)
+        u = torch.empty_like(h, dtype=s.dtype).copy_(s[:, :C])
+        r = torch.empty_like(h, dtype=s.dtype).copy_(s[:, C:])
+        ctx.save_for_backward(u, r, h)
+        return u, r * h
+
+    @staticmethod
+    def backward(ctx, du, dq):
+        u, r, h = ctx.saved_tensors
+        C = h.shape[1]
+        dg = torch.empty((h.shape[0], 2 * C) + tuple(h.shape[2:]), dtype=u.dtype, device=u.device,
+                         memory_format=_format_of(h))
+        _sigmoid_backward(du.to(u.dtype), u, out=dg[:, :C])
+        _sigmoid_backward((dq * h).to(u.dtype), r, out=dg[:, C:])
+        return dg, (dq * r).to(h.dtype)
+
+
+class _TanhBlend(torch.autograd.Function):
+    """``(a, h, u) -> u h + (1 - u) tanh(a)``: the candidate and the new state, as
+    :meth:`ConvGRU3d._blend` computes it.
+
+    ``h=None`` is the zero state. ``float32_blend=False``: one ``lerp`` in ``a``'s dtype (``h``
+    and ``u`` in that dtype too; ``state_dtype="compute"``, or everything float32);
+    ``float32_blend=True``: ``c + u (h - c)`` in float32 for a float32 ``h`` and a bf16 ``a``
+    (``state_dtype="float32"`` under autocast).
+    """
+
+    @staticmethod
+    def forward(ctx, a, h, u, float32_blend: bool):
+        c = _tanh(a)
+        if float32_blend:  # type promotion with the float32 (zero) state, as ConvGRU3d._blend
+            cf = c.to(torch.promote_types(c.dtype, torch.float32))
+            out = cf - u.to(cf.dtype) * cf if h is None else cf + u * (h - cf)
+        else:
+            out = torch.lerp(c, torch.zeros((), dtype=c.dtype, device=c.device) if h is None else h, u)
+        ctx.float32_blend, ctx.zero_state = float32_blend, h is None
+        if h is None:
+            ctx.save_for_backward(c, u)
+        else:
+            ctx.save_for_backward(c, u, h)
+        return out
+
+    @staticmethod
+    def backward(ctx, dout):
+        c, u = ctx.saved_tensors[:2]
+        h = None if ctx.zero_state else ctx.saved_tensors[2]
+        dh = dout * u  # the old state's share
+        da = torch.ops.aten.tanh_backward((dout - dh).to(c.dtype), c)  # dout (1 - u) tanh'
+        if ctx.float32_blend:
+            cf = c.to(dout.dtype)
+            du = (dout * (h - cf) if h is not None else -(dout * cf)).to(u.dtype)
+        else:
+            du = (h - c).mul_(dout) if h is not None else (dout * c).neg_()
+        return da, (None if h is None else dh.to(h.dtype)), du, None
 
 
 class ConvGRU3d(nn.Module):
@@ -59,12 +189,21 @@ class ConvGRU3d(nn.Module):
     against 0.302 / 0.295 s per training step, LSM 0.471 / 0.499 against 0.404 / 0.526 (two runs;
     the machine's noise is larger than the difference). Off by default; a model switching to it
     would need a ``version`` bump, since its checkpoints were trained with the concatenated form.
+
+    ``elementwise`` (not a parameter, not in the state dict): ``"fused"`` (default) computes the
+    same equations with the gates' element-wise work in :class:`_GateReset` and
+    :class:`_TanhBlend`, and :meth:`first_step` for the zero initial state (see the module
+    docstring); ``"autograd"`` is the straightforward formulation, the reference the tests and
+    tests/benchmarks/bench_models.py compare it with. ``norm != "none"`` always uses the latter.
     """
 
     def __init__(self, in_ch: int, hidden: int, kernel: int = 3, norm: str = "none", state_dtype: str = "float32",
-                 split_input: bool = False):
+                 split_input: bool = False, elementwise: str = "fused"):
         super().__init__()
         self.split_input = bool(split_input)
+        if elementwise not in GRU_ELEMENTWISE:
+            raise ValueError(f"elementwise must be one of {GRU_ELEMENTWISE}, got {elementwise!r}")
+        self.elementwise = elementwise
         if state_dtype not in ("float32", "compute"):
             raise ValueError(f"state_dtype must be 'float32' or 'compute', got {state_dtype!r}")
         self.state_dtype = state_dtype
@@ -99,9 +238,44 @@ class ConvGRU3d(nn.Module):
         instead of 0.002 after 8 views at 32^3, logits unchanged).
         """
         hx = h.to(x.dtype) if x.dtype != h.dtype else h
+        if self._fused:
+            g = self.gates(_CatChannels.apply(x, hx))
+            u, q = _GateReset.apply(g, hx)
+            a = self.candidate(_CatChannels.apply(x, q.to(x.dtype)))
+            f32 = self._float32_blend(a, h)
+            return _TanhBlend.apply(a, h if f32 else hx.to(a.dtype), u.to(a.dtype), f32)
         u, r = self._gates(self.gates(torch.cat([x, hx], dim=1)))
         c = torch.tanh(self.norm_c(self.candidate(torch.cat([x, (r * hx).to(x.dtype)], dim=1))))
         return self._blend(c, h, hx, u)
+
+    @property
+    def _fused(self) -> bool:
+        return self.elementwise == "fused" and self.norm == "none"
+
+    def _float32_blend(self, a: torch.Tensor, h: torch.Tensor | None) -> bool:
+        """Whether :meth:`_blend` evaluates in float32: a float32 state (``h=None``: the zero
+        state of :meth:`init_state`, float32) and a lower-precision pre-activation ``a``."""
+        h_dtype = torch.float32 if h is None else h.dtype
+        return not (self.state_dtype == "compute" or h_dtype == a.dtype)
+
+    def first_step(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`step` from the zero state (:meth:`init_state`): the new state, float32 by default.
+
+        Fused: with ``h = 0`` the state's input channels of both convolutions and the reset gate
+        (it multiplies ``h``) drop out, so one convolution of ``x`` alone with the input slices of
+        the weights, ``[W_u; W_h][:, :in_ch]`` and biases ``[b_u; b_h]``, gives the update gate's
+        and the candidate's pre-activations: the same terms as the full convolutions, about a
+        third of their multiply-adds.
+        """
+        if not self._fused:
+            return self.step(x, self.init_state(x))
+        C, ci, pad = self.hidden, self.in_ch, self.kernel // 2
+        w = torch.cat([self.gates.weight[:C, :ci], self.candidate.weight[:, :ci]], dim=0)
+        b = torch.cat([self.gates.bias[:C], self.candidate.bias], dim=0)
+        pre = F.conv3d(x, w, b, padding=pad)
+        gu, a = _SplitChannels.apply(pre, C)  # dense halves: element-wise kernels on channel slices are slow
+        u = torch.sigmoid(gu)
+        return _TanhBlend.apply(a, None, u, self._float32_blend(a, None))
 
     def _gates(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Gate pre-activations ``(B, 2 hidden, ...)`` -> ``(u, r)``."""
@@ -120,7 +294,7 @@ class ConvGRU3d(nn.Module):
         return h
 
     def forward(self, x: torch.Tensor, h: torch.Tensor | None = None) -> torch.Tensor:
-        return self.step(x, self.init_state(x) if h is None else h)
+        return self.first_step(x) if h is None else self.step(x, h)
 
     # -- split-input form (see ``split_input``) ----------------------------------------------------
 
@@ -195,10 +369,11 @@ class MaxPoolMemory(_PoolMemory):
 
 
 def build_memory(kind: str, in_ch: int, hidden: int, norm: str = "none", state_dtype: str = "float32",
-                 split_input: bool = False) -> nn.Module:
+                 split_input: bool = False, elementwise: str = "fused") -> nn.Module:
     """``"gru"`` (:class:`ConvGRU3d`), ``"mean"`` or ``"max"``."""
     if kind == "gru":
-        return ConvGRU3d(in_ch, hidden, 3, norm=norm, state_dtype=state_dtype, split_input=split_input)
+        return ConvGRU3d(in_ch, hidden, 3, norm=norm, state_dtype=state_dtype, split_input=split_input,
+                         elementwise=elementwise)
     if kind == "mean":
         return MeanPoolMemory(in_ch, hidden)
     if kind == "max":
@@ -236,10 +411,11 @@ def run_memory_folded(memory: nn.Module, xs: torch.Tensor, batch_size: int, stat
             state = memory.step_terms(gxt, cxt, state)
             outs.append(memory.read(state))
         return torch.cat(outs, dim=0), state
-    if state is None:
-        state = memory.init_state(xs[:B])
     outs = []
-    for xt in xs.split(B, dim=0):  # split (backward: one cat), not T slices (T zero-filled grads)
-        state = memory.step(xt, state)
+    for t, xt in enumerate(xs.split(B, dim=0)):  # split (backward: one cat), not T slices (T zero-filled grads)
+        if state is None and hasattr(memory, "first_step"):
+            state = memory.first_step(xt)
+        else:
+            state = memory.step(xt, memory.init_state(xt) if state is None else state)
         outs.append(memory.read(state))
     return torch.cat(outs, dim=0), state
