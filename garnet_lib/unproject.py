@@ -110,12 +110,19 @@ def _image_stack(rgb, depth, mask, radius):
     return torch.cat([rgb - 0.5, (depth - radius) * mask, mask], dim=1)
 
 
-def _features(samples, Z, valid, radius, grid: Grid, shell_thickness, soft, sharpness):
+#: ``sigmoid(t)`` is exactly 1.0 in float32 for every ``t >= 17``; larger arguments are clamped to
+#: this (same values, same zero gradient) because ``sigmoid`` of arguments near 90, whose
+#: ``exp(-t)`` is subnormal, runs ~6x slower on this CPU (measured: 1.57 against 0.25 ms for
+#: (16, 32^3)), and the shell's arguments reach +-E/(sharpness * voxel) = +-320 at 32^3.
+_SIGMOID_SATURATED = 80.0
+
+
+def _features(samples, Z, valid, radius, grid: Grid, shell_thickness, soft, sharpness, channels_last=False):
     """Build the 7 channels from sampled images and per-voxel camera depth.
 
     samples: (N, 5, S, S, S) sampled [rgb-0.5, (depth-radius)*mask, mask]
     Z: (N, S, S, S) voxel z in the current camera frame; valid: (N, S, S, S) bool in-frustum.
-    Returns (N, 7, S, S, S).
+    Returns (N, 7, S, S, S), in channels_last_3d memory if ``channels_last`` (the same values).
     """
     voxel = grid.voxel
     th = default_thickness(grid) if shell_thickness is None else float(shell_thickness)
@@ -126,12 +133,16 @@ def _features(samples, Z, valid, radius, grid: Grid, shell_thickness, soft, shar
     if soft:
         inv_tau = 1.0 / (sharpness * voxel)
         a = z_rel - d_rel
-        shell = torch.sigmoid(a * inv_tau) * torch.sigmoid((th - a) * inv_tau) * m
+        shell = torch.sigmoid((a * inv_tau).clamp_max_(_SIGMOID_SATURATED)) \
+            * torch.sigmoid(((th - a) * inv_tau).clamp_max_(_SIGMOID_SATURATED)) * m
     else:
         a = z_rel - d_rel
         shell = ((a >= 0) & (a < th) & (m >= 0.5)).to(samples.dtype)  # m = 0 outside the frustum
     gd = z_rel * (2.0 / grid.extent) * valid.to(samples.dtype)
     # samples (hence shell, a multiple of m) are exactly 0 outside the frustum: see camera.project_normalized
+    if channels_last:  # one interleaving copy, straight into the layout the networks read
+        return torch.cat([samples.permute(0, 2, 3, 4, 1), shell[..., None], gd[..., None]], dim=-1) \
+            .permute(0, 4, 1, 2, 3)
     return torch.cat([samples, shell[:, None], gd[:, None]], dim=1)
 
 
@@ -249,20 +260,21 @@ def unproject_to_reference(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.T
     return _fused(rgb, depth, mask, R_rel, sphere, grid, shell_thickness, soft, sharpness)
 
 
-def _fused(rgb, depth, mask, R_rel, sphere: ViewSphere, grid: Grid, shell_thickness, soft, sharpness):
+def _fused(rgb, depth, mask, R_rel, sphere: ViewSphere, grid: Grid, shell_thickness, soft, sharpness,
+           channels_last=False):
     dtype, device = rgb.dtype, rgb.device
     radius = sphere.radius
     p = grid_points(grid, dtype, device)
     X = torch.einsum("bij,kyxj->bkyxi", R_rel.to(dtype), p)
     X = X + torch.tensor([0.0, 0.0, radius], dtype=dtype, device=device)
     samples, valid = _sample_images(_image_stack(rgb, depth, mask, radius), X, sphere.fov_deg)
-    return _features(samples, X[..., 2], valid, radius, grid, shell_thickness, soft, sharpness)
+    return _features(samples, X[..., 2], valid, radius, grid, shell_thickness, soft, sharpness, channels_last)
 
 
 def unproject_sequence(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, angles: torch.Tensor,
                        sphere: ViewSphere, grid: Grid, method: str = "fused",
                        noise: torch.Tensor | None = None, shell_thickness: float | None = None,
-                       soft: bool = True, sharpness: float = 0.1) -> torch.Tensor:
+                       soft: bool = True, sharpness: float = 0.1, folded: bool = False) -> torch.Tensor:
     """Unproject every view of a sequence into the frame of its first view (vectorized over B*T).
 
     Args:
@@ -275,8 +287,11 @@ def unproject_sequence(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tenso
         noise: ``(B, T, 2)`` degrees added to the angles of each view when computing its relative
             pose to the (un-noised) reference -- the pose the observer *believes*
             (see :func:`noise_angles`; its first view has zero noise). None: exact egomotion.
+        folded: return the time-major ``(T*B, 7, S, S, S)`` instead (row ``t*B + b``: view ``t`` of
+            sequence ``b``, the recurrent models' order) in channels_last_3d memory: the same
+            values, written straight into the layout the models' networks read.
     Returns:
-        ``(B, T, 7, S, S, S)``.
+        ``(B, T, 7, S, S, S)`` (or, ``folded``, ``(T*B, 7, S, S, S)``).
     """
     _check(rgb, "rgb", "(B, T, 3, H, W)", 5, {2: 3})
     B, T, _, H, W = rgb.shape
@@ -288,15 +303,20 @@ def unproject_sequence(rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tenso
     angles = angles.to(rgb.dtype)
     cur = angles if noise is None else angles + _noise_checked(noise, B, T).to(angles.dtype)
     ref = angles[:, :1].expand(B, T, 2)
-    R_rel = relative_rotation_torch(ref.reshape(B * T, 2), cur.reshape(B * T, 2)).to(rgb.dtype)
-    flat = lambda x: x.reshape((B * T,) + tuple(x.shape[2:]))  # noqa: E731
+    if folded:  # time-major rows t*B + b
+        flat = lambda x: x.transpose(0, 1).reshape((T * B,) + tuple(x.shape[2:]))  # noqa: E731
+    else:
+        flat = lambda x: x.reshape((B * T,) + tuple(x.shape[2:]))  # noqa: E731
+    R_rel = relative_rotation_torch(flat(ref), flat(cur)).to(rgb.dtype)
     kw = dict(shell_thickness=shell_thickness, soft=soft, sharpness=sharpness)
     if method == "fused":
-        out = _fused(flat(rgb), flat(depth), flat(mask), R_rel, sphere, grid, **kw)
+        out = _fused(flat(rgb), flat(depth), flat(mask), R_rel, sphere, grid, channels_last=folded, **kw)
     else:
         cam = unproject_camera_frame(flat(rgb), flat(depth), flat(mask), sphere, grid, **kw)
         out = rotate_to_reference(cam, R_rel, grid)
-    return out.reshape((B, T) + tuple(out.shape[1:]))
+        if folded:
+            out = out.contiguous(memory_format=torch.channels_last_3d)
+    return out if folded else out.reshape((B, T) + tuple(out.shape[1:]))
 
 
 def views_as_tensors(views: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -45,12 +45,13 @@ def unfold(x: torch.Tensor, B: int) -> torch.Tensor:
 
 def fold_time_major(x: torch.Tensor, channels_last: bool = False) -> torch.Tensor:
     """``(B, T, C, D, H, W) -> (T*B, C, D, H, W)`` (row ``t*B + b``) in one copy, optionally
-    directly into channels_last_3d layout."""
+    directly into channels_last_3d layout (no copy when ``x`` is a view of time-major
+    channels_last_3d memory, as :meth:`GRNN.unproject` returns); otherwise contiguous."""
     B, T, C = x.shape[:3]
     if channels_last and x.dim() == 6:
         y = x.permute(1, 0, 3, 4, 5, 2).reshape((T * B,) + tuple(x.shape[3:]) + (C,))
         return y.permute(0, 4, 1, 2, 3)
-    return x.transpose(0, 1).reshape((T * B,) + tuple(x.shape[2:]))
+    return x.transpose(0, 1).reshape((T * B,) + tuple(x.shape[2:])).contiguous()
 
 
 def unfold_time_major(x: torch.Tensor, B: int) -> torch.Tensor:
@@ -119,12 +120,15 @@ class GRNN(Net):
         return extra["depth_pred"], extra["mask_pred"], extra
 
     def unproject(self, batch: dict, depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """``(B, T, 7, S, S, S)`` float32, computed outside autocast."""
+        """``(B, T, 7, S, S, S)`` float32, computed outside autocast: a view of time-major
+        channels_last_3d memory (``unproject_sequence(..., folded=True)``), which
+        :func:`fold_time_major` turns into the projection's input without a copy."""
         with torch.autocast("cpu", enabled=False), torch.autocast("cuda", enabled=False):
             noise = batch.get("angle_noise")
-            return unproject_sequence(batch["rgb"].float(), depth.float(), mask.float(), batch["angles"].float(),
-                                      self.sphere, self.grid, method=self.unproject_method,
-                                      noise=None if noise is None else noise.float())
+            x = unproject_sequence(batch["rgb"].float(), depth.float(), mask.float(), batch["angles"].float(),
+                                   self.sphere, self.grid, method=self.unproject_method,
+                                   noise=None if noise is None else noise.float(), folded=True)
+            return unfold_time_major(x, depth.shape[0])
 
     def aggregate(self, x: torch.Tensor, state=None):
         """Unprojected ``x (B, T, 7, S^3)`` -> ``(memory reads (T*B, C, S^3) fp32 time-major, final state)``.
