@@ -412,3 +412,106 @@ def test_split_input_gru_equals_concatenated_form(norm, state_dtype):
     gru.split_input = False
     b, _ = run_memory_folded(gru, more, B, ref_state)
     torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------------------------
+# the fused ConvGRU (ConvGRU3d(elementwise="fused"), the default) against the plain formulation
+# ---------------------------------------------------------------------------------------------
+
+def _reference_sequence(gru: ConvGRU3d, xs, B, h0=None):
+    """The equations unrolled with :func:`_reference_gru` (F.conv3d on the module's weights, plain
+    autograd), from zeros or ``h0``: time-major rows like :func:`run_memory_folded`."""
+    h = torch.zeros((B, gru.hidden) + tuple(xs.shape[2:]), dtype=xs.dtype) if h0 is None else h0
+    outs = []
+    for xt in xs.split(B, dim=0):
+        h = _reference_gru(gru, xt, h)
+        outs.append(h)
+    return torch.cat(outs, 0)
+
+
+@pytest.mark.parametrize("state_dtype", ["compute", "float32"])
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("with_state", [False, True])
+def test_fused_gru_matches_equations_and_their_gradients(state_dtype, channels_last, with_state):
+    """Float32: states and every gradient (inputs, initial state, weights, biases) equal those of the
+    equations written out with F.conv3d, to 1e-5; the first view's sliced-weight convolution included."""
+    from garnet_lib.models.memory import run_memory_folded
+
+    torch.manual_seed(0)
+    B, T, ci, C = 2, 3, 5, 6
+    gru = ConvGRU3d(ci, C, 3, state_dtype=state_dtype)
+    fmt = torch.channels_last_3d if channels_last else torch.contiguous_format
+    if channels_last:
+        gru.gates.weight.data = gru.gates.weight.data.contiguous(memory_format=fmt)
+        gru.candidate.weight.data = gru.candidate.weight.data.contiguous(memory_format=fmt)
+    xs = torch.randn(T * B, ci, 6, 7, 8).contiguous(memory_format=fmt).requires_grad_(True)
+    h0 = torch.randn(B, C, 6, 7, 8).contiguous(memory_format=fmt).requires_grad_(True) if with_state else None
+    G = torch.randn(T * B, C, 6, 7, 8)
+    got, state = run_memory_folded(gru, xs, B, h0)
+    inputs = [xs] + ([h0] if with_state else []) + list(gru.parameters())
+    g_got = torch.autograd.grad((got * G).sum(), inputs)
+    want = _reference_sequence(gru, xs, B, h0)
+    g_want = torch.autograd.grad((want * G).sum(), inputs)
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(state, want[-B:], atol=1e-5, rtol=1e-5)
+    for a, b in zip(g_got, g_want):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("state_dtype", ["compute", "float32"])
+def test_fused_gru_bf16_same_states_and_gradients_as_accurate(state_dtype):
+    """bf16 autocast, channels_last_3d: the fused form gives bitwise the states of the plain one
+    (elementwise="autograd"), and gradients as close to float64 as the plain form's (they round
+    differently, so they are not bitwise equal)."""
+    from garnet_lib.models.memory import run_memory_folded
+
+    torch.manual_seed(0)
+    B, T, C = 2, 4, 16
+    cl = torch.channels_last_3d
+    fused = ConvGRU3d(C, C, 3, state_dtype=state_dtype)
+    plain = ConvGRU3d(C, C, 3, state_dtype=state_dtype, elementwise="autograd")
+    plain.load_state_dict(fused.state_dict())
+    xs = torch.randn(T * B, C, 8, 8, 8).contiguous(memory_format=cl)
+    G = torch.randn(T * B, C, 8, 8, 8)
+
+    def run(gru, dtype, amp):
+        gru = gru.to(dtype)
+        x = xs.to(dtype).requires_grad_(True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            reads, _ = run_memory_folded(gru, x, B)
+        grads = torch.autograd.grad((reads.to(dtype) * G.to(dtype)).sum(), [x] + list(gru.parameters()))
+        gru.float()
+        return reads, [g.double() for g in grads]
+
+    exact = run(plain, torch.float64, False)[1]
+    r_fused, g_fused = run(fused, torch.float32, True)
+    r_plain, g_plain = run(plain, torch.float32, True)
+    assert r_fused.dtype == r_plain.dtype
+    assert torch.equal(r_fused, r_plain)
+    for gf, gp, ge in zip(g_fused, g_plain, exact):
+        err_fused, err_plain = ((gf - ge).norm() / ge.norm()).item(), ((gp - ge).norm() / ge.norm()).item()
+        assert err_fused < 1.5 * err_plain + 1e-3, (err_fused, err_plain)
+
+
+def test_tanh_through_float32_is_the_bf16_kernel():
+    """_tanh evaluates bf16 through float32: bitwise what torch.tanh gives, for every finite bf16."""
+    from garnet_lib.models.memory import _tanh
+
+    bits = torch.arange(-2 ** 15, 2 ** 15, dtype=torch.int32).to(torch.int16)
+    x = bits.view(torch.bfloat16)
+    x = x[torch.isfinite(x)]
+    assert torch.equal(_tanh(x), torch.tanh(x))
+
+
+def test_fused_grnn_same_logits_as_plain():
+    """A whole GRNN under bf16 autocast + channels_last_3d: the fused GRU and the folded
+    unprojection give the logits of the plain formulation (same parameters)."""
+    torch.manual_seed(0)
+    b = synthetic_batch(SMOKE, B=2, T=3)
+    model = GRNN(SMOKE).to(memory_format=torch.channels_last_3d).eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        fused = model(b)["occupancy_logits"]
+        model.memory.elementwise = "autograd"
+        plain = model(b)["occupancy_logits"]
+    torch.testing.assert_close(fused, plain, atol=1e-6, rtol=0)

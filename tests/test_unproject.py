@@ -338,3 +338,34 @@ def test_rendered_scene_shells_land_on_ground_truth(kind):
     assert shells.sum((1, 2, 3)).min() > 0
     assert frac.min() > 0.9 and frac.mean() > 0.95
     assert cov > 0.8 and cov_d > 0.9
+
+
+@pytest.mark.parametrize("method", ["fused", "two_step"])
+def test_folded_output_is_the_sequence_output_time_major(method):
+    """``folded=True``: the same values as the ``(B, T, ...)`` output, rows ``t*B + b``, laid out
+    channels_last_3d (what GRNN reads without a copy); with egomotion noise too."""
+    B, T, H, S = 2, 3, 16, 8
+    rgb, depth, mask = (t.reshape((B, T) + t.shape[1:]) for t in _random_inputs(B * T, H, 3))
+    g = np.random.default_rng(4)
+    angles = torch.tensor(np.stack([g.uniform(10, 70, (B, T)), g.uniform(0, 360, (B, T))], -1), dtype=torch.float32)
+    noise = noise_angles(5, B, T, 2.0)
+    grid = Grid(S, EXTENT)
+    for nz in (None, noise):
+        seq = unproject_sequence(rgb, depth, mask, angles, SPH, grid, method=method, noise=nz)
+        folded = unproject_sequence(rgb, depth, mask, angles, SPH, grid, method=method, noise=nz, folded=True)
+        assert folded.shape == (T * B, len(CHANNELS), S, S, S)
+        assert folded.is_contiguous(memory_format=torch.channels_last_3d)
+        assert torch.equal(folded.reshape((T, B) + folded.shape[1:]).transpose(0, 1), seq)
+
+
+def test_shell_sigmoid_clamp_changes_nothing():
+    """The shell clamps its sigmoids' arguments at ``_SIGMOID_SATURATED``: float32 sigmoid is
+    exactly 1 there and beyond (so the same values) and its gradient exactly 0 (the same gradients)."""
+    from garnet_lib.unproject import _SIGMOID_SATURATED
+
+    t = torch.cat([torch.linspace(17.0, 200.0, 100001), torch.tensor([_SIGMOID_SATURATED, 1e4, 3e38])])
+    t.requires_grad_(True)
+    y = torch.sigmoid(t)
+    assert (y == 1.0).all()
+    (g,) = torch.autograd.grad(y.sum(), t)
+    assert (g == 0).all()

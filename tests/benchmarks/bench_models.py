@@ -13,18 +13,27 @@ conv3d 32 -> 32 at 32^3, batch 4, in bf16 channels_last_3d (forward only).
 ``--compile-gru`` adds bf16 + CL with the ConvGRU's step compiled by ``torch.compile`` (measured
 here: grnn 0.271 against 0.288 s/it, 3.41x instead of 3.21x of fp32); ``--gru-split`` adds the
 split-input ConvGRU in fp32 and bf16 + CL (no consistent gain here; see ``ConvGRU3d``).
+
+``--reference`` adds bf16 + CL with the straightforward formulation the fused one replaced
+(:func:`use_reference`: ``ConvGRU3d(elementwise="autograd")``, and for GRNN the batch-major
+unprojection followed by the fold copy), timed *alternately* with the default in the same process
+(``--repeats`` pairs), so that the ratio ``reference / fused`` is measured side by side even on a
+machine whose speed drifts. Not covered: the unprojection's sigmoid clamp (``_SIGMOID_SATURATED``).
 """
 from __future__ import annotations
 
 import argparse
+import time
+import types
 
 import numpy as np
 import torch
 import torch.nn as nn
 
 from garnet_lib.config import get_profile
-from garnet_lib.models import MODEL_NAMES, ConvGRU3d, build_model, occupancy_loss, target_for
+from garnet_lib.models import GRNN, MODEL_NAMES, ConvGRU3d, build_model, occupancy_loss, target_for
 from garnet_lib.testing import Timing, synthetic_batch, time_call
+from garnet_lib.unproject import unproject_sequence
 
 
 def conv_flops(model: nn.Module, batch: dict) -> dict:
@@ -48,7 +57,8 @@ def conv_flops(model: nn.Module, batch: dict) -> dict:
     return counts
 
 
-def time_train_step(model, batch, optimized: bool, repeats: int, pos_weight: float = 2.0) -> Timing:
+def train_step_fn(model, batch, optimized: bool, pos_weight: float = 2.0):
+    """One training iteration (forward, occupancy loss, backward, Adam step) as a closure."""
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     target = target_for(model, batch)
 
@@ -60,7 +70,51 @@ def time_train_step(model, batch, optimized: bool, repeats: int, pos_weight: flo
         loss.backward()
         opt.step()
 
+    return step
+
+
+def time_train_step(model, batch, optimized: bool, repeats: int, pos_weight: float = 2.0) -> Timing:
+    step = train_step_fn(model, batch, optimized, pos_weight)
     return time_call(step, repeats=repeats, warmup=1)  # warm-up: oneDNN primitive creation
+
+
+def _reference_unproject(self, batch, depth, mask):
+    """GRNN.unproject before ``folded=True``: batch-major ``(B, T, 7, S^3)`` contiguous, which
+    :func:`garnet_lib.models.grnn.fold_time_major` then copies into time-major channels_last_3d."""
+    with torch.autocast("cpu", enabled=False):
+        noise = batch.get("angle_noise")
+        return unproject_sequence(batch["rgb"].float(), depth.float(), mask.float(), batch["angles"].float(),
+                                  self.sphere, self.grid, method=self.unproject_method,
+                                  noise=None if noise is None else noise.float())
+
+
+def use_reference(model):
+    """Switch ``model`` to the straightforward formulation (same parameters, same values up to
+    bf16 rounding): autograd through plain ops in every ConvGRU3d, GRNN's batch-major unprojection."""
+    for g in model.modules():
+        if isinstance(g, ConvGRU3d):
+            g.elementwise = "autograd"
+    if isinstance(model, GRNN):
+        model.unproject = types.MethodType(_reference_unproject, model)
+    return model
+
+
+def time_alternately(fa, fb, repeats: int) -> tuple[Timing, Timing]:
+    """Median and spread of ``fa`` and ``fb`` timed in alternation (a, b, a, b, ...) after one
+    warm-up call of each: a drift in machine speed then affects both alike."""
+    fa(), fb()
+    ts = ([], [])
+    for _ in range(repeats):
+        for f, out in ((fa, ts[0]), (fb, ts[1])):
+            t0 = time.perf_counter()
+            f()
+            out.append(time.perf_counter() - t0)
+
+    def timing(v):
+        q1, q3 = np.percentile(v, [25, 75])
+        return Timing(float(np.median(v)), float((q3 - q1) / 2), float(min(v)), len(v))
+
+    return timing(ts[0]), timing(ts[1])
 
 
 def peak_conv3d(repeats: int = 5) -> float:
@@ -87,6 +141,9 @@ def main(argv=None) -> None:
     ap.add_argument("--gru-split", action="store_true",
                     help="also time bf16 + CL with the split-input ConvGRU (ConvGRU3d.split_input: the "
                          "views' input convolutions batched, per view only the state's)")
+    ap.add_argument("--reference", action="store_true",
+                    help="also time bf16 + CL with the reference formulation (use_reference), alternating "
+                         "with the default in the same process, and print reference / default")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     profile = get_profile(args.profile)
@@ -101,7 +158,9 @@ def main(argv=None) -> None:
               f"{'conv3d TFLOP/s (bf16)':>23}{'% peak':>8}"
               + (f"{'+compiled GRU s/it':>{w + 4}}{'speedup':>9}" if args.compile_gru else "")
               + (f"{'split GRU fp32':>{w}}{'split GRU bf16+CL':>{w + 3}}{'fp32/split':>11}{'split fp32/bf16':>16}"
-                 if args.gru_split else ""))
+                 if args.gru_split else "")
+              + (f"{'reference bf16+CL':>{w + 2}}{'fused (alt.)':>{w}}{'ref/fused':>10}{'fp32/fused':>11}"
+                 if args.reference else ""))
     print(header)
 
     def sit(t: Timing | None, width: int = w) -> str:  # seconds per iteration, median +- spread
@@ -141,6 +200,14 @@ def main(argv=None) -> None:
                              if grus else None)
             s32, s16 = times
             extra += f"{sit(s32)}{sit(s16, w + 3)}{ratio(t32, s16, 11)}{ratio(s32, s16, 16)}"
+        if args.reference:
+            torch.manual_seed(0)
+            ref = use_reference(build_model(name, profile).to(memory_format=torch.channels_last_3d))
+            torch.manual_seed(0)
+            new = build_model(name, profile).to(memory_format=torch.channels_last_3d)  # not --compile-gru's
+            tr, tf = time_alternately(train_step_fn(ref, batch, True), train_step_fn(new, batch, True), args.repeats)
+            extra += f"{sit(tr, w + 2)}{sit(tf)}{ratio(tr, tf, 10)}{ratio(t32, tf, 11)}"
+            del ref, new
         print(f"{name:<20}{sit(t32)}{sit(t16)}{ratio(t32, t16, 9)}{f3 / 1e9:>17.1f}{rate / 1e12:>23.3f}"
               f"{100 * rate / peak:>7.1f}%" + extra, flush=True)
         del model
