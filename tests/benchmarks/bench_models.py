@@ -8,7 +8,10 @@ one warm-up (:func:`garnet_lib.testing.time_call`); ratios are of medians measur
 
 It also counts the conv3d / conv-transpose3d FLOPs of one iteration with forward hooks (forward
 FLOPs x 3 for forward + backward) and compares the achieved rate with a "peak": a large 3x3x3
-conv3d 32 -> 32 at 32^3, batch 4, in bf16 channels_last_3d (forward only).
+conv3d 32 -> 32 at 32^3, batch 4, in bf16 channels_last_3d (forward only). Only module calls are
+counted: :meth:`ConvGRU3d.first_step`'s convolution (``F.conv3d`` with the weights' input slices)
+is not, so for grnn at the cpu profile the count (113.8 GFLOP) leaves out that convolution's 10.9
+GFLOP, a third of the 32.7 of the first view's two full convolutions it replaced (146.5 before).
 
 ``--compile-gru`` adds bf16 + CL with the ConvGRU's step compiled by ``torch.compile`` (measured
 here: grnn 0.271 against 0.288 s/it, 3.41x instead of 3.21x of fp32); ``--gru-split`` adds the
