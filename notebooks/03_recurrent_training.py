@@ -146,14 +146,23 @@ print("settings used:", train_overrides)
 # learned model also picks up); voxels no view has seen stay occupied.
 
 # %% tags=[]
-runs = {env: experiments.run_reconstruction(profile, env, MODELS + (MULTI_ONLY if env == "multi" else []), seed=SEED,
-                                            iterations=iterations, retrain=RETRAIN, eval_walks=EVAL_WALKS,
-                                            extra_methods={"carving": SpaceCarving(profile.data, carve_behind_table=True)},
-                                            train_overrides=train_overrides, pretrain_depth=pretrain_depth,
-                                            plateau=caps, plateau_chunk=chunks)
-        for env in ENVIRONMENTS}
+runs = {}
+for env in ENVIRONMENTS:
+    run = runs[env] = experiments.run_reconstruction(
+        profile, env, MODELS + (MULTI_ONLY if env == "multi" else []), seed=SEED, iterations=iterations,
+        retrain=RETRAIN, eval_walks=EVAL_WALKS, extra_methods={"carving": SpaceCarving(profile.data, carve_behind_table=True)},
+        train_overrides=train_overrides, pretrain_depth=pretrain_depth, plateau=caps, plateau_chunk=chunks)
+    # the sequences the later figures show; the test set itself (~0.4 GB of arrays) is released before
+    # the next environment trains, except the two-object one, which the learnt-depth section scores
+    test = run["test"]
+    run["n_test"] = len(test)
+    run["examples"] = {"sensitivity": experiments.example_batch(test, range(min(16, len(test)))),
+                       "reconstructions": experiments.example_batch(test, [0, len(test) // 2])}
+    if env != "multi":
+        del run["test"]
+    del test
 for env, run in runs.items():  # training time as recorded step by step in each checkpoint's history
-    print(f"{env}: {len(run['test'])} test sequences; training time (s): "
+    print(f"{env}: {run['n_test']} test sequences; training time (s): "
           + ", ".join(f"{k} {sum(h['seconds']):.0f}" for k, h in run["histories"].items()))
 
 # %% tags=[]
@@ -215,7 +224,7 @@ display(Markdown(reports.table1_claims(results, out_dir=figures_dir())))
 # %% tags=[]
 sens = {}
 for env in ENVIRONMENTS:
-    batch = experiments.example_batch(runs[env]["test"], range(min(16, len(runs[env]["test"]))))
+    batch = runs[env]["examples"]["sensitivity"]
     for name in ("lstm", "grnn", "lsm_depth"):
         if name in runs[env]["models"]:
             sens[env, name] = evaluation.view_sensitivity(runs[env]["models"][name], batch, THRESHOLD, grid=grid)
@@ -259,7 +268,7 @@ for env in ENVIRONMENTS:
 # tenth of a 3D step).
 
 # %% tags=[]
-models_multi, test_multi = runs["multi"]["models"], runs["multi"]["test"]
+models_multi, test_multi = runs["multi"]["models"], runs["multi"].pop("test")  # its last use: released below
 if "grnn_learnt_depth" in models_multi:
     quality = {}
     if "depthnet" in models_multi:
@@ -271,6 +280,7 @@ if "grnn_learnt_depth" in models_multi:
              "03_learnt_depth.png", dpi=90)
 else:
     print("ours + learnt depth was not trained in this run")
+del test_multi
 
 # %% [markdown] tags=[]
 # ## Reconstructions
@@ -281,8 +291,7 @@ else:
 # %% tags=[]
 show = {"1D-LSTM": "lstm", "LSM+depth": "lsm_depth", "ours": "grnn"}
 for env in ENVIRONMENTS:
-    test = runs[env]["test"]
-    batch = experiments.example_batch(test, [0, len(test) // 2])
+    batch = runs[env]["examples"]["reconstructions"]
     preds = {label: evaluation.reference_frame_probs(runs[env]["models"][name], batch, grid)
              for label, name in show.items() if name in runs[env]["models"]}
     viz.save(viz.reconstruction_figure(batch, preds, items=[0, 1], threshold=THRESHOLD),
