@@ -71,7 +71,7 @@ MULTI_ONLY = ["grnn_learnt_depth"]  # the paper reports learnt depth on two-obje
 ITERATIONS = None  # iterations of ours (None: the profile's train.iterations)
 BASELINE_MAX_ITERATIONS = None  # {model: cap}: baselines train until their held-out loss stops improving
                                 # (None: 4 x ITERATIONS for the 1D-LSTM, 4/3 x ITERATIONS for LSM and LSM+depth)
-PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 8 x ITERATIONS; 0: none)
+PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 16 x ITERATIONS; 0: none)
 FREEZE_DEPTHNET = True  # ours + learnt depth: keep the pretrained depthnet fixed while the 3D part adapts
 TUNE = True  # search the baselines' settings on held-out training scenes first
 TUNE_ENV = "multi"  # the environment tuned on; the chosen settings apply to both
@@ -83,7 +83,8 @@ RETRAIN = False  # True: ignore cached checkpoints
 # The parameters above are literals, so `papermill -p NAME VALUE` sets any of them; what follows
 # from them is computed here. The 1D-LSTM's step is about 4x cheaper than the others'
 # (`tests/benchmarks/bench_models.py`), so it gets 4x the iterations; the depthnet's step (2D,
-# 64x64) is about 7x cheaper than a 3D model's, so 5x the iterations cost less than one 3D model's training.
+# 64x64, batches of 8) is about 6x cheaper than a 3D model's, so its 16x the iterations cost about
+# two of ours' trainings (`03_training.md`: 1014 s against 509 s).
 
 # %% tags=[]
 cost = reports.RunCost("03_recurrent_training", PROFILE)
@@ -94,7 +95,7 @@ it = ITERATIONS or profile.train.iterations
 iterations = {name: ITERATIONS for name in MODELS + MULTI_ONLY if ITERATIONS}
 caps = BASELINE_MAX_ITERATIONS or {"lstm": 4 * it, "lsm": 4 * it // 3, "lsm_depth": 4 * it // 3}
 chunks = {"lstm": max(1, 2 * it // 3), "lsm": max(1, it // 3), "lsm_depth": max(1, it // 3)}  # held-out checks
-pretrain_depth = 8 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
+pretrain_depth = 16 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
 tuning_iterations = TUNING_ITERATIONS or {"lstm": max(2, it // 3), "lsm": max(1, it // 6), "lsm_depth": max(1, it // 6)}
 grid = Grid.from_config(profile.data)
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
@@ -260,12 +261,15 @@ for env in ENVIRONMENTS:
 # units, and ours + learnt depth at least 0.50 at view 4). The previous version of this notebook
 # (git commit `356b06d`, the old walks) pretrained the depthnet for 3750 iterations and then
 # fine-tuned everything end to end. That gave a depth error of 0.055 units (1.8 voxels), a mask IoU of
-# 0.905, which fell to 0.883 after the fine-tuning, and IoU 0.37 at view 4. This version pretrains
-# for 6000 iterations and keeps the depthnet fixed during the 750 fine-tuning iterations
-# (`FREEZE_DEPTHNET`). Its depth error and mask IoU are in the table below, and its Table 1 row
-# reaches 0.44 at view 4. Both aims are still missed: the depthnet's loss was still falling when its
-# pretraining ended, so the next lever is a longer pretraining (cheap: a depthnet step costs about a
-# tenth of a 3D step).
+# 0.905, which fell to 0.883 after the fine-tuning, and IoU 0.37 at view 4. The next version
+# pretrained for 6000 iterations and kept the depthnet fixed during the 750 fine-tuning iterations
+# (`FREEZE_DEPTHNET`): depth error 0.045 units (1.4 voxels) and IoU 0.44 at view 4. This version
+# pretrains twice as long, 12000 iterations (`PRETRAIN_DEPTH`: 16 x ITERATIONS), still with the
+# depthnet fixed afterwards. Its depth error falls to 0.040 units (1.3 voxels), its mask IoU is 0.954
+# (table below), and its Table 1 row reaches 0.45 at view 4. The longer pretraining mostly helps the
+# first view (0.37 → 0.40). Both aims are still missed, and the depthnet's loss was still falling at
+# 12000 iterations (0.039 at 8000, 0.026 at 12000, averaged over the last 25). Not tried: training
+# the 3D part on predicted depth from the start.
 
 # %% tags=[]
 models_multi, test_multi = runs["multi"]["models"], runs["multi"].pop("test")  # its last use: released below
@@ -309,6 +313,15 @@ if (example >= THRESHOLD).any():
     print(ply.name, ply.stat().st_size // 1024, "KiB")
 else:
     print("the example reconstruction has no voxel above the threshold: nothing to export")
+
+# %% [markdown] tags=[]
+# **How the committed run was made.** This execution reused every cached checkpoint except *ours +
+# learnt depth*, which it trained (317 s). Before it, the depthnet's pretraining had been continued
+# from 6000 to 12000 iterations outside the notebook, by the very `train_model` call that the notebook
+# makes (566 s more; the same run, since iterations are not part of a run's identity). So the
+# `03_training.md` table above records all 12000 iterations, 1014 s, while the line below counts only
+# what this execution trained. Adding up every run's recorded training, the baselines' tuning (1276 s)
+# included, the notebook needs about 6860 s, 114 minutes, from empty checkpoints on this machine.
 
 # %% tags=[]
 trained = [sum(h["seconds"]) for run in runs.values() for h in run["histories"].values() if not h.get("meta", {}).get("reused")]
