@@ -107,7 +107,7 @@ print("not drawn yet:", ", ".join(missing) if missing else "none")
 # the whole `cpu` profile under 120 minutes from a fresh clone, under 10 with checkpoints cached, and
 # every notebook under 4 GB. The *total* row sums these last runs. It is not a fresh-clone
 # measurement: notebook 01's row reused its cached data, and notebook 03's reused part of its
-# checkpoints. Notebook 03 alone needs about 106 minutes of training from empty checkpoints (README).
+# checkpoints. Notebook 03 alone recorded about 114 minutes of training from empty checkpoints (README).
 
 # %% tags=[]
 display(Markdown(results.costs_table(reports.read_run_costs(), PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
