@@ -69,13 +69,11 @@ def make_split_scene(data_cfg: DataConfig, env: str, split: str, index: int, see
 
     Objects are procedural, or models of the local ShapeNetCore that ``$GARNET_SHAPENET`` names
     (:func:`garnet_lib.shapes.shapenet_source`, split by model so train and test never share one)."""
-    from functools import partial
-
     from .shapes import make_shape, shapenet_source
 
     rng = scene_rng(seed, env, split, index)
     source = shapenet_source()
-    shape_fn = make_shape if source is None else partial(_shapenet_make, source, split)
+    shape_fn = make_shape if source is None else (lambda category, r: source.make(category, r, split))
     if env == ROOMS:
         from .rooms import make_room_scene
 
@@ -83,10 +81,6 @@ def make_split_scene(data_cfg: DataConfig, env: str, split: str, index: int, see
     from .scenes import make_scene
 
     return make_scene(env, rng, extent=data_cfg.grid_extent, shape_fn=shape_fn)
-
-
-def _shapenet_make(source, split, category, rng):
-    return source.make(category, rng, split)
 
 
 def generate_scene_record(data_cfg: DataConfig, env: str, split: str, index: int, seed: int = 0,

@@ -11,7 +11,7 @@ Conventions are those of :mod:`garnet_lib.camera`: depth is metric z-depth, 0 on
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
@@ -36,7 +36,7 @@ class RayScene:
     scene: object
     colors: np.ndarray  # (G + n_walls + 1, 3): color of geometry g, then of each wall, last row = background
     instance: np.ndarray  # (G + n_walls + 1,) uint8: instance id (0 = table, floor, walls, background)
-    walls: list = None
+    walls: list = field(default_factory=list)
 
 
 def build_ray_scene(scene, background=(0.92, 0.92, 0.92)) -> RayScene:
@@ -49,12 +49,12 @@ def build_ray_scene(scene, background=(0.92, 0.92, 0.92)) -> RayScene:
             rs.add_triangles(to_o3d_mesh(part.mesh))
             colors.append(part.color)
             inst.append(obj.instance_id)
-    for part in ([scene.table] if scene.table is not None else []) + list(getattr(scene, "surroundings", [])):
+    for part in ([scene.table] if scene.table is not None else []) + list(scene.surroundings):
         rs.add_triangles(to_o3d_mesh(part.mesh))
         colors.append(part.color)
         inst.append(0)
     walls = []
-    for part in getattr(scene, "walls", []):
+    for part in scene.walls:
         w = o3d().t.geometry.RaycastingScene()
         w.add_triangles(to_o3d_mesh(part.mesh))
         walls.append(w)
@@ -110,8 +110,8 @@ def render_views(scene, sphere: ViewSphere, image_size: int, views=None, light: 
     gid = hit["geometry_ids"].numpy().astype(np.int64)
     n = hit["primitive_normals"].numpy()
     d = rays[..., 3:]
-    first_wall = len(rs.colors) - 1 - len(rs.walls or [])
-    for w, wall in enumerate(rs.walls or []):  # one-sided: a hit counts only on the face toward the camera
+    first_wall = len(rs.colors) - 1 - len(rs.walls)
+    for w, wall in enumerate(rs.walls):  # one-sided: a hit counts only on the face toward the camera
         wh = wall.cast_rays(core.Tensor(rays))
         tw, nw = wh["t_hit"].numpy(), wh["primitive_normals"].numpy()
         front = np.isfinite(tw) & (np.sum(nw * d, -1) < 0) & ~(tw >= t)

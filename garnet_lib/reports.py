@@ -225,20 +225,24 @@ def table1_columns(n_views: int = 4) -> tuple[list[str], list[str]]:
     return cols, head
 
 
+def with_intervals(row: dict, columns) -> dict:
+    """A copy of ``row`` whose ``columns`` that have an interval (finite ``<c>_lo`` and ``<c>_hi``)
+    read ``0.68 [0.66, 0.70]`` (for Markdown; the CSV keeps the three numbers)."""
+    d = dict(row)
+    for c in columns:
+        lo, hi = row.get(f"{c}_lo"), row.get(f"{c}_hi")
+        if c in row and lo is not None and hi is not None and not (math.isnan(lo) or math.isnan(hi)):
+            d[c] = f"{fmt(row[c])} [{fmt(lo)}, {fmt(hi)}]"
+    return d
+
+
 def write_table1(rows: list[dict], out_dir, name: str = "table1", n_views: int = 4) -> tuple[Path, Path]:
     """Write Table-1 rows as ``<name>.csv`` (full precision, intervals as ``*_lo``/``*_hi``
     columns) and ``<name>.md`` (2 decimals; a number with an interval reads ``0.68 [0.66, 0.70]``)."""
     cols, head = table1_columns(n_views)
     ci_cols = [f"{c}_{side}" for c in cols[2:] for side in ("lo", "hi")]
     csv_path, md_path = write_table(rows, cols + ci_cols, out_dir, name)
-    shown = []
-    for r in rows:
-        d = dict(r)
-        for c in cols[2:]:
-            lo, hi = r.get(f"{c}_lo"), r.get(f"{c}_hi")
-            if lo is not None and hi is not None and not (math.isnan(lo) or math.isnan(hi)):
-                d[c] = f"{fmt(r[c])} [{fmt(lo)}, {fmt(hi)}]"
-        shown.append(d)
+    shown = [with_intervals(r, cols[2:]) for r in rows]
     note = ("Mean IoU over the test sequences; in brackets, 95% bootstrap intervals over test scenes "
             f"({BOOTSTRAP_NOTE}).")
     with atomic_path(md_path, suffix=".md") as tmp:
@@ -535,19 +539,14 @@ def table5_rows(table5: dict, out_dir=None, name: str = "table5", paper_csv=None
 def table5_markdown(rows: list[dict], keys, n_sequences: int | None = None) -> str:
     """Table-5 rows (:func:`table5_rows`) as Markdown: per model, ours ``0.62 [0.60, 0.65]`` after
     the last view, then the paper's number where it has one."""
-    cols, heads, shown = ["test"], ["test egomotion"], []
+    cols, heads = ["test"], ["test egomotion"]
     for k in keys:
         cols.append(k)
         heads.append(f"{NOISE_MODEL_LABELS.get(k, k)}: ours")
         if any(not math.isnan(r.get(f"{k}_paper", math.nan)) for r in rows):
             cols.append(f"{k}_paper")
             heads.append(f"{NOISE_MODEL_LABELS.get(k, k)}: paper")
-    for r in rows:
-        d = dict(r)
-        for k in keys:
-            if k in r:
-                d[k] = f"{fmt(r[k])} [{fmt(r[f'{k}_lo'])}, {fmt(r[f'{k}_hi'])}]"
-        shown.append(d)
+    shown = [with_intervals(r, keys) for r in rows]
     note = ("IoU after the last view, chair test sequences" + (f" ({n_sequences})" if n_sequences else "")
             + f"; in brackets, 95% bootstrap intervals over test scenes ({BOOTSTRAP_NOTE}). The noise is "
             "normal, zero mean, on elevation and azimuth, zero at the first view.")
@@ -962,13 +961,8 @@ def table2_markdown(rows: list[dict], n_views: int = 4) -> str:
     """Markdown of :func:`table2_rows`: a number with an interval reads ``0.32 [0.30, 0.34]``."""
     cols = ["method", "source"] + [f"view_{t + 1}" for t in range(n_views)] + ["auc"]
     heads = ["method", "source"] + [f"view-{t + 1}" for t in range(n_views)] + ["AUC"]
-    shown = []
-    for r in rows:
-        d = dict(r, source="paper (SUNCG)" if r["source"] == "paper" else "ours (rooms)")
-        for c in cols[2:]:
-            if r.get(f"{c}_lo") is not None:
-                d[c] = f"{fmt(r[c])} [{fmt(r[c + '_lo'])}, {fmt(r[c + '_hi'])}]"
-        shown.append(d)
+    shown = [dict(with_intervals(r, cols[2:]), source="paper (SUNCG)" if r["source"] == "paper" else "ours (rooms)")
+             for r in rows]
     return (markdown_table(shown, cols, heads) + "\nMean IoU over the test sequences; in brackets, 95% bootstrap "
             f"intervals over test scenes ({BOOTSTRAP_NOTE}). {TABLE2_NOTE}\n")
 

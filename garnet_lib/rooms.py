@@ -43,8 +43,9 @@ import numpy as np
 import trimesh
 
 from .config import CATEGORIES, MULTI_CATEGORIES, RoomConfig
-from .scenes import Scene, SceneObject, place
-from .shapes import PALETTES, Part, Shape, make_shape
+from .scenes import Scene, SceneObject, _rot_z, place
+from .shapes import Part, Shape, make_shape
+from .shapes import _box_between as _box, _color, _near  # the generators' own box and palette helpers
 
 ROOMS_KIND = "rooms"
 CLUTTER_KINDS = ("table", "shelf", "box", "object")
@@ -75,21 +76,6 @@ def check_room_config(cfg: RoomConfig, extent: float = 1.0) -> None:
                          f"diagonal {np.sqrt(2) / 2:.3f}, or the farthest clutter's reach)")
     if cfg.wall_height <= 0:
         raise ValueError(f"wall_height must be positive, got {cfg.wall_height}")
-
-
-def _rot_z(deg: float) -> np.ndarray:
-    return trimesh.transformations.rotation_matrix(np.deg2rad(deg), [0, 0, 1])
-
-
-def _box(lower, upper) -> trimesh.Trimesh:
-    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
-    return trimesh.creation.box(extents=upper - lower,
-                                transform=trimesh.transformations.translation_matrix((lower + upper) / 2))
-
-
-def _color(rng, palette: str, jitter: float = 0.04) -> np.ndarray:
-    options = PALETTES[palette]
-    return np.clip(np.array(options[int(rng.integers(len(options)))], float) + rng.normal(0, jitter, 3), 0, 1)
 
 
 def _table_piece(rng) -> Shape:
@@ -237,10 +223,6 @@ def make_room_scene(rng: np.random.Generator, cfg: RoomConfig = RoomConfig(), ex
               "clutter": kinds, "n_clutter_left_out": left_out}
     return Scene(kind=ROOMS_KIND, objects=pieces, table=None, params=params, surroundings=[floor], walls=walls,
                  n_of_interest=1)
-
-
-def _near(rng, color) -> np.ndarray:
-    return np.clip(color + rng.normal(0, 0.03, 3), 0, 1)
 
 
 def _quad(p0, p1, p2, p3, normal) -> trimesh.Trimesh:

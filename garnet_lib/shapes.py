@@ -32,6 +32,7 @@ partial revolutions and sweeps are built by :func:`_loft`.
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import os
 from dataclasses import dataclass, field
@@ -309,9 +310,17 @@ class ShapeNetSource:
 
 
 def shapenet_source() -> "ShapeNetSource | None":
-    """The :class:`ShapeNetSource` of ``$GARNET_SHAPENET``, or ``None`` (procedural shapes) when unset."""
+    """The :class:`ShapeNetSource` of ``$GARNET_SHAPENET``, or ``None`` (procedural shapes) when unset.
+
+    One source per root and process, so its folder is listed once (every cache key and every
+    scene asks for it); models added to the folder while a process runs are seen by the next one."""
     root = os.environ.get(SHAPENET_ENV)
-    return ShapeNetSource(root) if root else None
+    return _shapenet_source(os.path.abspath(root)) if root else None
+
+
+@functools.lru_cache(maxsize=8)
+def _shapenet_source(root: str) -> ShapeNetSource:
+    return ShapeNetSource(root)
 
 
 def _read_obj_mesh(path: str) -> trimesh.Trimesh:
