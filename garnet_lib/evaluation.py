@@ -9,7 +9,6 @@ occupancy loss that decides when a baseline stops training. The IoU maths is :mo
 from __future__ import annotations
 
 from contextlib import contextmanager
-from functools import partial
 
 import numpy as np
 import torch
@@ -74,44 +73,62 @@ def _batches(dataset, n: int, batch_size: int, device: torch.device, progress: b
         yield len(items), {k: v.to(device) for k, v in collate(items).items()}
 
 
+#: The autocast mode evaluation runs in by default: the one training uses (``TrainConfig.amp``'s
+#: default; bf16 where the CPU supports it, fp32 elsewhere). Measured on the cpu profile's cached
+#: ``grnn`` (240 test sequences per environment): bf16 moves the mean IoU per view by at most 0.0006
+#: (0.0056 on one sequence) against fp32 and makes the evaluation 1.7x faster.
+EVAL_AMP = "auto"
+
+
+def _score(model, dataset, threshold: float, targets: dict, batch_size: int, device, amp: str,
+           progress: bool, max_items: int | None) -> dict:
+    """One pass of ``model`` over ``dataset``, its probabilities scored once per target.
+
+    ``targets``: ``{label: (ground-truth key, transform)}``, ``transform(probs, batch) -> probs``
+    (``None``: as predicted). Returns ``{label: evaluate-dict}`` (see :func:`evaluate`).
+    """
+    n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
+    ious = {label: [] for label in targets}
+    scenes, views, cats = [], [], []
+    with _inference(model):
+        for _, batch in _batches(dataset, n, batch_size, device, progress, desc="evaluate"):
+            with autocast(device, amp):
+                probs = predict_probs(model, batch)
+            for label, (key, transform) in targets.items():
+                p = probs if transform is None else transform(probs, batch)
+                ious[label].append(per_view_iou(p.float(), batch[key], threshold).numpy())
+            scenes.append(batch["scene"].cpu().numpy())
+            views.append(batch["views"].cpu().numpy())
+            cats.append(batch["object_categories"].cpu().numpy())
+    categories = np.concatenate(cats)
+    common = {"scene": np.concatenate(scenes), "item": np.arange(n), "views": np.concatenate(views),
+              "categories": categories, "category": ["+".join(category_names(c)) for c in categories],
+              "threshold": float(threshold)}
+    return {label: {"iou": np.concatenate(ious[label]).astype(np.float64), **common,
+                    "category": list(common["category"]),
+                    "frame": "world" if key == "occupancy_world" else "reference"}
+            for label, (key, _) in targets.items()}
+
+
 def evaluate(model, dataset, threshold: float, batch_size: int = 4,
-             device=None, frame: str | None = None, amp: str = "off", progress: bool = False,
+             device=None, frame: str | None = None, amp: str = EVAL_AMP, progress: bool = False,
              max_items: int | None = None) -> dict:
     """Per-sequence, per-view IoU of ``model`` over ``dataset`` (a :class:`ViewSequenceDataset`).
 
     ``model`` is an ``nn.Module`` (put in eval mode) or any callable ``batch -> out`` (see
     :func:`predict_probs`). ``frame`` (default: ``model.output_frame`` or ``"reference"``) picks the
     ground truth: ``batch["occupancy"]`` (first-view frame) or ``batch["occupancy_world"]``.
-    Evaluation runs in fp32 unless ``amp`` says otherwise.
+    ``amp``: the autocast mode of the forward pass (:data:`EVAL_AMP`, as in training; ``"off"``: fp32).
+    The probabilities are scored in fp32.
 
     Returns a dict: ``iou`` (N, T) float64, ``scene`` (N,), ``item`` (N,) dataset indices,
     ``views`` (N, T), ``categories`` (N, 2) category indices (-1: none), ``category`` list of
     names joined by ``+``, and ``threshold``, ``frame``.
     """
     frame = _frame_of(model, frame)
-    device = _device_of(model, device)
-    n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
-    ious, scenes, views, cats = [], [], [], []
     key = "occupancy" if frame == "reference" else "occupancy_world"
-    with _inference(model):
-        for _, batch in _batches(dataset, n, batch_size, device, progress, desc="evaluate"):
-            with autocast(device, amp):
-                probs = predict_probs(model, batch)
-            ious.append(per_view_iou(probs.float(), batch[key], threshold).numpy())
-            scenes.append(batch["scene"].cpu().numpy())
-            views.append(batch["views"].cpu().numpy())
-            cats.append(batch["object_categories"].cpu().numpy())
-    categories = np.concatenate(cats)
-    return {
-        "iou": np.concatenate(ious).astype(np.float64),
-        "scene": np.concatenate(scenes),
-        "item": np.arange(n),
-        "views": np.concatenate(views),
-        "categories": categories,
-        "category": ["+".join(category_names(c)) for c in categories],
-        "threshold": float(threshold),
-        "frame": frame,
-    }
+    return _score(model, dataset, threshold, {frame: (key, None)}, batch_size, _device_of(model, device), amp,
+                  progress, max_items)[frame]
 
 
 def validation_loss(model: torch.nn.Module, dataset, pos_weight: float, batch_size: int = 4,
@@ -220,12 +237,29 @@ def reference_frame_probs(model, batch: dict, grid: Grid) -> torch.Tensor:
     return probs
 
 
-def evaluate_reference(model, dataset, threshold: float, grid: Grid, **kwargs) -> dict:
+def evaluate_reference(model, dataset, threshold: float, grid: Grid, also_world: bool = False, **kwargs):
     """:func:`evaluate` in the first view's frame, against the same ground truth for every model: a
     world-grid model (``output_frame == "world"``, LSM) is scored on its probabilities resampled
-    there (:func:`reference_frame_probs`); ``kwargs`` go to :func:`evaluate` (device: the model's)."""
+    there (:func:`world_to_reference`); ``kwargs`` go to :func:`evaluate` (device: the model's).
+
+    ``also_world``: for a world-grid model, also score its own world-grid prediction against the
+    world-aligned voxelization, from the same forward pass; returns ``(reference, world)`` then
+    (``world`` is ``None`` for a model that predicts in the first view's frame).
+    """
     kwargs.setdefault("device", _device_of(model))
-    if getattr(model, "output_frame", "reference") == "world":
-        return evaluate(partial(reference_frame_probs, model, grid=grid), dataset, threshold, frame="reference",
-                        **kwargs)
-    return evaluate(model, dataset, threshold, **kwargs)
+    if getattr(getattr(model, "module", model), "output_frame", "reference") != "world":
+        res = evaluate(model, dataset, threshold, **kwargs)
+        return (res, None) if also_world else res
+    if kwargs.pop("frame", "reference") != "reference":
+        raise ValueError("evaluate_reference scores in the first view's frame; use evaluate for another frame")
+
+    def resample(probs, batch):
+        return world_to_reference(probs, batch["angles"], grid)
+
+    targets = {"reference": ("occupancy", resample)}
+    if also_world:
+        targets["world"] = ("occupancy_world", None)
+    opts = {"batch_size": 4, "amp": EVAL_AMP, "progress": False, "max_items": None, **kwargs}
+    out = _score(model, dataset, threshold, targets, opts["batch_size"], torch.device(opts["device"]), opts["amp"],
+                 opts["progress"], opts["max_items"])
+    return (out["reference"], out["world"]) if also_world else out["reference"]

@@ -182,9 +182,9 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
         model.eval()
         score = dict(batch_size=profile.train.batch_size, threshold=profile.train.iou_threshold, progress=progress,
                      device=next(model.parameters()).device)
-        if getattr(model, "output_frame", "reference") == "world":
-            out["results"][name + "@world"] = evaluate(model, test, **score)
-        out["results"][name] = evaluate_reference(model, test, grid=grid, **score)
+        out["results"][name], world = evaluate_reference(model, test, grid=grid, also_world=True, **score)
+        if world is not None:  # LSM: its own world-grid score too, from the same forward pass
+            out["results"][name + "@world"] = world
         out["histories"][name] = history
         out["models"][name] = model
     for label, fn in (extra_methods or {}).items():

@@ -7,7 +7,7 @@
   tables of notebook 03;
 - :func:`save_results_csv`: one row per evaluated sequence;
 - :class:`RunCost`: each notebook's wall time and peak memory, recorded by the run itself in
-  ``figures/run_costs.csv`` (one row per notebook and profile).
+  ``figures/run_costs.csv`` (one row per notebook, profile and cache state).
 
 The paper's numbers ship as package data (``garnet_lib/data_files/paper_tables.csv``).
 """
@@ -297,8 +297,24 @@ def depth_quality_table(quality: dict, out_dir=None, name: str = "03_depth_quali
 # What a notebook run cost
 # ---------------------------------------------------------------------------------------------
 
-RUN_COST_COLUMNS = ["notebook", "profile", "wall_s", "peak_rss_mb", "peak_child_rss_mb", "cores", "finished_utc",
-                    "details"]
+RUN_COST_COLUMNS = ["notebook", "profile", "caches", "wall_s", "peak_rss_mb", "peak_child_rss_mb", "cores",
+                    "finished_utc", "details"]
+
+#: What a notebook run found in the caches it owns (data sets, checkpoints): ``empty`` (it computed
+#: every one), ``cached`` (it reused every one), ``partial`` (some of each), ``none`` (it owns no
+#: cache, so both kinds of run cost the same). ``run_costs.csv`` keeps the last run of each kind.
+CACHE_STATES = ("empty", "cached", "partial", "none")
+
+
+def cache_state(computed: int, total: int) -> str:
+    """The :data:`CACHE_STATES` entry of a run that computed ``computed`` of the ``total`` cached
+    steps it owns (and reused the rest)."""
+    computed, total = int(computed), int(total)
+    if not 0 <= computed <= total:
+        raise ValueError(f"cache_state needs 0 <= computed <= total, got {computed} of {total}")
+    if total == 0:
+        return "none"
+    return "empty" if computed == total else "cached" if computed == 0 else "partial"
 
 
 def _max_rss_mb(who) -> float:
@@ -309,8 +325,10 @@ class RunCost:
     """Wall time and peak resident memory of one notebook run.
 
     ``cost = RunCost("03_recurrent_training", PROFILE)`` in a notebook's first cells, then
-    ``cost.finish(details=...)`` in its last: the row ``(notebook, profile)`` of
-    ``figures/run_costs.csv`` is replaced (written atomically). ``peak_rss_mb`` is the kernel's
+    ``cost.finish(details=..., caches=...)`` in its last: the row ``(notebook, profile, caches)`` of
+    ``figures/run_costs.csv`` is replaced (written atomically), so the last run from empty caches and
+    the last with caches reused are kept side by side (:data:`CACHE_STATES`; rows written before the
+    column existed read as ``unrecorded``). ``peak_rss_mb`` is the kernel's
     own peak (``getrusage``: the whole process lifetime, so start it in a fresh kernel), and
     ``peak_child_rss_mb`` the largest peak of its finished child processes (data workers).
     """
@@ -321,11 +339,14 @@ class RunCost:
         self.notebook, self.profile = notebook, str(profile)
         self.t0 = time.perf_counter()
 
-    def finish(self, details: str = "", out_dir=None) -> dict:
-        """Record the run; returns its row. ``out_dir`` defaults to :func:`garnet_lib.utils.figures_dir`."""
+    def finish(self, details: str = "", out_dir=None, caches: str = "none") -> dict:
+        """Record the run; returns its row. ``caches``: one of :data:`CACHE_STATES` (see
+        :func:`cache_state`). ``out_dir`` defaults to :func:`garnet_lib.utils.figures_dir`."""
         from .utils import figures_dir
 
-        row = {"notebook": self.notebook, "profile": self.profile,
+        if caches not in CACHE_STATES:
+            raise ValueError(f"caches must be one of {', '.join(CACHE_STATES)}; got {caches!r}")
+        row = {"notebook": self.notebook, "profile": self.profile, "caches": caches,
                "wall_s": round(time.perf_counter() - self.t0, 1),
                "peak_rss_mb": round(_max_rss_mb(resource.RUSAGE_SELF), 1),
                "peak_child_rss_mb": round(_max_rss_mb(resource.RUSAGE_CHILDREN), 1),
@@ -333,8 +354,9 @@ class RunCost:
                "details": details}
         path = Path(out_dir or figures_dir()) / "run_costs.csv"
         rows = read_run_costs(path)
-        rows = [r for r in rows if (r["notebook"], r["profile"]) != (row["notebook"], row["profile"])] + [row]
-        rows.sort(key=lambda r: (r["profile"], r["notebook"]))
+        key = ("notebook", "profile", "caches")
+        rows = [r for r in rows if tuple(r[k] for k in key) != tuple(row[k] for k in key)] + [row]
+        rows.sort(key=lambda r: (r["profile"], r["notebook"], r["caches"]))
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=RUN_COST_COLUMNS, extrasaction="ignore")
         w.writeheader()
@@ -348,20 +370,21 @@ class RunCost:
         r = getattr(self, "row", None)
         if r is None:
             return f"{self.notebook} ({self.profile}): {time.perf_counter() - self.t0:.0f} s so far"
-        return (f"{r['notebook']} ({r['profile']}): {r['wall_s']:.0f} s wall time, peak memory {r['peak_rss_mb']:.0f} MB "
+        return (f"{r['notebook']} ({r['profile']}, caches {r['caches']}): {r['wall_s']:.0f} s wall time, peak memory {r['peak_rss_mb']:.0f} MB "
                 f"(kernel), {r['peak_child_rss_mb']:.0f} MB (largest worker); recorded in run_costs.csv"
                 + (f"; {r['details']}" if r["details"] else ""))
 
 
 def read_run_costs(path=None) -> list[dict]:
-    """The rows of ``run_costs.csv`` (``[]`` if absent)."""
+    """The rows of ``run_costs.csv`` (``[]`` if absent); ``caches`` is ``unrecorded`` in rows written
+    before that column existed."""
     from .utils import figures_dir
 
     path = Path(path or figures_dir() / "run_costs.csv")
     if not path.exists():
         return []
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        return [{**r, "caches": r.get("caches") or "unrecorded"} for r in csv.DictReader(f)]
 
 
 # ---------------------------------------------------------------------------------------------

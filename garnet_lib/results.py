@@ -252,16 +252,42 @@ def check_claims(tables: dict, claims=None) -> list[dict]:
 
 
 def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
-    """The ``run_costs.csv`` rows of one profile (``garnet_lib.reports.read_run_costs``), in notebook
-    order, with minutes and GB, and a total row."""
-    rows = sorted(run_costs, key=lambda r: r["notebook"]) if order is None else \
-        [r for n in order for r in run_costs if r["notebook"] == n]
-    out = [{"notebook": r["notebook"], "profile": r["profile"], "minutes": float(r["wall_s"]) / 60.0,
-            "peak_gb": max(float(r["peak_rss_mb"]), float(r["peak_child_rss_mb"])) / 1024.0,
-            "finished_utc": r["finished_utc"], "details": r.get("details", "")} for r in rows]
+    """One row per notebook of one profile's ``run_costs.csv`` rows
+    (``garnet_lib.reports.read_run_costs``), in notebook order, and a total row.
+
+    Columns: ``empty_min``/``empty_gb`` (its last run from empty caches), ``cached_min``/``cached_gb``
+    (its last run with every cache reused), minutes and GB; a notebook that owns no cache (``none``)
+    fills both; a kind never recorded is ``None``. ``last``: the cache state, time and details of
+    its latest run of any kind. The total sums each column over the notebooks that have it
+    (``*_count`` says how many).
+    """
+    by_nb = {}
+    for r in run_costs:
+        by_nb.setdefault(r["notebook"], []).append(r)
+    names = sorted(by_nb) if order is None else [n for n in order if n in by_nb]
+    out = []
+    for n in names:
+        rows = by_nb[n]
+        row = {"notebook": n, "profile": rows[0]["profile"]}
+        for kind in ("empty", "cached"):
+            hit = [r for r in rows if r.get("caches") in (kind, "none")]
+            r = max(hit, key=lambda r: r["finished_utc"]) if hit else None
+            row[kind + "_min"] = float(r["wall_s"]) / 60.0 if r else None
+            row[kind + "_gb"] = max(float(r["peak_rss_mb"]), float(r["peak_child_rss_mb"])) / 1024.0 if r else None
+        latest = max(rows, key=lambda r: r["finished_utc"])
+        row["last"] = f"{latest.get('caches', 'unrecorded')}, {latest['finished_utc']}" + \
+            (f": {latest['details']}" if latest.get("details") else "")
+        out.append(row)
     if out:
-        out.append({"notebook": "total", "profile": out[0]["profile"], "minutes": sum(r["minutes"] for r in out),
-                    "peak_gb": max(r["peak_gb"] for r in out), "finished_utc": "", "details": ""})
+        total = {"notebook": "total", "profile": out[0]["profile"], "last": ""}
+        for kind in ("empty", "cached"):
+            have = [r for r in out if r[kind + "_min"] is not None]
+            total[kind + "_count"] = len(have)
+            total[kind + "_min"] = sum(r[kind + "_min"] for r in have) if have else None
+            total[kind + "_gb"] = max(r[kind + "_gb"] for r in have) if have else None
+        total["last"] = (f"from empty: {total['empty_count']} of {len(out)} notebooks recorded; "
+                         f"with caches: {total['cached_count']} of {len(out)}")
+        out.append(total)
     return out
 
 
@@ -282,8 +308,10 @@ def costs_table(run_costs: list[dict], profile: str, order=None, out_dir=None, n
     from .reports import markdown_table, write_table
 
     rows = cost_rows([r for r in run_costs if r["profile"] == profile], order)
-    cols = ["notebook", "minutes", "peak_gb", "finished_utc", "details"]
-    heads = ["notebook", "wall time (min)", "peak memory (GB)", "finished (UTC)", "what ran"]
+    cols = ["notebook", "empty_min", "empty_gb", "cached_min", "cached_gb", "last"]
+    heads = ["notebook", "from empty caches (min)", "peak (GB)", "caches reused (min)", "peak (GB)",
+             "latest run: caches, finished (UTC), what ran"]
+    digits = {c: 1 for c in cols}
     if out_dir is not None:
-        write_table(rows, cols, out_dir, name, heads, digits={"minutes": 1, "peak_gb": 1})
-    return markdown_table(rows, cols, heads, digits={"minutes": 1, "peak_gb": 1})
+        write_table(rows, cols, out_dir, name, heads, digits=digits)
+    return markdown_table(rows, cols, heads, digits=digits)

@@ -326,5 +326,7 @@ else:
 # %% tags=[]
 trained = [sum(h["seconds"]) for run in runs.values() for h in run["histories"].values() if not h.get("meta", {}).get("reused")]
 trained += [r["seconds"] for r in (tuning["rows"] if TUNE else []) if r["seconds"] > 0]
-cost.finish(details=f"{len(trained)} trainings ran ({sum(trained):.0f} s), the others reused cached checkpoints")
+n_runs = sum(len(run["histories"]) for run in runs.values()) + (len(tuning["rows"]) if TUNE else 0)
+cost.finish(details=f"{len(trained)} of {n_runs} trainings ran ({sum(trained):.0f} s), the others reused cached checkpoints",
+            caches=reports.cache_state(len(trained), n_runs))
 print(cost)

@@ -243,5 +243,6 @@ viz.save(viz.amodal_figure(examples), "04_amodal.png", dpi=100)
 
 # %% tags=[]
 cost.finish(details=f"fine-tuning {'reused' if history.get('meta', {}).get('reused') else 'ran'} "
-                    f"({sum(history['seconds']):.0f} s recorded), evaluation {run['seconds']['evaluate']:.0f} s")
+                    f"({sum(history['seconds']):.0f} s recorded), evaluation {run['seconds']['evaluate']:.0f} s",
+            caches=reports.cache_state(0 if history.get("meta", {}).get("reused") else 1, 1))
 print(cost)

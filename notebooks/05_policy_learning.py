@@ -277,5 +277,6 @@ viz.save(viz.trajectories_figure(results["multi"], envs["multi"]["test"].dataset
 trained = [sum(h["seconds"]) for env in ENVS for _, h in policies[env].values() if not h["meta"]["reused"]]
 cost.finish(details=f"{len(trained)} policies trained ({sum(trained):.0f} s, {cfg.episodes} episodes each), "
                     f"{sum(len(r['scene']) for r in results.values())} test episodes "
-                    f"({budget['test_scenes']} scenes x {budget['first_views']} first views x {len(ENVS)} envs)")
+                    f"({budget['test_scenes']} scenes x {budget['first_views']} first views x {len(ENVS)} envs)",
+            caches=reports.cache_state(len(trained), sum(len(policies[env]) for env in ENVS)))
 print(cost)

@@ -212,5 +212,6 @@ viz.save(viz.noise_reconstruction_figure(recon, THRESHOLD), "06_reconstruction_n
 # %% tags=[]
 trained = [sum(h["seconds"]) for _, h in models.values() if not h["meta"].get("reused")]
 cost.finish(details=f"{len(trained)} trainings ran ({sum(trained):.0f} s), {len(test)} test sequences, "
-                    f"{len(SIGMAS)} sigmas x 2 noise kinds x {len(models)} models")
+                    f"{len(SIGMAS)} sigmas x 2 noise kinds x {len(models)} models",
+            caches=reports.cache_state(len(trained), len(models)))
 print(cost)

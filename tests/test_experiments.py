@@ -137,3 +137,47 @@ def test_view_sensitivity_separates_first_view_models_from_integrating_ones():
     expected = (running_mean(batch)[:, -1] - first_only(batch)[:, -1]).abs().mean().item()
     assert b["later_views"] == pytest.approx(expected) and b["later_views"] > 0
     assert b["change"][0] == 0.0 and b["change"][-1] > 0
+
+
+def test_one_pass_scores_a_world_grid_model_in_both_frames():
+    """evaluate_reference(also_world=True) scores one forward pass twice; each score equals the
+    separate evaluation it replaces (world: against the world voxelization; reference: resampled)."""
+    from functools import partial
+
+    from garnet_lib.config import get_profile
+    from garnet_lib.data import ViewSequenceDataset
+    from garnet_lib.evaluation import evaluate, evaluate_reference, reference_frame_probs
+    from garnet_lib.testing import synthetic_arrays
+
+    profile = get_profile("smoke")
+    S = profile.data.grid_size
+    data = ViewSequenceDataset(synthetic_arrays(profile, n=5), profile.data, seq_len=3, walks_per_scene=1, seed=3)
+    calls = []
+
+    class WorldModel(torch.nn.Module):
+        output_frame = "world"
+
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1))
+            c = torch.linspace(-1, 1, S)
+            self.field = (c[:, None, None] ** 2 + 0.5 * c[None, :, None] + c[None, None, :] ** 3)  # not symmetric
+
+        def forward(self, batch):
+            calls.append(1)
+            B, T = batch["angles"].shape[:2]
+            shift = batch["rgb"].float().mean(dim=(2, 3, 4)).reshape(B, T, 1, 1, 1, 1) / 255.0
+            return {"occupancy_probs": torch.sigmoid(4 * (0.4 - self.field - 0.2 * shift)).expand(B, T, 1, S, S, S)}
+
+    model, grid = WorldModel(), Grid.from_config(profile.data)
+    ref, world = evaluate_reference(model, data, 0.4, grid, also_world=True, batch_size=2, amp="off")
+    assert len(calls) == 3  # 5 sequences in batches of 2: one forward pass each
+    assert np.array_equal(world["iou"], evaluate(model, data, 0.4, batch_size=2, amp="off")["iou"])
+    sep = evaluate(partial(reference_frame_probs, model, grid=grid), data, 0.4, frame="reference", batch_size=2, amp="off")
+    assert np.array_equal(ref["iou"], sep["iou"]) and not np.array_equal(ref["iou"], world["iou"])
+    assert (ref["frame"], world["frame"]) == ("reference", "world") and ref["category"] is not world["category"]
+    assert np.array_equal(evaluate_reference(model, data, 0.4, grid, batch_size=2, amp="off")["iou"], ref["iou"])
+    # a first-view-frame model has no world score
+    model.output_frame = "reference"
+    res, none = evaluate_reference(model, data, 0.4, grid, also_world=True, batch_size=2, amp="off")
+    assert none is None and res["frame"] == "reference"

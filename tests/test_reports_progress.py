@@ -41,6 +41,27 @@ def test_run_cost_rows_are_replaced_per_notebook_and_profile(tmp_path):
         reports.RunCost("", "cpu")
 
 
+def test_run_costs_keep_the_last_run_of_each_cache_state(tmp_path):
+    for caches, details in [("empty", "first"), ("cached", "second"), ("empty", "third"), ("partial", "fourth")]:
+        reports.RunCost("03_x", "cpu").finish(details=details, out_dir=tmp_path, caches=caches)
+    rows = reports.read_run_costs(tmp_path / "run_costs.csv")
+    assert sorted((r["caches"], r["details"]) for r in rows) == [("cached", "second"), ("empty", "third"),
+                                                               ("partial", "fourth")]
+    with pytest.raises(ValueError, match="caches must be one of empty, cached, partial, none"):
+        reports.RunCost("03_x", "cpu").finish(out_dir=tmp_path, caches="warm")
+    # a file written before the column existed still reads, its rows marked
+    (tmp_path / "old.csv").write_text("notebook,profile,wall_s,peak_rss_mb,peak_child_rss_mb,cores,finished_utc,details\n"
+                                      "01_x,cpu,1.0,2.0,3.0,2,t,\n")
+    assert reports.read_run_costs(tmp_path / "old.csv")[0]["caches"] == "unrecorded"
+
+
+def test_cache_state():
+    assert [reports.cache_state(c, t) for c, t in [(0, 0), (3, 3), (0, 3), (1, 3)]] == ["none", "empty", "cached",
+                                                                                       "partial"]
+    with pytest.raises(ValueError, match="0 <= computed <= total"):
+        reports.cache_state(4, 3)
+
+
 def test_progress_bar_is_tqdm_in_a_terminal():
     bar = progress.progress_bar(total=3, disable=True)
     assert type(bar) is std_tqdm

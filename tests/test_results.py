@@ -106,14 +106,25 @@ def test_tables_4_and_5_and_3(tmp_path):
 
 
 def test_costs_table_totals(tmp_path):
-    rows = [{"notebook": "02_b", "profile": "cpu", "wall_s": "120", "peak_rss_mb": "1024", "peak_child_rss_mb": "10",
-             "finished_utc": "x", "details": ""},
-            {"notebook": "01_a", "profile": "cpu", "wall_s": "60", "peak_rss_mb": "512", "peak_child_rss_mb": "2048",
-             "finished_utc": "y", "details": ""},
-            {"notebook": "01_a", "profile": "smoke", "wall_s": "6", "peak_rss_mb": "1", "peak_child_rss_mb": "1",
-             "finished_utc": "z", "details": ""}]
+    def row(nb, profile, caches, wall, rss, child, when, details=""):
+        return {"notebook": nb, "profile": profile, "caches": caches, "wall_s": str(wall), "peak_rss_mb": str(rss),
+                "peak_child_rss_mb": str(child), "finished_utc": when, "details": details}
+    rows = [row("02_b", "cpu", "none", 120, 1024, 10, "2026-01-01 00:05"),
+            row("01_a", "cpu", "empty", 600, 512, 2048, "2026-01-01 00:01"),
+            row("01_a", "cpu", "cached", 60, 512, 10, "2026-01-01 00:02", "reused"),
+            row("01_a", "cpu", "partial", 300, 512, 10, "2026-01-01 00:00"),
+            row("03_c", "cpu", "cached", 30, 3072, 10, "2026-01-01 00:03"),
+            row("01_a", "smoke", "empty", 6, 1, 1, "z")]
     out = results.cost_rows([r for r in rows if r["profile"] == "cpu"])
-    assert [r["notebook"] for r in out] == ["01_a", "02_b", "total"]
-    assert out[-1]["minutes"] == pytest.approx(3.0) and out[-1]["peak_gb"] == pytest.approx(2.0)
+    assert [r["notebook"] for r in out] == ["01_a", "02_b", "03_c", "total"]
+    a, b, c, total = out
+    assert (a["empty_min"], a["cached_min"]) == (pytest.approx(10.0), pytest.approx(1.0))
+    assert a["empty_gb"] == pytest.approx(2.0) and a["last"] == "cached, 2026-01-01 00:02: reused"
+    assert b["empty_min"] == b["cached_min"] == pytest.approx(2.0)  # owns no cache: both kinds
+    assert c["empty_min"] is None and c["cached_min"] == pytest.approx(0.5)
+    assert total["empty_min"] == pytest.approx(12.0) and total["empty_count"] == 2
+    assert total["cached_min"] == pytest.approx(3.5) and total["cached_count"] == 3
+    assert total["cached_gb"] == pytest.approx(3.0)
     md = results.costs_table(rows, "cpu", out_dir=tmp_path)
-    assert "| total |" in md and (tmp_path / "results_costs.csv").exists()
+    assert "| total |" in md and "from empty: 2 of 3 notebooks recorded" in md and "| 03_c | - |" in md
+    assert (tmp_path / "results_costs.csv").exists()
