@@ -73,7 +73,7 @@ display(Markdown(results.claims_table(tables, out_dir=figures_dir())))
 #   growth of classification accuracy, and the gain from training with noise go the claimed way in the
 #   means, but their intervals overlap. Paired tests resolve two of them. Notebook 04's puts the growth of
 #   classification accuracy at +0.03 [+0.02, +0.05] (`table4_claims.md`). Notebook 06's puts the gain
-#   under accumulating noise at +0.040 [+0.027, +0.054]; under independent noise it stays unresolved
+#   under accumulating noise at +0.040 [+0.026, +0.054]; under independent noise it stays unresolved
 #   (`table5_claims.md`). Table 1's view-to-view growth has no paired test yet.
 
 # %% [markdown] tags=[]
