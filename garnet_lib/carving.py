@@ -89,7 +89,8 @@ def carve_sequence(batch: dict, data_cfg, margin: float | None = None, unseen: s
 class SpaceCarving(torch.nn.Module):
     """:func:`carve_sequence` as a parameter-free model for :func:`garnet_lib.evaluation.evaluate`.
 
-    Returns ``{"occupancy_probs": ...}`` in the reference frame.
+    Returns ``{"occupancy_probs": ...}`` in the reference frame. Always computed in fp32: the carving
+    is geometry (projections of voxel centers), so autocast (evaluation's bf16) is switched off inside.
     """
 
     output_frame = "reference"
@@ -100,5 +101,6 @@ class SpaceCarving(torch.nn.Module):
         self.data_cfg, self.margin, self.unseen, self.carve_behind_table = data_cfg, margin, unseen, carve_behind_table
 
     def forward(self, batch: dict) -> dict:
-        return {"occupancy_probs": carve_sequence(batch, self.data_cfg, self.margin, self.unseen,
-                                                  self.carve_behind_table)}
+        with torch.autocast(batch["rgb"].device.type, enabled=False):
+            return {"occupancy_probs": carve_sequence(batch, self.data_cfg, self.margin, self.unseen,
+                                                      self.carve_behind_table)}

@@ -92,7 +92,7 @@ def _score(model, dataset, threshold: float, targets: dict, batch_size: int, dev
     scenes, views, cats = [], [], []
     with _inference(model):
         for _, batch in _batches(dataset, n, batch_size, device, progress, desc="evaluate"):
-            with autocast(device, amp if isinstance(model, torch.nn.Module) else "off"):
+            with autocast(device, amp):
                 probs = predict_probs(model, batch)
             for label, (key, transform) in targets.items():
                 p = probs if transform is None else transform(probs, batch)
@@ -118,9 +118,9 @@ def evaluate(model, dataset, threshold: float, batch_size: int = 4,
     ``model`` is an ``nn.Module`` (put in eval mode) or any callable ``batch -> out`` (see
     :func:`predict_probs`). ``frame`` (default: ``model.output_frame`` or ``"reference"``) picks the
     ground truth: ``batch["occupancy"]`` (first-view frame) or ``batch["occupancy_world"]``.
-    ``amp``: the autocast mode of an ``nn.Module``'s forward pass (:data:`EVAL_AMP`, as in training;
-    ``"off"``: fp32); a plain callable (space carving) always runs in fp32. Probabilities are scored
-    in fp32.
+    ``amp``: the autocast mode of the forward pass (:data:`EVAL_AMP`, as in training; ``"off"``: fp32).
+    A model that must stay in fp32 switches autocast off itself (space carving, GRNN's unprojection).
+    Probabilities are scored in fp32.
 
     Returns a dict: ``iou`` (N, T) float64, ``scene`` (N,), ``item`` (N,) dataset indices,
     ``views`` (N, T), ``categories`` (N, 2) category indices (-1: none), ``category`` list of

@@ -181,3 +181,20 @@ def test_one_pass_scores_a_world_grid_model_in_both_frames():
     model.output_frame = "reference"
     res, none = evaluate_reference(model, data, 0.4, grid, also_world=True, batch_size=2, amp="off")
     assert none is None and res["frame"] == "reference"
+
+
+def test_space_carving_ignores_autocast():
+    """Carving is geometry: the same probabilities in fp32 and under evaluation's bf16 autocast."""
+    from garnet_lib.carving import SpaceCarving
+    from garnet_lib.config import get_profile
+    from garnet_lib.data import collate, ViewSequenceDataset
+    from garnet_lib.testing import synthetic_arrays
+
+    profile = get_profile("smoke")
+    data = ViewSequenceDataset(synthetic_arrays(profile, n=2), profile.data, seq_len=3, walks_per_scene=1, seed=1)
+    batch = collate([data[0], data[1]])
+    carve = SpaceCarving(profile.data, carve_behind_table=True)
+    fp32 = carve(batch)["occupancy_probs"]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        bf16 = carve(batch)["occupancy_probs"]
+    assert bf16.dtype == fp32.dtype == torch.float32 and torch.equal(bf16, fp32)
