@@ -315,13 +315,21 @@ else:
     print("the example reconstruction has no voxel above the threshold: nothing to export")
 
 # %% [markdown] tags=[]
-# **How the committed run was made.** This execution reused every cached checkpoint except *ours +
-# learnt depth*, which it trained (317 s). Before it, the depthnet's pretraining had been continued
-# from 6000 to 12000 iterations outside the notebook, by the very `train_model` call that the notebook
-# makes (566 s more; the same run, since iterations are not part of a run's identity). So the
-# `03_training.md` table above records all 12000 iterations, 1014 s, while the line below counts only
-# what this execution trained. Adding up every run's recorded training, the baselines' tuning (1276 s)
-# included, the notebook needs about 6860 s, 114 minutes, from empty checkpoints on this machine.
+# **How the committed run was made.** This execution reused every cached checkpoint (the line below
+# says so), and only evaluated: in bf16 as the models were trained, and LSM once per test batch for
+# both of its scores. The checkpoints were trained by earlier executions of this notebook, as
+# `03_training.md` records; the depthnet's pretraining was continued from 6000 to 12000 iterations
+# by the very `train_model` call the notebook makes (iterations are not part of a run's identity).
+# Adding up every run's recorded training, the baselines' tuning (1276 s) included, the notebook
+# needs about 6860 s, 114 minutes, from empty checkpoints, against a budget of 65.
+#
+# **Retraining from empty checkpoints with today's code** gives close but not identical models.
+# The 1D-LSTM's runs come out bit for bit the same: same seed, same bytes. The GRU models do not.
+# Their checkpoints were trained before the ConvGRU's element-wise work was fused, and the fused
+# backward rounds differently in bf16, so training takes another path from the same seed. Ours on
+# single objects, retrained so, scores 0.666 / 0.699 / 0.716 / 0.727 after views 1-4, against
+# 0.676 / 0.707 / 0.723 / 0.734 for the cached checkpoint on the same test sequences. That is 0.007
+# to 0.010 lower, inside the intervals of Table 1. The chosen tuning settings are unchanged.
 
 # %% tags=[]
 trained = [sum(h["seconds"]) for run in runs.values() for h in run["histories"].values() if not h.get("meta", {}).get("reused")]

@@ -102,15 +102,29 @@ print("not drawn yet:", ", ".join(missing) if missing else "none")
 # %% [markdown] tags=[]
 # ## What it cost
 # Each notebook records its wall time and its peak resident memory in `figures/run_costs.csv` when it
-# finishes (`garnet_lib.reports.RunCost`). These are the last runs on this machine, whether they
-# trained from empty checkpoints or reused cached ones: the *what ran* column says which. The aims are
-# the whole `cpu` profile under 120 minutes from a fresh clone, under 10 with checkpoints cached, and
-# every notebook under 4 GB. The *total* row sums these last runs. It is not a fresh-clone
-# measurement: notebook 01's row reused its cached data, and notebook 03's reused part of its
-# checkpoints. Notebook 03 alone recorded about 114 minutes of training from empty checkpoints (README).
+# finishes (`garnet_lib.reports.RunCost`), with the state of the caches it owns (its data sets or
+# checkpoints): *empty* when it computed every one, *cached* when it reused every one, *partial* when
+# it did some of each. The table keeps each notebook's last run from empty caches beside its last run
+# with caches reused; a notebook that owns no cache (02, 08) fills both. The *total* row adds up the
+# notebooks that have a row of that kind, so it is not one fresh-clone measurement, and a `-` marks a
+# kind not recorded with this column yet. The aims are the whole `cpu` profile under 120 minutes
+# from a fresh clone, under 10 with checkpoints cached, and every notebook under 4 GB. This machine's
+# speed drifts (the same training step took 1.6 times longer in one run than in another), so compare
+# rows with care.
 
 # %% tags=[]
 display(Markdown(results.costs_table(reports.read_run_costs(), PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
+total = results.cost_rows([r for r in reports.read_run_costs() if r["profile"] == PROFILE], NOTEBOOK_ORDER)[-1]
+n_nb = len(NOTEBOOK_ORDER)
+for kind, aim in (("empty", 120), ("cached", 10)):
+    if total.get(kind + "_min") is None:
+        print(f"{kind}: no run recorded")
+        continue
+    done = total[kind + "_count"] == n_nb
+    print(f"{'from empty caches' if kind == 'empty' else 'caches reused'}: {total[kind + '_min']:.1f} min over "
+          f"{total[kind + '_count']} of {n_nb} notebooks, peak {total[kind + '_gb']:.1f} GB; aim under {aim} min: "
+          + ("met" if done and total[kind + "_min"] < aim else "not met" if total[kind + "_min"] >= aim
+             else "not known yet (notebooks missing)"))
 
 # %% tags=[]
 cost.finish(details=f"{len(tables)} tables read")
