@@ -260,7 +260,9 @@ def evaluate_reference(model, dataset, threshold: float, grid: Grid, also_world:
     targets = {"reference": ("occupancy", resample)}
     if also_world:
         targets["world"] = ("occupancy_world", None)
-    opts = {"batch_size": 4, "amp": EVAL_AMP, "progress": False, "max_items": None, **kwargs}
-    out = _score(model, dataset, threshold, targets, opts["batch_size"], torch.device(opts["device"]), opts["amp"],
-                 opts["progress"], opts["max_items"])
+
+    def run(device, batch_size: int = 4, amp: str = EVAL_AMP, progress: bool = False, max_items: int | None = None):
+        return _score(model, dataset, threshold, targets, batch_size, torch.device(device), amp, progress, max_items)
+
+    out = run(**kwargs)  # the options of evaluate; an unknown one is a TypeError, as there
     return (out["reference"], out["world"]) if also_world else out["reference"]

@@ -177,6 +177,8 @@ def test_one_pass_scores_a_world_grid_model_in_both_frames():
     assert np.array_equal(ref["iou"], sep["iou"]) and not np.array_equal(ref["iou"], world["iou"])
     assert (ref["frame"], world["frame"]) == ("reference", "world") and ref["category"] is not world["category"]
     assert np.array_equal(evaluate_reference(model, data, 0.4, grid, batch_size=2, amp="off")["iou"], ref["iou"])
+    with pytest.raises(TypeError, match="batchsize"):
+        evaluate_reference(model, data, 0.4, grid, batchsize=2)
     # a first-view-frame model has no world score
     model.output_frame = "reference"
     res, none = evaluate_reference(model, data, 0.4, grid, also_world=True, batch_size=2, amp="off")
