@@ -211,7 +211,9 @@ viz.save(viz.noise_reconstruction_figure(recon, THRESHOLD), "06_reconstruction_n
 
 # %% tags=[]
 trained = [sum(h["seconds"]) for _, h in models.values() if not h["meta"].get("reused")]
+# this notebook owns the noise fine-tuning; ours and LSM are notebook 03's, counted only if trained here
+owned = 1 + sum(not models[k][1]["meta"].get("reused") for k in ("grnn", "lsm") if k in models)
 cost.finish(details=f"{len(trained)} trainings ran ({sum(trained):.0f} s), {len(test)} test sequences, "
                     f"{len(SIGMAS)} sigmas x 2 noise kinds x {len(models)} models",
-            caches=reports.cache_state(len(trained), len(models)))
+            caches=reports.cache_state(len(trained), owned))
 print(cost)
