@@ -80,13 +80,14 @@ def _batches(dataset, n: int, batch_size: int, device: torch.device, progress: b
 EVAL_AMP = "auto"
 
 
-def _score(model, dataset, threshold: float, targets: dict, batch_size: int, device, amp: str,
-           progress: bool, max_items: int | None) -> dict:
+def _score(model, dataset, threshold: float, targets: dict, batch_size: int = 4, device=None, amp: str = EVAL_AMP,
+           progress: bool = False, max_items: int | None = None) -> dict:
     """One pass of ``model`` over ``dataset``, its probabilities scored once per target.
 
     ``targets``: ``{label: (ground-truth key, transform)}``, ``transform(probs, batch) -> probs``
-    (``None``: as predicted). Returns ``{label: evaluate-dict}`` (see :func:`evaluate`).
+    (``None``: as predicted). The options are :func:`evaluate`'s. Returns ``{label: evaluate-dict}``.
     """
+    device = _device_of(model, device)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
     ious = {label: [] for label in targets}
     scenes, views, cats = [], [], []
@@ -101,11 +102,10 @@ def _score(model, dataset, threshold: float, targets: dict, batch_size: int, dev
             views.append(batch["views"].cpu().numpy())
             cats.append(batch["object_categories"].cpu().numpy())
     categories = np.concatenate(cats)
+    names = ["+".join(category_names(c)) for c in categories]
     common = {"scene": np.concatenate(scenes), "item": np.arange(n), "views": np.concatenate(views),
-              "categories": categories, "category": ["+".join(category_names(c)) for c in categories],
-              "threshold": float(threshold)}
-    return {label: {"iou": np.concatenate(ious[label]).astype(np.float64), **common,
-                    "category": list(common["category"]),
+              "categories": categories, "threshold": float(threshold)}
+    return {label: {"iou": np.concatenate(ious[label]).astype(np.float64), **common, "category": list(names),
                     "frame": "world" if key == "occupancy_world" else "reference"}
             for label, (key, _) in targets.items()}
 
@@ -128,8 +128,8 @@ def evaluate(model, dataset, threshold: float, batch_size: int = 4,
     """
     frame = _frame_of(model, frame)
     key = "occupancy" if frame == "reference" else "occupancy_world"
-    return _score(model, dataset, threshold, {frame: (key, None)}, batch_size, _device_of(model, device), amp,
-                  progress, max_items)[frame]
+    return _score(model, dataset, threshold, {frame: (key, None)}, batch_size=batch_size, device=device, amp=amp,
+                  progress=progress, max_items=max_items)[frame]
 
 
 def validation_loss(model: torch.nn.Module, dataset, pos_weight: float, batch_size: int = 4,
@@ -241,13 +241,12 @@ def reference_frame_probs(model, batch: dict, grid: Grid) -> torch.Tensor:
 def evaluate_reference(model, dataset, threshold: float, grid: Grid, also_world: bool = False, **kwargs):
     """:func:`evaluate` in the first view's frame, against the same ground truth for every model: a
     world-grid model (``output_frame == "world"``, LSM) is scored on its probabilities resampled
-    there (:func:`world_to_reference`); ``kwargs`` go to :func:`evaluate` (device: the model's).
+    there (:func:`world_to_reference`); ``kwargs`` are :func:`evaluate`'s options.
 
     ``also_world``: for a world-grid model, also score its own world-grid prediction against the
     world-aligned voxelization, from the same forward pass; returns ``(reference, world)`` then
     (``world`` is ``None`` for a model that predicts in the first view's frame).
     """
-    kwargs.setdefault("device", _device_of(model))
     if getattr(getattr(model, "module", model), "output_frame", "reference") != "world":
         res = evaluate(model, dataset, threshold, **kwargs)
         return (res, None) if also_world else res
@@ -260,9 +259,5 @@ def evaluate_reference(model, dataset, threshold: float, grid: Grid, also_world:
     targets = {"reference": ("occupancy", resample)}
     if also_world:
         targets["world"] = ("occupancy_world", None)
-
-    def run(device, batch_size: int = 4, amp: str = EVAL_AMP, progress: bool = False, max_items: int | None = None):
-        return _score(model, dataset, threshold, targets, batch_size, torch.device(device), amp, progress, max_items)
-
-    out = run(**kwargs)  # the options of evaluate; an unknown one is a TypeError, as there
+    out = _score(model, dataset, threshold, targets, **kwargs)  # an unknown option is a TypeError, as in evaluate
     return (out["reference"], out["world"]) if also_world else out["reference"]
