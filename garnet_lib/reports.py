@@ -298,7 +298,7 @@ def depth_quality_table(quality: dict, out_dir=None, name: str = "03_depth_quali
 # ---------------------------------------------------------------------------------------------
 
 RUN_COST_COLUMNS = ["notebook", "profile", "caches", "wall_s", "peak_rss_mb", "peak_child_rss_mb", "cores",
-                    "finished_utc", "details"]
+                    "cpu_s", "steal_pct", "finished_utc", "details"]
 
 #: What a notebook run found in the caches it owns (data sets, checkpoints): ``empty`` (it computed
 #: every one), ``cached`` (it reused every one), ``partial`` (some of each), ``none`` (it owns no
@@ -321,6 +321,42 @@ def _max_rss_mb(who) -> float:
     return resource.getrusage(who).ru_maxrss / 1024.0  # Linux: kilobytes
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process and its finished children, all threads."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def host_cpu_ticks(path="/proc/stat") -> list[int] | None:
+    """The machine's aggregate CPU counters (the ``cpu`` line of ``/proc/stat``: user, nice,
+    system, idle, iowait, irq, softirq, steal, ...; in clock ticks), or ``None`` where there is no
+    such file (not Linux)."""
+    try:
+        with open(path) as f:
+            first = f.readline().split()
+    except OSError:
+        return None
+    if not first or first[0] != "cpu" or len(first) < 9:
+        return None
+    return [int(x) for x in first[1:]]
+
+
+def steal_percent(before: list[int] | None, after: list[int] | None) -> float | None:
+    """The share of the machine's CPU time between two :func:`host_cpu_ticks` readings that the
+    hypervisor gave to someone else (*steal*, the 8th counter), in percent of all its CPU time
+    (guest counters excluded: the kernel counts them in user time already). ``None`` when a reading
+    is missing or no time passed. A virtual machine whose host is oversubscribed shows it here: on
+    13 December this machine ran the same benchmark training step (``bench_models.py``, ours in
+    bf16) in 0.23 s at 0% steal and in 1.44 s at 42%."""
+    if before is None or after is None:
+        return None
+    delta = [b - a for a, b in zip(before[:8], after[:8])]
+    total = sum(delta)
+    if total <= 0:
+        return None
+    return 100.0 * delta[7] / total
+
+
 class RunCost:
     """Wall time and peak resident memory of one notebook run.
 
@@ -331,6 +367,9 @@ class RunCost:
     column existed read as ``unrecorded``). ``peak_rss_mb`` is the kernel's
     own peak (``getrusage``: the whole process lifetime, so start it in a fresh kernel), and
     ``peak_child_rss_mb`` the largest peak of its finished child processes (data workers).
+    ``cpu_s``: the CPU seconds the kernel and those children used; ``steal_pct``: the machine's
+    steal time over the run (:func:`steal_percent`; empty where not measurable), which tells a run
+    on a throttled host from a slow notebook.
     """
 
     def __init__(self, notebook: str, profile: str):
@@ -338,6 +377,7 @@ class RunCost:
             raise ValueError(f"notebook must be a non-empty name, got {notebook!r}")
         self.notebook, self.profile = notebook, str(profile)
         self.t0 = time.perf_counter()
+        self.cpu0, self.ticks0 = _cpu_seconds(), host_cpu_ticks()
 
     def finish(self, details: str = "", out_dir=None, caches: str = "none") -> dict:
         """Record the run; returns its row. ``caches``: one of :data:`CACHE_STATES` (see
@@ -346,11 +386,13 @@ class RunCost:
 
         if caches not in CACHE_STATES:
             raise ValueError(f"caches must be one of {', '.join(CACHE_STATES)}; got {caches!r}")
+        steal = steal_percent(self.ticks0, host_cpu_ticks())
         row = {"notebook": self.notebook, "profile": self.profile, "caches": caches,
                "wall_s": round(time.perf_counter() - self.t0, 1),
                "peak_rss_mb": round(_max_rss_mb(resource.RUSAGE_SELF), 1),
                "peak_child_rss_mb": round(_max_rss_mb(resource.RUSAGE_CHILDREN), 1),
-               "cores": os.cpu_count(), "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
+               "cores": os.cpu_count(), "cpu_s": round(_cpu_seconds() - self.cpu0, 1),
+               "steal_pct": "" if steal is None else round(steal, 1), "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
                "details": details}
         path = Path(out_dir or figures_dir()) / "run_costs.csv"
         rows = read_run_costs(path)
@@ -370,21 +412,24 @@ class RunCost:
         r = getattr(self, "row", None)
         if r is None:
             return f"{self.notebook} ({self.profile}): {time.perf_counter() - self.t0:.0f} s so far"
-        return (f"{r['notebook']} ({r['profile']}, caches {r['caches']}): {r['wall_s']:.0f} s wall time, peak memory {r['peak_rss_mb']:.0f} MB "
+        steal = f", host steal {r['steal_pct']:.0f}% of the CPU time" if r["steal_pct"] != "" else ""
+        return (f"{r['notebook']} ({r['profile']}, caches {r['caches']}): {r['wall_s']:.0f} s wall time{steal}, "
+                f"peak memory {r['peak_rss_mb']:.0f} MB "
                 f"(kernel), {r['peak_child_rss_mb']:.0f} MB (largest worker); recorded in run_costs.csv"
                 + (f"; {r['details']}" if r["details"] else ""))
 
 
 def read_run_costs(path=None) -> list[dict]:
     """The rows of ``run_costs.csv`` (``[]`` if absent); ``caches`` is ``unrecorded`` in rows written
-    before that column existed."""
+    before that column existed, and a column a row predates (``cpu_s``, ``steal_pct``) is ``""``."""
     from .utils import figures_dir
 
     path = Path(path or figures_dir() / "run_costs.csv")
     if not path.exists():
         return []
     with open(path, newline="") as f:
-        return [{**r, "caches": r.get("caches") or "unrecorded"} for r in csv.DictReader(f)]
+        return [{**{c: "" for c in RUN_COST_COLUMNS}, **{k: v for k, v in r.items() if v is not None},
+                 "caches": r.get("caches") or "unrecorded"} for r in csv.DictReader(f)]
 
 
 # ---------------------------------------------------------------------------------------------

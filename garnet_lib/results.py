@@ -255,11 +255,12 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
     """One row per notebook of one profile's ``run_costs.csv`` rows
     (``garnet_lib.reports.read_run_costs``), in notebook order, and a total row.
 
-    Columns: ``empty_min``/``empty_gb`` (its last run from empty caches), ``cached_min``/``cached_gb``
-    (its last run with every cache reused), minutes and GB; a notebook that owns no cache (``none``)
+    Columns: ``empty_min``/``empty_gb``/``empty_steal`` (its last run from empty caches),
+    ``cached_min``/``cached_gb``/``cached_steal`` (its last run with every cache reused), minutes, GB
+    and the host's steal time in percent (``None`` for a row recorded without it); a notebook that owns no cache (``none``)
     fills both; a kind never recorded is ``None``. ``last``: the cache state, time and details of
     its latest run of any kind. The total sums each column over the notebooks that have it
-    (``*_count`` says how many).
+    (``*_count`` says how many); its steal is the largest of the runs it adds up.
     """
     by_nb = {}
     for r in run_costs:
@@ -274,6 +275,7 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
             r = max(hit, key=lambda r: r["finished_utc"]) if hit else None
             row[kind + "_min"] = float(r["wall_s"]) / 60.0 if r else None
             row[kind + "_gb"] = max(float(r["peak_rss_mb"]), float(r["peak_child_rss_mb"])) / 1024.0 if r else None
+            row[kind + "_steal"] = float(r["steal_pct"]) if r and r.get("steal_pct") not in (None, "") else None
         latest = max(rows, key=lambda r: r["finished_utc"])
         row["last"] = f"{latest.get('caches', 'unrecorded')}, {latest['finished_utc']}" + \
             (f": {latest['details']}" if latest.get("details") else "")
@@ -285,6 +287,8 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
             total[kind + "_count"] = len(have)
             total[kind + "_min"] = sum(r[kind + "_min"] for r in have) if have else None
             total[kind + "_gb"] = max(r[kind + "_gb"] for r in have) if have else None
+            steals = [r[kind + "_steal"] for r in have if r[kind + "_steal"] is not None]
+            total[kind + "_steal"] = max(steals) if steals else None
         total["last"] = (f"from empty: {total['empty_count']} of {len(out)} notebooks recorded; "
                          f"with caches: {total['cached_count']} of {len(out)}")
         out.append(total)
@@ -308,10 +312,10 @@ def costs_table(run_costs: list[dict], profile: str, order=None, out_dir=None, n
     from .reports import markdown_table, write_table
 
     rows = cost_rows([r for r in run_costs if r["profile"] == profile], order)
-    cols = ["notebook", "empty_min", "empty_gb", "cached_min", "cached_gb", "last"]
-    heads = ["notebook", "from empty caches (min)", "peak (GB)", "caches reused (min)", "peak (GB)",
-             "latest run: caches, finished (UTC), what ran"]
-    digits = {c: 1 for c in cols}
+    cols = ["notebook", "empty_min", "empty_gb", "empty_steal", "cached_min", "cached_gb", "cached_steal", "last"]
+    heads = ["notebook", "from empty caches (min)", "peak (GB)", "host steal (%)", "caches reused (min)", "peak (GB)",
+             "host steal (%)", "latest run: caches, finished (UTC), what ran"]
+    digits = {c: (0 if c.endswith("_steal") else 1) for c in cols}
     if out_dir is not None:
         write_table(rows, cols, out_dir, name, heads, digits=digits)
     return markdown_table(rows, cols, heads, digits=digits)

@@ -108,9 +108,12 @@ print("not drawn yet:", ", ".join(missing) if missing else "none")
 # with caches reused; a notebook that owns no cache (02, 08) fills both. The *total* row adds up the
 # notebooks that have a row of that kind, so it is not one fresh-clone measurement, and a `-` marks a
 # kind not recorded with this column yet. The aims are the whole `cpu` profile under 120 minutes
-# from a fresh clone, under 10 with checkpoints cached, and every notebook under 4 GB. This machine's
-# speed drifts (the same training step took 1.6 times longer in one run than in another), so compare
-# rows with care.
+# from a fresh clone, under 10 with checkpoints cached, and every notebook under 4 GB. This machine is
+# a virtual machine on a shared host, and its speed drifts: when the host is oversubscribed, part of
+# its CPU time is *stolen* (given to other guests), and the same benchmark step ran 6 times slower at
+# 42% steal than at 0%. So each run also records the host's steal time over the run (`steal_pct`,
+# from `/proc/stat`; `-` for runs recorded before it was), and a time measured at more than 10%
+# steal says more about the host than about the notebook.
 
 # %% tags=[]
 display(Markdown(results.costs_table(reports.read_run_costs(), PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
@@ -124,7 +127,9 @@ for kind, aim in (("empty", 120), ("cached", 10)):
     print(f"{'from empty caches' if kind == 'empty' else 'caches reused'}: {total[kind + '_min']:.1f} min over "
           f"{total[kind + '_count']} of {n_nb} notebooks, peak {total[kind + '_gb']:.1f} GB; aim under {aim} min: "
           + ("met" if done and total[kind + "_min"] < aim else "not met" if total[kind + "_min"] >= aim
-             else "not known yet (notebooks missing)"))
+             else "not known yet (notebooks missing)")
+          + (f" (measured with up to {total[kind + '_steal']:.0f}% host steal)"
+             if (total.get(kind + "_steal") or 0) > 10 else ""))
 
 # %% tags=[]
 cost.finish(details=f"{len(tables)} tables read")

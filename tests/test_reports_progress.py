@@ -1,6 +1,7 @@
 """Reports (tables, run costs), notebook progress lines and figure saving."""
 import csv
 import math
+import time
 
 import matplotlib
 
@@ -53,6 +54,38 @@ def test_run_costs_keep_the_last_run_of_each_cache_state(tmp_path):
     (tmp_path / "old.csv").write_text("notebook,profile,wall_s,peak_rss_mb,peak_child_rss_mb,cores,finished_utc,details\n"
                                       "01_x,cpu,1.0,2.0,3.0,2,t,\n")
     assert reports.read_run_costs(tmp_path / "old.csv")[0]["caches"] == "unrecorded"
+
+
+def test_steal_percent_from_two_readings(tmp_path):
+    # user nice system idle iowait irq softirq steal guest guest_nice: steal 30 of 100 ticks; the guest
+    # counters are already inside user time and must not count twice
+    before = [100, 0, 10, 50, 0, 0, 0, 20, 7, 0]
+    after = [150, 0, 15, 65, 0, 0, 0, 50, 40, 0]
+    assert reports.steal_percent(before, after) == pytest.approx(30.0)
+    assert reports.steal_percent(before, before) is None and reports.steal_percent(None, after) is None
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  1 2 3 4 5 6 7 8 9 10\ncpu0 1 1 1 1 1 1 1 1 1 1\n")
+    assert reports.host_cpu_ticks(stat) == [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
+    stat.write_text("intr 5\n")
+    assert reports.host_cpu_ticks(stat) is None and reports.host_cpu_ticks(tmp_path / "absent") is None
+
+
+def test_run_cost_records_cpu_time_and_steal(tmp_path):
+    cost = reports.RunCost("01_x", "cpu")
+    t = time.process_time()
+    while time.process_time() - t < 0.2:  # burn 0.2 s of CPU
+        pass
+    row = cost.finish(out_dir=tmp_path)
+    assert row["cpu_s"] >= 0.15
+    if reports.host_cpu_ticks() is not None:  # Linux
+        assert 0.0 <= row["steal_pct"] <= 100.0 and "host steal" in str(cost)
+    back = reports.read_run_costs(tmp_path / "run_costs.csv")[0]
+    assert float(back["cpu_s"]) == pytest.approx(row["cpu_s"])
+    # a row from before the columns existed reads them as empty
+    (tmp_path / "old.csv").write_text("notebook,profile,caches,wall_s,peak_rss_mb,peak_child_rss_mb,cores,finished_utc,"
+                                      "details\n01_x,cpu,empty,1.0,2.0,3.0,2,t,\n")
+    old = reports.read_run_costs(tmp_path / "old.csv")[0]
+    assert old["steal_pct"] == "" and old["cpu_s"] == "" and old["wall_s"] == "1.0"
 
 
 def test_cache_state():
