@@ -1,7 +1,8 @@
 """Evaluation drivers: run a model (or any callable) over a data set and score it.
 
 :func:`evaluate` scores occupancy IoU after each view of every test sequence (against the ground
-truth of the model's ``output_frame``); :func:`depth_quality` scores a depthnet's depth and mask;
+truth of the model's ``output_frame``); :func:`depth_quality` scores a depthnet's depth and mask, and
+:func:`learnt_input_ablation` what its errors cost a learnt-depth model;
 :func:`reference_frame_probs` gives any model's probabilities in the first view's frame (LSM's
 world-grid output resampled, :func:`world_to_reference`); :func:`validation_loss` is the held-out
 occupancy loss that decides when a baseline stops training. The IoU maths is :mod:`garnet_lib.metrics`.
@@ -214,6 +215,56 @@ def depth_quality(depthnet, dataset, batch_size: int = 8, max_items: int | None 
             views += depth.shape[0]
     return {"depth_abs_error": abs_sum / max(fg_count, 1.0), "depth_rel_error": rel_sum / max(fg_count, 1.0),
             "mask_iou": inter / max(union, 1.0), "n_views": int(views)}
+
+
+#: What :func:`learnt_input_ablation` feeds the unprojection of a learnt-depth model: its own
+#: predictions, or the true mask, or the true depth on the true foreground, or both.
+LEARNT_INPUT_VARIANTS = ("predicted", "true mask", "true depth", "true both")
+
+
+@contextmanager
+def true_inputs(model, depth: bool, mask: bool):
+    """Within the block, ``model`` (a GRNN with a depthnet, ``grnn_learnt_depth``) unprojects the
+    batch's true ``mask`` (if ``mask``) and the batch's true ``depth`` on the true foreground pixels
+    (if ``depth``; its predicted depth elsewhere) instead of its depthnet's; restored on exit."""
+    m = getattr(model, "module", model)
+    if getattr(m, "depthnet", None) is None or not hasattr(m, "depth_and_mask"):
+        raise ValueError(f"true_inputs needs a model with a depthnet (grnn_learnt_depth), got {type(m).__name__}")
+    own = m.depth_and_mask
+
+    def substituted(batch):
+        d, k, extra = own(batch)
+        fg = batch["mask"].float() > 0.5
+        if depth:
+            d = torch.where(fg, batch["depth"].float(), d)
+        if mask:
+            k = batch["mask"].float()
+        return d, k, extra
+
+    m.depth_and_mask = substituted
+    try:
+        yield model
+    finally:
+        del m.depth_and_mask  # the instance attribute: the class's method is seen again
+
+
+def learnt_input_ablation(model, dataset, threshold: float, grid: Grid, variants=LEARNT_INPUT_VARIANTS,
+                          **kwargs) -> dict:
+    """What limits a learnt-depth model: ``{variant: evaluate_reference(...) result}`` on
+    ``dataset`` for each of :data:`LEARNT_INPUT_VARIANTS` (its own depth and mask, then the true
+    mask, the true depth, both), the same network weights throughout. ``kwargs``: as
+    :func:`evaluate` (batch size, device, amp, progress)."""
+    bad = [v for v in variants if v not in LEARNT_INPUT_VARIANTS]
+    if bad:
+        raise ValueError(f"unknown variants {bad}; expected some of {LEARNT_INPUT_VARIANTS}")
+    out = {}
+    for v in variants:
+        if v == "predicted":
+            out[v] = evaluate_reference(model, dataset, threshold, grid, **kwargs)
+            continue
+        with true_inputs(model, depth=v in ("true depth", "true both"), mask=v in ("true mask", "true both")):
+            out[v] = evaluate_reference(model, dataset, threshold, grid, **kwargs)
+    return out
 
 
 def world_to_reference(volume: torch.Tensor, angles: torch.Tensor, grid: Grid) -> torch.Tensor:

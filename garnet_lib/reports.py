@@ -293,6 +293,27 @@ def depth_quality_table(quality: dict, out_dir=None, name: str = "03_depth_quali
     return markdown_table(rows, cols, heads, digits=3)
 
 
+def learnt_input_table(ablation: dict, reference: dict | None = None, out_dir=None,
+                       name: str = "03_learnt_inputs") -> str:
+    """:func:`garnet_lib.evaluation.learnt_input_ablation` as Markdown (and files): mean IoU after
+    each view and over the views per input variant; ``reference``: an ``evaluate`` result of the
+    model trained on true depth, as a last row."""
+    rows = []
+    named = [(f"ours + learnt depth, {v} depth and mask" if v == "predicted" else f"ours + learnt depth, {v}", r)
+             for v, r in ablation.items()]
+    if reference is not None:
+        named.append(("ours + gt depth (trained on true depth)", reference))
+    for label, r in named:
+        m = np.asarray(r["iou"], dtype=np.float64).mean(0)
+        rows.append({"inputs": label, **{f"view-{t + 1}": float(v) for t, v in enumerate(m)}, "mean": float(m.mean())})
+    T = len(rows[0]) - 2 if rows else 0
+    cols = ["inputs"] + [f"view-{t + 1}" for t in range(T)] + ["mean"]
+    heads = ["what is unprojected"] + [f"IoU view {t + 1}" for t in range(T)] + ["mean"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads, digits=3)
+    return markdown_table(rows, cols, heads, digits=3)
+
+
 # ---------------------------------------------------------------------------------------------
 # What a notebook run cost
 # ---------------------------------------------------------------------------------------------

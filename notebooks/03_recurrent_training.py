@@ -255,6 +255,11 @@ for env in ENVIRONMENTS:
 # on the two-object test views, after its pretraining alone and after the end-to-end fine-tuning:
 # the mean absolute z-depth error on the true foreground (world units; the grid is 1 unit wide, a
 # voxel 1/S), and the IoU of its mask with the true mask.
+#
+# The second table says which of the two errors costs the reconstruction: the very same trained
+# network is scored with its own depth and mask, then with the true mask, with the true depth on the
+# true foreground (its own mask), and with both true (`garnet_lib.evaluation.learnt_input_ablation`),
+# beside ours trained on true depth.
 
 # %% [markdown] tags=[]
 # **What was tried for the learnt depth** (the aims: depth error at most one voxel, 1/32 = 0.031
@@ -270,6 +275,12 @@ for env in ENVIRONMENTS:
 # first view (0.37 → 0.40). Both aims are still missed, and the depthnet's loss was still falling at
 # 12000 iterations (0.039 at 8000, 0.026 at 12000, averaged over the last 25). Not tried: training
 # the 3D part on predicted depth from the start.
+#
+# **What holds it below 0.50 is the depth, not the mask** (the second table). Given the true mask,
+# the same network gains only 0.009 at view 4 (0.454 → 0.463). Given the true depth on the true
+# foreground, it gains 0.082 (0.536) and clears 0.50 from view 2 on. Given both, it reaches 0.546, still
+# below ours trained on true depth (0.612): fine-tuning on predicted depth cost the 3D part some of
+# what it did with exact input. So the IoU aim goes through the depth aim: a better depthnet is the lever.
 
 # %% tags=[]
 models_multi, test_multi = runs["multi"]["models"], runs["multi"].pop("test")  # its last use: released below
@@ -279,6 +290,11 @@ if "grnn_learnt_depth" in models_multi:
         quality["pretrained alone"] = evaluation.depth_quality(models_multi["depthnet"].depthnet, test_multi)
     quality["after end-to-end fine-tuning"] = evaluation.depth_quality(models_multi["grnn_learnt_depth"].depthnet, test_multi)
     display(Markdown(reports.depth_quality_table(quality, out_dir=figures_dir())))
+    # what its depth and mask errors cost: the same network fed the true mask, the true depth, both
+    ablation = evaluation.learnt_input_ablation(models_multi["grnn_learnt_depth"], test_multi, THRESHOLD, grid,
+                                                batch_size=profile.train.batch_size)
+    display(Markdown(reports.learnt_input_table(ablation, reference=runs["multi"]["results"]["grnn"],
+                                                out_dir=figures_dir())))
     viz.save(viz.learnt_depth_figure(models_multi["grnn_learnt_depth"].depthnet,
                                      experiments.example_batch(test_multi, [0, len(test_multi) // 2])),
              "03_learnt_depth.png", dpi=90)

@@ -200,3 +200,35 @@ def test_space_carving_ignores_autocast():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         bf16 = carve(batch)["occupancy_probs"]
     assert bf16.dtype == fp32.dtype == torch.float32 and torch.equal(bf16, fp32)
+
+
+def test_learnt_input_ablation_with_true_inputs_is_the_gt_depth_network():
+    """Fed the true depth and mask, a learnt-depth model's 3D part scores exactly what the same
+    weights score in a plain GRNN that reads depth and mask from the batch; the other variants
+    differ from it and from each other, and the model's own depthnet is back afterwards."""
+    from garnet_lib.camera import Grid
+    from garnet_lib.config import get_profile
+    from garnet_lib.data import ViewSequenceDataset
+    from garnet_lib.evaluation import LEARNT_INPUT_VARIANTS, evaluate_reference, learnt_input_ablation, true_inputs
+    from garnet_lib.models import build_model
+    from garnet_lib.testing import synthetic_arrays
+
+    profile = get_profile("smoke")
+    grid = Grid.from_config(profile.data)
+    data = ViewSequenceDataset(synthetic_arrays(profile, n=4), profile.data, seq_len=3, walks_per_scene=1, seed=5)
+    torch.manual_seed(0)
+    learnt, plain = build_model("grnn_learnt_depth", profile).eval(), build_model("grnn", profile).eval()
+    plain.load_state_dict({k: v for k, v in learnt.state_dict().items() if not k.startswith("depthnet.")})
+    kw = dict(threshold=0.4, grid=grid, batch_size=2, amp="off")
+    res = learnt_input_ablation(learnt, data, **kw)
+    assert list(res) == list(LEARNT_INPUT_VARIANTS)
+    np.testing.assert_array_equal(res["true both"]["iou"], evaluate_reference(plain, data, **kw)["iou"])
+    ious = [res[v]["iou"] for v in LEARNT_INPUT_VARIANTS]
+    assert all(not np.array_equal(a, b) for i, a in enumerate(ious) for b in ious[i + 1:])
+    # restored: the model's own prediction again
+    np.testing.assert_array_equal(evaluate_reference(learnt, data, **kw)["iou"], res["predicted"]["iou"])
+    with pytest.raises(ValueError, match="needs a model with a depthnet"):
+        with true_inputs(plain, depth=True, mask=True):
+            pass
+    with pytest.raises(ValueError, match="unknown variants"):
+        learnt_input_ablation(learnt, data, variants=("oracle",), **kw)

@@ -152,3 +152,14 @@ def test_training_table_states_the_rule_and_the_stop(tmp_path):
     assert "| multi | ours+gt depth | 4 | 2 | fixed count | - | - |" in md
     assert "at most 1250" in md and "250: 0.0800, 500: 0.0795" in md and "| 500 | 500 |" in md
     assert (tmp_path / "03_training.csv").exists()
+
+
+def test_learnt_input_table_means_per_view(tmp_path):
+    ab = {"predicted": {"iou": [[0.1, 0.2], [0.3, 0.4]]}, "true mask": {"iou": [[0.5, 0.5], [0.5, 0.7]]}}
+    md = reports.learnt_input_table(ab, reference={"iou": [[1.0, 1.0], [0.0, 0.5]]}, out_dir=tmp_path)
+    lines = md.splitlines()
+    assert lines[0] == "| what is unprojected | IoU view 1 | IoU view 2 | mean |"
+    assert lines[2] == "| ours + learnt depth, predicted depth and mask | 0.200 | 0.300 | 0.250 |"
+    assert lines[3] == "| ours + learnt depth, true mask | 0.500 | 0.600 | 0.550 |"
+    assert lines[4] == "| ours + gt depth (trained on true depth) | 0.500 | 0.750 | 0.625 |"
+    assert (tmp_path / "03_learnt_inputs.csv").exists()
