@@ -230,7 +230,7 @@ def true_inputs(model, depth: bool, mask: bool):
     m = getattr(model, "module", model)
     if getattr(m, "depthnet", None) is None or not hasattr(m, "depth_and_mask"):
         raise ValueError(f"true_inputs needs a model with a depthnet (grnn_learnt_depth), got {type(m).__name__}")
-    own = m.depth_and_mask
+    own, shadowed = m.depth_and_mask, m.__dict__.get("depth_and_mask")
 
     def substituted(batch):
         d, k, extra = own(batch)
@@ -245,7 +245,10 @@ def true_inputs(model, depth: bool, mask: bool):
     try:
         yield model
     finally:
-        del m.depth_and_mask  # the instance attribute: the class's method is seen again
+        if shadowed is None:
+            del m.depth_and_mask  # the class's method is seen again
+        else:
+            m.depth_and_mask = shadowed
 
 
 def learnt_input_ablation(model, dataset, threshold: float, grid: Grid, variants=LEARNT_INPUT_VARIANTS,
@@ -253,15 +256,13 @@ def learnt_input_ablation(model, dataset, threshold: float, grid: Grid, variants
     """What limits a learnt-depth model: ``{variant: evaluate_reference(...) result}`` on
     ``dataset`` for each of :data:`LEARNT_INPUT_VARIANTS` (its own depth and mask, then the true
     mask, the true depth, both), the same network weights throughout. ``kwargs``: as
-    :func:`evaluate` (batch size, device, amp, progress)."""
+    :func:`evaluate` (batch size, device, amp, progress). Leave ``"predicted"`` out of ``variants``
+    when the model's own score is at hand already (Table 1's)."""
     bad = [v for v in variants if v not in LEARNT_INPUT_VARIANTS]
     if bad:
         raise ValueError(f"unknown variants {bad}; expected some of {LEARNT_INPUT_VARIANTS}")
     out = {}
-    for v in variants:
-        if v == "predicted":
-            out[v] = evaluate_reference(model, dataset, threshold, grid, **kwargs)
-            continue
+    for v in variants:  # "predicted": neither substituted
         with true_inputs(model, depth=v in ("true depth", "true both"), mask=v in ("true mask", "true both")):
             out[v] = evaluate_reference(model, dataset, threshold, grid, **kwargs)
     return out

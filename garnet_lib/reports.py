@@ -303,10 +303,12 @@ def learnt_input_table(ablation: dict, reference: dict | None = None, out_dir=No
              for v, r in ablation.items()]
     if reference is not None:
         named.append(("ours + gt depth (trained on true depth)", reference))
+    T = 0
     for label, r in named:
-        m = np.asarray(r["iou"], dtype=np.float64).mean(0)
-        rows.append({"inputs": label, **{f"view-{t + 1}": float(v) for t, v in enumerate(m)}, "mean": float(m.mean())})
-    T = len(rows[0]) - 2 if rows else 0
+        m = mean_per_view(r)
+        T = len(m)
+        rows.append({"inputs": label, **{f"view-{t + 1}": float(v) for t, v in enumerate(m)},
+                     "mean": area_under_curve(m)})
     cols = ["inputs"] + [f"view-{t + 1}" for t in range(T)] + ["mean"]
     heads = ["what is unprojected"] + [f"IoU view {t + 1}" for t in range(T)] + ["mean"]
     if out_dir is not None:

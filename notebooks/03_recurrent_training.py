@@ -291,8 +291,11 @@ if "grnn_learnt_depth" in models_multi:
     quality["after end-to-end fine-tuning"] = evaluation.depth_quality(models_multi["grnn_learnt_depth"].depthnet, test_multi)
     display(Markdown(reports.depth_quality_table(quality, out_dir=figures_dir())))
     # what its depth and mask errors cost: the same network fed the true mask, the true depth, both
-    ablation = evaluation.learnt_input_ablation(models_multi["grnn_learnt_depth"], test_multi, THRESHOLD, grid,
-                                                batch_size=profile.train.batch_size)
+    # (its own depth and mask: Table 1's score, already at hand)
+    ablation = {"predicted": runs["multi"]["results"]["grnn_learnt_depth"],
+                **evaluation.learnt_input_ablation(models_multi["grnn_learnt_depth"], test_multi, THRESHOLD, grid,
+                                                   variants=evaluation.LEARNT_INPUT_VARIANTS[1:],
+                                                   batch_size=profile.train.batch_size)}
     display(Markdown(reports.learnt_input_table(ablation, reference=runs["multi"]["results"]["grnn"],
                                                 out_dir=figures_dir())))
     viz.save(viz.learnt_depth_figure(models_multi["grnn_learnt_depth"].depthnet,

@@ -225,6 +225,11 @@ def test_learnt_input_ablation_with_true_inputs_is_the_gt_depth_network():
     np.testing.assert_array_equal(res["true both"]["iou"], evaluate_reference(plain, data, **kw)["iou"])
     ious = [res[v]["iou"] for v in LEARNT_INPUT_VARIANTS]
     assert all(not np.array_equal(a, b) for i, a in enumerate(ious) for b in ious[i + 1:])
+    # nested: leaving the inner block gives the outer substitution back, not the model's own
+    with true_inputs(learnt, depth=True, mask=True):
+        with true_inputs(learnt, depth=False, mask=True):
+            pass
+        np.testing.assert_array_equal(evaluate_reference(learnt, data, **kw)["iou"], res["true both"]["iou"])
     # restored: the model's own prediction again
     np.testing.assert_array_equal(evaluate_reference(learnt, data, **kw)["iou"], res["predicted"]["iou"])
     with pytest.raises(ValueError, match="needs a model with a depthnet"):
