@@ -120,25 +120,75 @@ def view_panels(out: dict, view: int):
     return fig
 
 
+def _unit_face_corners() -> dict:
+    """``{(axis, side): (4, 3)}``: the corners, in order around the face, of the face of the unit cube
+    ``[0, 1]^3`` normal to ``axis`` on its low (``side`` 0) or high (1) side."""
+    out = {}
+    for d in range(3):
+        a, b = [k for k in range(3) if k != d]
+        for side in (0, 1):
+            quad = np.zeros((4, 3))
+            quad[:, d] = side
+            quad[:, a] = (0, 1, 1, 0)
+            quad[:, b] = (0, 0, 1, 1)
+            out[d, side] = quad
+    return out
+
+
+_FACE_CORNERS = _unit_face_corners()
+
+
+def exposed_faces(filled: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The faces of a voxel set that separate a filled voxel from an empty one (or from outside).
+
+    ``filled (X, Y, Z)`` bool, voxel ``[x, y, z]`` the unit cube at ``(x, y, z)``. Returns ``quads
+    (N, 4, 3)`` corner coordinates, ``voxel (N, 3)`` the filled voxel each face belongs to and
+    ``normal (N, 3)`` its outward unit normal (``+-e_axis``).
+    """
+    filled = np.asarray(filled, dtype=bool)
+    if filled.ndim != 3:
+        raise ValueError(f"filled must be a 3D array, got shape {filled.shape}")
+    pad = np.pad(filled, 1)
+    quads, voxel, normal = [], [], []
+    for d in range(3):
+        for side, step in ((0, -1), (1, 1)):
+            neighbour = np.roll(pad, -step, axis=d)[1:-1, 1:-1, 1:-1]  # filled[v + step * e_d]
+            ex = np.argwhere(filled & ~neighbour)
+            quads.append(ex[:, None, :] + _FACE_CORNERS[d, side][None])
+            voxel.append(ex)
+            n = np.zeros((len(ex), 3))
+            n[:, d] = step
+            normal.append(n)
+    return np.concatenate(quads), np.concatenate(voxel), np.concatenate(normal)
+
+
 def voxel_image(labels: np.ndarray, ax=None, title: str | None = None, colors=None, elev=25, azim=-60):
     """Draw ``(S, S, S)`` labels (``[k, j, i]`` = (z, y, x) of the grid frame; 0 empty) as cubes.
 
     Drawn with the grid's ``x`` right, ``y`` down (as the reference camera sees it, y flipped
-    to point up on screen) and ``z`` (depth) into the picture.
+    to point up on screen) and ``z`` (depth) into the picture. Only the faces between a filled
+    voxel and an empty one are drawn (:func:`exposed_faces`), all in one ``Poly3DCollection``,
+    shaded as ``Axes3D.voxels`` shades (the same light, factor ``0.3 + 0.7 (n.l + 1) / 2``):
+    the same picture as ``ax.voxels``, which makes an artist per voxel and takes about 100x longer
+    (``tests/benchmarks/bench_viz.py``: 34.5 s against 0.36 s for a figure of 8 panels at 32^3).
     """
+    from matplotlib.colors import LightSource
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
     plt = _plt()
     if ax is None:
         fig = plt.figure(figsize=(4, 4))
         ax = fig.add_subplot(projection="3d")
-    colors = INSTANCE_COLORS if colors is None else colors
+    colors = INSTANCE_COLORS if colors is None else np.asarray(colors, dtype=float)
     lab = np.asarray(labels)
     # to plot axes (x, depth, up): x = i, depth = k, up = S - 1 - j
     vol = np.transpose(lab, (2, 0, 1))[:, :, ::-1]
-    filled = vol > 0
-    facecolors = np.zeros(vol.shape + (4,))
-    facecolors[..., :3] = colors[vol % len(colors)]
-    facecolors[..., 3] = 1.0
-    ax.voxels(filled, facecolors=facecolors, edgecolor=(0, 0, 0, 0.15), linewidth=0.2)
+    quads, voxel, normal = exposed_faces(vol > 0)
+    if len(quads):
+        light = LightSource(azdeg=225, altdeg=19.4712).direction  # Axes3D.voxels' default light
+        rgb = colors[vol[tuple(voxel.T)] % len(colors)] * (0.3 + 0.35 * (normal @ light + 1))[:, None]
+        face = np.concatenate([np.clip(rgb, 0, 1), np.ones((len(rgb), 1))], axis=1)
+        ax.add_collection3d(Poly3DCollection(quads, facecolors=face, edgecolors=(0, 0, 0, 0.15), linewidths=0.2))
     ax.view_init(elev=elev, azim=azim)
     ax.set_axis_off()
     S = lab.shape[0]
