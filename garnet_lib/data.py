@@ -244,7 +244,8 @@ class SplitCache:
         """All arrays of the split, concatenated over shards; a corrupted shard triggers regeneration.
 
         Each shard is checked against its digest and copied into arrays allocated once for the whole
-        split, then dropped, so loading needs the split's memory plus one shard's (not twice the split's)."""
+        split, then dropped, so loading needs the split's memory plus one shard's (not twice the split's).
+        The arrays are read-only."""
         for attempt in range(2):
             self.ensure(workers=workers, progress=progress)
             man = json.loads(self.manifest_path.read_text())
@@ -264,6 +265,8 @@ class SplitCache:
                     out[k][sh["first"]: sh["first"] + sh["count"]] = v
                 del arrays
             if ok and out is not None:
+                for v in out.values():  # read-only: shared by every dataset built on them, and their
+                    v.flags.writeable = False  # digest can be remembered (garnet_lib.evalcache)
                 return out
             self.manifest_path.unlink(missing_ok=True)  # corrupted: regenerate once
         raise RuntimeError(f"cache at {self.path} could not be regenerated into a valid state")

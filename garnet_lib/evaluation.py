@@ -16,6 +16,7 @@ import torch
 
 from .camera import Grid, rotation_world_to_camera_torch
 from .data import collate
+from .evalcache import memoize
 from .metrics import category_names, per_view_iou
 from .progress import progress_bar
 from .unproject import rotate_to_reference
@@ -81,12 +82,14 @@ def _batches(dataset, n: int, batch_size: int, device: torch.device, progress: b
 EVAL_AMP = "auto"
 
 
+@memoize("score", skip=("progress",))
 def _score(model, dataset, threshold: float, targets: dict, batch_size: int = 4, device=None, amp: str = EVAL_AMP,
            progress: bool = False, max_items: int | None = None) -> dict:
     """One pass of ``model`` over ``dataset``, its probabilities scored once per target.
 
     ``targets``: ``{label: (ground-truth key, transform)}``, ``transform(probs, batch) -> probs``
     (``None``: as predicted). The options are :func:`evaluate`'s. Returns ``{label: evaluate-dict}``.
+    Cached on disk by :func:`garnet_lib.evalcache.memoize` (every caller of it is).
     """
     device = _device_of(model, device)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
@@ -183,6 +186,7 @@ def view_sensitivity(model, batch: dict, threshold: float, grid: Grid | None = N
             "occupied": [float(occ[:, t].float().mean()) for t in range(T)]}
 
 
+@memoize("depth_quality")
 def depth_quality(depthnet, dataset, batch_size: int = 8, max_items: int | None = None, threshold: float = 0.5) -> dict:
     """How good a :class:`~garnet_lib.models.DepthNet`'s predictions are on the views of ``dataset``.
 

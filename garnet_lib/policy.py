@@ -60,6 +60,7 @@ from .camera import ACTIONS, ACTION_NAMES, Grid, ViewSphere
 from .checkpoints import CheckpointMismatchError
 from .config import CATEGORIES, config_hash
 from .data import ViewSequenceDataset, dataset_dir
+from .evalcache import memoize
 from .metrics import iou
 from .models.policy import PolicyNet
 from .progress import progress_bar
@@ -377,6 +378,7 @@ def fixed_chooser(actions: np.ndarray):
     return lambda t, env, ep: actions[:, t]
 
 
+@memoize("oneway")
 def choose_oneway(env: ActiveEnv, scenes, first_views, n_views: int = 4) -> dict:
     """Score the 8 oneway directions on ``(scenes, first_views)`` (the val split's): returns
     ``{"final_iou": (8,) mean IoU after the last view, "best": index of ACTIONS, "name": ...}``."""
@@ -682,6 +684,7 @@ def first_views(n_scenes: int, per_scene: int, n_views: int, seed: int = 0) -> n
     return np.stack([rng.choice(int(n_views), size=int(per_scene), replace=False) for _ in range(int(n_scenes))])
 
 
+@memoize("policies", skip=("progress",))
 def evaluate_policies(env: ActiveEnv, scenes, views_per_scene: np.ndarray, policies: dict, oneway: int,
                       n_views: int = 4, n_random: int = 20, n_oracle_samples: int = 100, seed: int = 0,
                       chunk: int = 64, progress: bool = True) -> dict:

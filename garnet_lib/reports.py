@@ -324,19 +324,26 @@ RUN_COST_COLUMNS = ["notebook", "profile", "caches", "wall_s", "peak_rss_mb", "p
                     "cpu_s", "steal_pct", "finished_utc", "details"]
 
 #: What a notebook run found in the caches it owns (data sets, checkpoints): ``empty`` (it computed
-#: every one), ``cached`` (it reused every one), ``partial`` (some of each), ``none`` (it owns no
-#: cache, so both kinds of run cost the same). ``run_costs.csv`` keeps the last run of each kind.
-CACHE_STATES = ("empty", "cached", "partial", "none")
+#: every one), ``cached`` (it reused every one and computed its evaluations), ``results`` (it reused
+#: every one and every evaluation result too, :mod:`garnet_lib.evalcache`), ``partial`` (some of
+#: each), ``none`` (it owns no cache, so every kind of run costs the same). ``run_costs.csv`` keeps
+#: the last run of each kind.
+CACHE_STATES = ("empty", "cached", "results", "partial", "none")
 
 
-def cache_state(computed: int, total: int) -> str:
+def cache_state(computed: int, total: int, evaluations: dict | None = None) -> str:
     """The :data:`CACHE_STATES` entry of a run that computed ``computed`` of the ``total`` cached
-    steps it owns (and reused the rest)."""
+    steps it owns (and reused the rest). ``evaluations``: the run's
+    :func:`garnet_lib.evalcache.stats`; a run that reused every step is ``results`` when it also
+    read back at least one evaluation and computed none (``misses`` and ``uncached`` both 0)."""
     computed, total = int(computed), int(total)
     if not 0 <= computed <= total:
         raise ValueError(f"cache_state needs 0 <= computed <= total, got {computed} of {total}")
     if total == 0:
         return "none"
+    if computed == 0 and evaluations and evaluations.get("hits", 0) > 0 \
+            and evaluations.get("misses", 0) == 0 and evaluations.get("uncached", 0) == 0:
+        return "results"
     return "empty" if computed == total else "cached" if computed == 0 else "partial"
 
 

@@ -251,16 +251,23 @@ def check_claims(tables: dict, claims=None) -> list[dict]:
     return rows
 
 
+#: The kinds of run :func:`cost_rows` sets side by side (``garnet_lib.reports.CACHE_STATES``).
+COST_KINDS = ("empty", "cached", "results")
+
+
 def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
     """One row per notebook of one profile's ``run_costs.csv`` rows
     (``garnet_lib.reports.read_run_costs``), in notebook order, and a total row.
 
     Columns: ``empty_min``/``empty_gb``/``empty_steal`` (its last run from empty caches),
-    ``cached_min``/``cached_gb``/``cached_steal`` (its last run with every cache reused), minutes, GB
-    and the host's steal time in percent (``None`` for a row recorded without it); a notebook that owns no cache (``none``)
-    fills both; a kind never recorded is ``None``. ``last``: the cache state, time and details of
-    its latest run of any kind. The total sums each column over the notebooks that have it
-    (``*_count`` says how many); its steal is the largest of the runs it adds up.
+    ``cached_min``/``cached_gb``/``cached_steal`` (its last run with every checkpoint and data set
+    reused, evaluations computed), ``results_min``/... (its last run that reused its evaluation
+    results too, :mod:`garnet_lib.evalcache`; a notebook that never recorded one, e.g. because it
+    evaluates nothing, has its ``cached`` run there), minutes, GB and the host's steal time in percent
+    (``None`` for a row recorded without it); a notebook that owns no cache (``none``) fills every
+    kind; a kind never recorded is ``None``. ``last``: the cache state, time and details of its
+    latest run of any kind. The total sums each column over the notebooks that have it (``*_count``
+    says how many); its steal is the largest of the runs it adds up.
     """
     by_nb = {}
     for r in run_costs:
@@ -270,8 +277,10 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
     for n in names:
         rows = by_nb[n]
         row = {"notebook": n, "profile": rows[0]["profile"]}
-        for kind in ("empty", "cached"):
+        for kind in COST_KINDS:
             hit = [r for r in rows if r.get("caches") in (kind, "none")]
+            if kind == "results" and not hit:
+                hit = [r for r in rows if r.get("caches") == "cached"]
             r = max(hit, key=lambda r: r["finished_utc"]) if hit else None
             row[kind + "_min"] = float(r["wall_s"]) / 60.0 if r else None
             row[kind + "_gb"] = max(float(r["peak_rss_mb"]), float(r["peak_child_rss_mb"])) / 1024.0 if r else None
@@ -282,7 +291,7 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
         out.append(row)
     if out:
         total = {"notebook": "total", "profile": out[0]["profile"], "last": ""}
-        for kind in ("empty", "cached"):
+        for kind in COST_KINDS:
             have = [r for r in out if r[kind + "_min"] is not None]
             total[kind + "_count"] = len(have)
             total[kind + "_min"] = sum(r[kind + "_min"] for r in have) if have else None
@@ -290,7 +299,8 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
             steals = [r[kind + "_steal"] for r in have if r[kind + "_steal"] is not None]
             total[kind + "_steal"] = max(steals) if steals else None
         total["last"] = (f"from empty: {total['empty_count']} of {len(out)} notebooks recorded; "
-                         f"with caches: {total['cached_count']} of {len(out)}")
+                         f"checkpoints cached: {total['cached_count']} of {len(out)}; "
+                         f"evaluations cached too: {total['results_count']} of {len(out)}")
         out.append(total)
     return out
 
@@ -312,9 +322,10 @@ def costs_table(run_costs: list[dict], profile: str, order=None, out_dir=None, n
     from .reports import markdown_table, write_table
 
     rows = cost_rows([r for r in run_costs if r["profile"] == profile], order)
-    cols = ["notebook", "empty_min", "empty_gb", "empty_steal", "cached_min", "cached_gb", "cached_steal", "last"]
-    heads = ["notebook", "from empty caches (min)", "peak (GB)", "host steal (%)", "caches reused (min)", "peak (GB)",
-             "host steal (%)", "latest run: caches, finished (UTC), what ran"]
+    cols = ["notebook"] + [f"{k}_{c}" for k in COST_KINDS for c in ("min", "gb", "steal")] + ["last"]
+    heads = ["notebook", "from empty caches (min)", "peak (GB)", "host steal (%)", "checkpoints cached (min)",
+             "peak (GB)", "host steal (%)", "evaluations cached too (min)", "peak (GB)", "host steal (%)",
+             "latest run: caches, finished (UTC), what ran"]
     digits = {c: (0 if c.endswith("_steal") else 1) for c in cols}
     if out_dir is not None:
         write_table(rows, cols, out_dir, name, heads, digits=digits)

@@ -40,6 +40,7 @@ import torch
 
 from .camera import Grid, ViewSphere, relative_rotation_torch
 from .config import multi_class_index
+from .evalcache import memoize
 from .metrics import per_view_iou
 from .utils import import_open3d
 
@@ -306,6 +307,7 @@ def default_thresholds() -> np.ndarray:
     return np.round(np.concatenate([np.arange(0.0, 1.0, 0.25), np.arange(1.0, 4.01, 0.5)]), 2)
 
 
+@memoize("segmentation", skip=("progress",))
 def evaluate_segmentation(model, dataset, occupancy_threshold: float, batch_size: int = 4, device=None,
                           merge_thresholds=None, max_items: int | None = None, progress: bool = False,
                           seed: int | None = None, merge_threshold: float = MERGE_THRESHOLD) -> dict:
@@ -545,6 +547,7 @@ AMODAL_COLUMNS = ("item", "scene", "view", "object", "occlusion", "amodal_mask_i
                   "visible_mask_iou", "visible_box_iou")
 
 
+@memoize("amodal", skip=("progress",))
 def evaluate_amodal(model, dataset, sphere: ViewSphere, grid: Grid, batch_size: int = 4, device=None,
                     max_items: int | None = None, progress: bool = False, seed: int | None = None) -> dict:
     """Amodal boxes and masks of the 3D segments (k known, after the last view) in every input view.

@@ -54,7 +54,7 @@ import platform
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import evaluation, experiments, metrics, reports, viz
+from garnet_lib import evalcache, evaluation, experiments, metrics, reports, viz
 from garnet_lib.camera import Grid
 from garnet_lib.carving import SpaceCarving
 from garnet_lib.config import ENVIRONMENTS, get_profile
@@ -354,6 +354,6 @@ else:
 trained = [sum(h["seconds"]) for run in runs.values() for h in run["histories"].values() if not h.get("meta", {}).get("reused")]
 trained += [r["seconds"] for r in (tuning["rows"] if TUNE else []) if r["seconds"] > 0]
 n_runs = sum(len(run["histories"]) for run in runs.values()) + (len(tuning["rows"]) if TUNE else 0)
-cost.finish(details=f"{len(trained)} of {n_runs} trainings ran ({sum(trained):.0f} s), the others reused cached checkpoints",
-            caches=reports.cache_state(len(trained), n_runs))
+cost.finish(details=f"{len(trained)} of {n_runs} trainings ran ({sum(trained):.0f} s), the others reused cached checkpoints; "
+                    + evalcache.summary(), caches=reports.cache_state(len(trained), n_runs, evalcache.stats()))
 print(cost)

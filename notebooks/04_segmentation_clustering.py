@@ -62,7 +62,7 @@ import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import experiments, reports, segmentation, viz
+from garnet_lib import evalcache, experiments, reports, segmentation, viz
 from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.config import MULTI_CATEGORIES, get_profile
 from garnet_lib.utils import figures_dir, seed_everything
@@ -243,6 +243,7 @@ viz.save(viz.amodal_figure(examples), "04_amodal.png", dpi=100)
 
 # %% tags=[]
 cost.finish(details=f"fine-tuning {'reused' if history.get('meta', {}).get('reused') else 'ran'} "
-                    f"({sum(history['seconds']):.0f} s recorded), evaluation {run['seconds']['evaluate']:.0f} s",
-            caches=reports.cache_state(0 if history.get("meta", {}).get("reused") else 1, 1))
+                    f"({sum(history['seconds']):.0f} s recorded), evaluation {run['seconds']['evaluate']:.0f} s; "
+                    + evalcache.summary(),
+            caches=reports.cache_state(0 if history.get("meta", {}).get("reused") else 1, 1, evalcache.stats()))
 print(cost)

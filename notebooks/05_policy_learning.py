@@ -67,7 +67,7 @@ import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import data, policy, reports, viz
+from garnet_lib import data, evalcache, policy, reports, viz
 from garnet_lib.config import get_profile
 from garnet_lib.utils import figures_dir, seed_everything
 
@@ -171,7 +171,7 @@ results = {env: policy.evaluate_test(envs[env]["test"], budget["test_scenes"], b
            for env in ENVS}
 for env, res in results.items():
     print(f"{env}: {len(res['scene'])} episodes ({len(set(res['scene']))} scenes x {budget['first_views']} first "
-          f"views) in {res['seconds']:.0f} s; exhaustive search {res['gru_steps'].mean():.0f} GRU steps per episode "
+          f"views), evaluated in {res['seconds']:.0f} s when computed; exhaustive search {res['gru_steps'].mean():.0f} GRU steps per episode "
           f"(at most 8 + 64 + 512 + 1)")
 
 # %% [markdown] tags=[]
@@ -277,6 +277,7 @@ viz.save(viz.trajectories_figure(results["multi"], envs["multi"]["test"].dataset
 trained = [sum(h["seconds"]) for env in ENVS for _, h in policies[env].values() if not h["meta"]["reused"]]
 cost.finish(details=f"{len(trained)} policies trained ({sum(trained):.0f} s, {cfg.episodes} episodes each), "
                     f"{sum(len(r['scene']) for r in results.values())} test episodes "
-                    f"({budget['test_scenes']} scenes x {budget['first_views']} first views x {len(ENVS)} envs)",
-            caches=reports.cache_state(len(trained), sum(len(policies[env]) for env in ENVS)))
+                    f"({budget['test_scenes']} scenes x {budget['first_views']} first views x {len(ENVS)} envs); "
+                    + evalcache.summary(),
+            caches=reports.cache_state(len(trained), sum(len(policies[env]) for env in ENVS), evalcache.stats()))
 print(cost)

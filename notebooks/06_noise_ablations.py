@@ -46,7 +46,7 @@ import platform
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import experiments, noise_study, reports, viz
+from garnet_lib import evalcache, experiments, noise_study, reports, viz
 from garnet_lib.camera import Grid
 from garnet_lib.config import get_profile
 from garnet_lib.utils import figures_dir, seed_everything
@@ -214,6 +214,6 @@ trained = [sum(h["seconds"]) for _, h in models.values() if not h["meta"].get("r
 # this notebook owns the noise fine-tuning; ours and LSM are notebook 03's, counted only if trained here
 owned = 1 + sum(not models[k][1]["meta"].get("reused") for k in ("grnn", "lsm") if k in models)
 cost.finish(details=f"{len(trained)} trainings ran ({sum(trained):.0f} s), {len(test)} test sequences, "
-                    f"{len(SIGMAS)} sigmas x 2 noise kinds x {len(models)} models",
-            caches=reports.cache_state(len(trained), owned))
+                    f"{len(SIGMAS)} sigmas x 2 noise kinds x {len(models)} models; " + evalcache.summary(),
+            caches=reports.cache_state(len(trained), owned, evalcache.stats()))
 print(cost)

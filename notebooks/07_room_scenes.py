@@ -57,7 +57,7 @@ import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import data, experiments, reports, rooms, viz
+from garnet_lib import data, evalcache, experiments, reports, rooms, viz
 from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.config import ROOMS, get_profile, room_config
 from garnet_lib.evaluation import reference_frame_probs
@@ -230,7 +230,8 @@ viz.save(viz.reconstruction_figure(batch, preds, items=list(range(len(FIGURE_ITE
 
 # %% tags=[]
 cost.finish(details=f"rooms {rcfg.n_train}/{rcfg.n_test}; training "
-                    + ", ".join(f"{reports.TABLE2_LABELS[k]} {s:.0f} s" for k, s in run["seconds"].items()),
+                    + ", ".join(f"{reports.TABLE2_LABELS[k]} {s:.0f} s" for k, s in run["seconds"].items())
+                    + "; " + evalcache.summary(),
             caches=reports.cache_state(len(generated) + sum(s > 0 for s in run["seconds"].values()),
-                                       len(caches) + len(run["seconds"])))
+                                       len(caches) + len(run["seconds"]), evalcache.stats()))
 print(cost)

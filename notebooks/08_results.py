@@ -103,9 +103,12 @@ print("not drawn yet:", ", ".join(missing) if missing else "none")
 # ## What it cost
 # Each notebook records its wall time and its peak resident memory in `figures/run_costs.csv` when it
 # finishes (`garnet_lib.reports.RunCost`), with the state of the caches it owns (its data sets or
-# checkpoints): *empty* when it computed every one, *cached* when it reused every one, *partial* when
-# it did some of each. The table keeps each notebook's last run from empty caches beside its last run
-# with caches reused; a notebook that owns no cache (02, 08) fills both. The *total* row adds up the
+# checkpoints): *empty* when it computed every one, *cached* when it reused every one (and computed
+# its evaluations), *results* when it also read every evaluation back from the evaluation cache
+# (`garnet_lib.evalcache`: results keyed by the networks' weights, the test data, the code and the
+# library versions, so any change recomputes them), *partial* when it did some of each. The table
+# keeps each notebook's last run of each kind side by side; a notebook that owns no cache (02, 08)
+# fills every kind, and one that evaluates nothing (01) has its *cached* run as its *results* one. The *total* row adds up the
 # notebooks that have a row of that kind, so it is not one fresh-clone measurement, and a `-` marks a
 # kind not recorded with this column yet. The aims are the whole `cpu` profile under 120 minutes
 # from a fresh clone, under 10 with checkpoints cached, and every notebook under 4 GB. This machine is
@@ -119,12 +122,13 @@ print("not drawn yet:", ", ".join(missing) if missing else "none")
 display(Markdown(results.costs_table(reports.read_run_costs(), PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
 total = results.cost_rows([r for r in reports.read_run_costs() if r["profile"] == PROFILE], NOTEBOOK_ORDER)[-1]
 n_nb = len(NOTEBOOK_ORDER)
-for kind, aim in (("empty", 120), ("cached", 10)):
+for kind, aim, what in (("empty", 120, "from empty caches"), ("cached", 10, "checkpoints cached, evaluations computed"),
+                        ("results", 10, "checkpoints and evaluations cached")):
     if total.get(kind + "_min") is None:
-        print(f"{kind}: no run recorded")
+        print(f"{what}: no run recorded")
         continue
     done = total[kind + "_count"] == n_nb
-    print(f"{'from empty caches' if kind == 'empty' else 'caches reused'}: {total[kind + '_min']:.1f} min over "
+    print(f"{what}: {total[kind + '_min']:.1f} min over "
           f"{total[kind + '_count']} of {n_nb} notebooks, peak {total[kind + '_gb']:.1f} GB; aim under {aim} min: "
           + ("met" if done and total[kind + "_min"] < aim else "not met" if total[kind + "_min"] >= aim
              else "not known yet (notebooks missing)")

@@ -9,3 +9,11 @@ def isolated_cache(tmp_path, monkeypatch):
     for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
         monkeypatch.delenv(k, raising=False)
     return tmp_path / "cache"
+
+
+@pytest.fixture(autouse=True)
+def _no_evaluation_cache(monkeypatch):
+    """Tests compute every evaluation (``$GARNET_EVAL_CACHE=0``): they must not read results cached
+    by a notebook run nor write into the workbook's cache. ``tests/test_evalcache.py`` turns it on
+    in an isolated cache."""
+    monkeypatch.setenv("GARNET_EVAL_CACHE", "0")

@@ -53,7 +53,7 @@ def test_no_import_cycles():
 def test_layers_import_downward_only():
     """config -> camera -> shapes/scenes -> render -> voxels -> data -> unproject -> models -> train
     -> metrics/evaluation -> reports and viz: a module never imports one of a later layer."""
-    order = ["config", "utils", "progress", "camera", "shapes", "scenes", "render", "voxels", "rooms", "data",
+    order = ["config", "utils", "evalcache", "progress", "camera", "shapes", "scenes", "render", "voxels", "rooms", "data",
              "unproject", "carving", "models", "checkpoints", "train", "metrics", "evaluation", "segmentation",
              "experiments", "policy", "noise_study", "reports", "results", "viz_unproject", "viz", "testing"]
     rank = {f"garnet_lib.{m}": i for i, m in enumerate(order)}

@@ -4,6 +4,7 @@ import math
 import time
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -48,7 +49,7 @@ def test_run_costs_keep_the_last_run_of_each_cache_state(tmp_path):
     rows = reports.read_run_costs(tmp_path / "run_costs.csv")
     assert sorted((r["caches"], r["details"]) for r in rows) == [("cached", "second"), ("empty", "third"),
                                                                ("partial", "fourth")]
-    with pytest.raises(ValueError, match="caches must be one of empty, cached, partial, none"):
+    with pytest.raises(ValueError, match="caches must be one of empty, cached, results, partial, none"):
         reports.RunCost("03_x", "cpu").finish(out_dir=tmp_path, caches="warm")
     # a file written before the column existed still reads, its rows marked
     (tmp_path / "old.csv").write_text("notebook,profile,wall_s,peak_rss_mb,peak_child_rss_mb,cores,finished_utc,details\n"
@@ -91,6 +92,13 @@ def test_run_cost_records_cpu_time_and_steal(tmp_path):
 def test_cache_state():
     assert [reports.cache_state(c, t) for c, t in [(0, 0), (3, 3), (0, 3), (1, 3)]] == ["none", "empty", "cached",
                                                                                        "partial"]
+    # every checkpoint reused: "results" only when every evaluation was read back, none computed
+    hits, miss, unc = {"hits": 5, "misses": 0, "uncached": 0}, {"hits": 5, "misses": 1, "uncached": 0}, \
+        {"hits": 5, "misses": 0, "uncached": 1}
+    assert reports.cache_state(0, 3, hits) == "results"
+    assert [reports.cache_state(0, 3, e) for e in (miss, unc, {"hits": 0, "misses": 0, "uncached": 0})] == ["cached"] * 3
+    assert reports.cache_state(3, 3, hits) == "empty" and reports.cache_state(1, 3, hits) == "partial"
+    assert reports.cache_state(0, 0, hits) == "none"
     with pytest.raises(ValueError, match="0 <= computed <= total"):
         reports.cache_state(4, 3)
 
@@ -163,3 +171,63 @@ def test_learnt_input_table_means_per_view(tmp_path):
     assert lines[3] == "| ours + learnt depth, true mask | 0.500 | 0.600 | 0.550 |"
     assert lines[4] == "| ours + gt depth (trained on true depth) | 0.500 | 0.750 | 0.625 |"
     assert (tmp_path / "03_learnt_inputs.csv").exists()
+
+
+def _naive_exposed_faces(filled):
+    """Loop reference: for every filled voxel and each of its 6 neighbours, a face when the
+    neighbour is empty or outside the grid; as (voxel, normal) pairs."""
+    X, Y, Z = filled.shape
+    out = set()
+    for x in range(X):
+        for y in range(Y):
+            for z in range(Z):
+                if not filled[x, y, z]:
+                    continue
+                for d in range(3):
+                    for step in (-1, 1):
+                        n = [x, y, z]
+                        n[d] += step
+                        inside = 0 <= n[0] < X and 0 <= n[1] < Y and 0 <= n[2] < Z
+                        if not (inside and filled[tuple(n)]):
+                            normal = [0, 0, 0]
+                            normal[d] = step
+                            out.add((x, y, z) + tuple(normal))
+    return out
+
+
+def test_exposed_faces_match_a_loop_and_the_box_surface():
+    rng = np.random.default_rng(3)
+    filled = rng.random((5, 6, 4)) < 0.45
+    quads, voxel, normal = viz.exposed_faces(filled)
+    got = {tuple(int(a) for a in v) + tuple(int(b) for b in n) for v, n in zip(voxel, normal)}
+    assert len(got) == len(quads) == len(_naive_exposed_faces(filled))
+    assert got == _naive_exposed_faces(filled)
+    # each quad is the unit square on the side of its voxel that its normal points to
+    centre = voxel + 0.5
+    assert np.allclose(quads.mean(axis=1), centre + 0.5 * normal)
+    assert np.allclose(np.abs(quads - quads.mean(axis=1, keepdims=True)).max(axis=(1, 2)), 0.5)
+    # a solid a x b x c box shows its surface, 2 (ab + bc + ca) unit faces, and nothing inside
+    box = np.zeros((7, 7, 7), bool)
+    box[1:4, 2:6, 1:3] = True
+    assert len(viz.exposed_faces(box)[0]) == 2 * (3 * 4 + 4 * 2 + 2 * 3)
+    assert len(viz.exposed_faces(np.zeros((3, 3, 3), bool))[0]) == 0
+    with pytest.raises(ValueError, match="3D array"):
+        viz.exposed_faces(np.zeros((3, 3), bool))
+
+
+def test_voxel_image_draws_one_collection_of_the_exposed_faces():
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    lab = np.zeros((8, 8, 8), np.uint8)
+    lab[2:5, 2:4, 3:6] = 1
+    lab[6, 6, 6] = 2
+    fig = plt.figure()
+    ax = viz.voxel_image(lab, ax=fig.add_subplot(projection="3d"))
+    (coll,) = [c for c in ax.collections if isinstance(c, Poly3DCollection)]
+    faces = coll.get_facecolor()
+    assert len(faces) == 2 * (3 * 2 + 2 * 3 + 3 * 3) + 6
+    # shading keeps each label's hue: the lone voxel's 6 faces are scaled copies of its color
+    ratios = faces[:, :3] / viz.INSTANCE_COLORS[2]
+    assert (np.ptp(ratios, axis=1) < 1e-6).sum() == 6
+    assert np.all(faces[:, 3] == 1.0)
+    plt.close(fig)

@@ -114,6 +114,7 @@ def test_costs_table_totals(tmp_path):
             row("01_a", "cpu", "cached", 60, 512, 10, "2026-01-01 00:02", "reused"),
             row("01_a", "cpu", "partial", 300, 512, 10, "2026-01-01 00:00"),
             row("03_c", "cpu", "cached", 30, 3072, 10, "2026-01-01 00:03"),
+            row("03_c", "cpu", "results", 6, 1024, 10, "2026-01-01 00:04"),
             row("01_a", "smoke", "empty", 6, 1, 1, "z")]
     out = results.cost_rows([r for r in rows if r["profile"] == "cpu"])
     assert [r["notebook"] for r in out] == ["01_a", "02_b", "03_c", "total"]
@@ -125,10 +126,15 @@ def test_costs_table_totals(tmp_path):
     assert total["empty_min"] == pytest.approx(12.0) and total["empty_count"] == 2
     assert total["cached_min"] == pytest.approx(3.5) and total["cached_count"] == 3
     assert total["cached_gb"] == pytest.approx(3.0)
+    # evaluations cached too: 03_c's own run; 01_a never recorded one, so its cached run stands in
+    assert (a["results_min"], b["results_min"], c["results_min"]) == (pytest.approx(1.0), pytest.approx(2.0),
+                                                                      pytest.approx(0.1))
+    assert total["results_min"] == pytest.approx(3.1) and total["results_count"] == 3
     # steal: per run where recorded, the total the largest of the runs it adds up
     assert (a["empty_steal"], a["cached_steal"], b["cached_steal"], c["cached_steal"]) == (38.5, None, 4.0, None)
     assert (total["empty_steal"], total["cached_steal"]) == (38.5, 4.0)
     md = results.costs_table(rows, "cpu", out_dir=tmp_path)
     assert "| total |" in md and "from empty: 2 of 3 notebooks recorded" in md and "| 03_c | - |" in md
+    assert "evaluations cached too (min)" in md and "evaluations cached too: 3 of 3" in md
     assert "host steal (%)" in md and "| 01_a | 10.0 | 2.0 | 38 |" in md
     assert (tmp_path / "results_costs.csv").exists()
