@@ -11,8 +11,9 @@ reads it back instead of computing. The key is a SHA-1 over
   of its submodules (including any method replaced on an instance, e.g.
   :func:`garnet_lib.evaluation.true_inputs`); a data set by its arrays and settings (walk seeds,
   noise); numbers, strings, arrays, dataclasses and the library's own objects by value;
-- the source of every computational module of ``garnet_lib`` (all but :data:`PRESENTATION_MODULES`),
-  so that any change to how anything is computed recomputes every result;
+- the code of every computational module of ``garnet_lib`` (all but :data:`PRESENTATION_MODULES`;
+  its syntax tree, so comments and docstrings do not count), so that any change to how anything is
+  computed recomputes every result;
 - the versions of torch and numpy, the CPU capability torch's kernels use and torch's thread count
   (they can change the last bits of a float sum).
 
@@ -27,6 +28,7 @@ array object, for arrays marked read-only, as :meth:`garnet_lib.data.SplitCache.
 """
 from __future__ import annotations
 
+import ast
 import dataclasses
 import functools
 import hashlib
@@ -80,17 +82,30 @@ def reset_stats() -> None:
         _stats[k] = 0
 
 
+def code_text(source: str) -> str:
+    """What of a module's source can change a result: its syntax tree without comments, layout and
+    docstrings (``ast.dump``), so that editing a docstring keeps every cached result."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body \
+                and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
+                and isinstance(body[0].value.value, str):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree, include_attributes=False)
+
+
 @functools.lru_cache(maxsize=1)
 def code_digest() -> str:
-    """SHA-1 over the source of every ``garnet_lib`` module except :data:`PRESENTATION_MODULES`
-    (paths and bytes, sorted by path)."""
+    """SHA-1 over :func:`code_text` of every ``garnet_lib`` module except :data:`PRESENTATION_MODULES`
+    (with their paths, sorted by path)."""
     pkg = Path(__file__).resolve().parent
     h = hashlib.sha1()
     for path in sorted(pkg.rglob("*.py")):
         rel = path.relative_to(pkg).as_posix()
         if rel in PRESENTATION_MODULES:
             continue
-        h.update(rel.encode() + b"\0" + path.read_bytes() + b"\0")
+        h.update(rel.encode() + b"\0" + code_text(path.read_text()).encode() + b"\0")
     return h.hexdigest()
 
 

@@ -136,3 +136,15 @@ def test_code_digest_leaves_out_only_presentation_modules():
     for m in ("evaluation.py", "metrics.py", "models/grnn.py", "evalcache.py"):
         assert (pkg / m).exists() and m not in evalcache.PRESENTATION_MODULES
     assert len(evalcache.code_digest()) == 40
+
+
+def test_code_text_ignores_comments_and_docstrings_not_code():
+    base = 'def f(x):\n    """Doc."""\n    return x + 1  # one\n'
+    same = 'def f(x):\n    """Another doc,\n    longer."""\n\n    return x + 1\n'
+    other = 'def f(x):\n    """Doc."""\n    return x + 2\n'
+    only_doc = 'def f(x):\n    """Doc."""\n'
+    assert evalcache.code_text(base) == evalcache.code_text(same)
+    assert evalcache.code_text(base) != evalcache.code_text(other)
+    assert evalcache.code_text(only_doc) != evalcache.code_text(base)
+    assert evalcache.code_text('"""A module\'s docstring."""\ny = 1\n') == evalcache.code_text("y = 1\n")
+    assert evalcache.code_text('y = 1\n"not first: a statement"\n') != evalcache.code_text("y = 1\n")
