@@ -272,11 +272,14 @@ def digest(*objs) -> str:
     return h.hexdigest()
 
 
-def call_key(fn, args: tuple, kwargs: dict) -> str:
-    """The key of ``fn(*args, **kwargs)``: its arguments bound with defaults, the code, the environment."""
+def call_key(fn, args: tuple, kwargs: dict, skip=()) -> str:
+    """The key of ``fn(*args, **kwargs)``: its name, its arguments bound to its signature with their
+    defaults (but those named in ``skip``), :func:`code_digest` and :func:`environment`; raises
+    :class:`Uncacheable`."""
     bound = inspect.signature(fn).bind(*args, **kwargs)
     bound.apply_defaults()
-    return digest(f"{fn.__module__}.{fn.__qualname__}", dict(bound.arguments), code_digest(), environment())
+    parts = {k: v for k, v in bound.arguments.items() if k not in skip}
+    return digest(f"{fn.__module__}.{fn.__qualname__}", parts, code_digest(), environment())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -292,8 +295,7 @@ def memoize(kind: str, skip=()):
         raise ValueError(f"kind must be a non-empty name without '/', got {kind!r}")
 
     def wrap(fn):
-        sig = inspect.signature(fn)
-        bad = [s for s in skip if s not in sig.parameters]
+        bad = [s for s in skip if s not in inspect.signature(fn).parameters]
         if bad:
             raise ValueError(f"memoize({kind!r}): {fn.__qualname__} has no arguments {bad}")
 
@@ -303,10 +305,7 @@ def memoize(kind: str, skip=()):
                 _stats["uncached"] += 1
                 return fn(*args, **kwargs)
             try:
-                bound = sig.bind(*args, **kwargs)
-                bound.apply_defaults()
-                parts = {k: v for k, v in bound.arguments.items() if k not in skip}
-                key = digest(f"{fn.__module__}.{fn.__qualname__}", parts, code_digest(), environment())
+                key = call_key(fn, args, kwargs, skip)
             except Uncacheable:
                 _stats["uncached"] += 1
                 return fn(*args, **kwargs)

@@ -148,3 +148,16 @@ def test_code_text_ignores_comments_and_docstrings_not_code():
     assert evalcache.code_text(only_doc) != evalcache.code_text(base)
     assert evalcache.code_text('"""A module\'s docstring."""\ny = 1\n') == evalcache.code_text("y = 1\n")
     assert evalcache.code_text('y = 1\n"not first: a statement"\n') != evalcache.code_text("y = 1\n")
+
+
+def test_the_stored_key_is_call_key_of_the_bound_arguments(cache_on):
+    calls.clear()
+    x = np.arange(4.0)
+    _weighted_sum(x, weight=3.0, progress=True)
+    (path,) = (cache_on / "results" / "test_sum").glob("*.pkl")
+    fn = _weighted_sum.uncached
+    assert path.stem == evalcache.call_key(fn, (x,), {"weight": 3.0}, skip=("progress",))
+    assert path.stem == evalcache.call_key(fn, (x, 3.0, False), {}, skip=("progress",))
+    assert path.stem != evalcache.call_key(fn, (x,), {"weight": 3.0})  # progress counted: another key
+    with pytest.raises(ValueError, match="has no arguments"):
+        evalcache.memoize("bad", skip=("nope",))(fn)
