@@ -120,10 +120,9 @@ def test_evaluate_is_cached_and_keyed_by_the_data(cache_on):
     other = ViewSequenceDataset(arrays, profile.data, seq_len=3, walks_per_scene=1, seed=6)  # other walks
     evaluate_reference(net, other, **kw)
     assert evalcache.stats() == {"hits": 1, "misses": 2, "uncached": 0}
-    # what was read back is what the computation gives without the cache
-    fresh = evaluate_reference.__wrapped__ if hasattr(evaluate_reference, "__wrapped__") else None
-    assert fresh is None  # evaluate_reference itself is not wrapped: _score, under it, is
+    # what was read back is what the computation gives without the cache (_score is the wrapped one)
     from garnet_lib.evaluation import _score
+
     direct = _score.uncached(net, data, 0.4, {"reference": ("occupancy", None)}, batch_size=2, amp="off")
     np.testing.assert_array_equal(direct["reference"]["iou"], again["iou"])
 
