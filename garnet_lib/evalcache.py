@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .utils import atomic_path, cache_root
+from .utils import atomic_path, cache_root, update_digest
 
 #: Modules whose source does not enter the key: they draw and write tables, they compute nothing scored.
 PRESENTATION_MODULES = ("viz.py", "viz_unproject.py", "reports.py", "results.py", "progress.py", "testing.py")
@@ -125,9 +125,8 @@ def environment() -> dict:
 # ---------------------------------------------------------------------------------------------
 
 def _array_bytes_digest(a: np.ndarray) -> str:
-    a = np.ascontiguousarray(a)
-    h = hashlib.sha1(f"{a.dtype.str}{a.shape}".encode())
-    h.update(a.reshape(-1).view(np.uint8).data if a.size else b"")
+    h = hashlib.sha1()
+    update_digest(h, a)
     return h.hexdigest()
 
 

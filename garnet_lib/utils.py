@@ -57,15 +57,23 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
             os.remove(tmp)
 
 
+def update_digest(h, a: np.ndarray) -> None:
+    """Feed one array's dtype, shape and bytes (C order, read in place, not copied) into the hash
+    object ``h`` (a :mod:`hashlib` hash): the one definition of an array's digest, used by
+    :func:`arrays_digest` (data identities) and :mod:`garnet_lib.evalcache` (evaluation keys)."""
+    a = np.ascontiguousarray(a)
+    h.update(str(a.dtype).encode())
+    h.update(str(a.shape).encode())
+    if a.size:
+        h.update(a.reshape(-1).view(np.uint8).data)
+
+
 def arrays_digest(arrays: dict) -> str:
     """sha256 over the names, dtypes, shapes and bytes of a dict of arrays (sorted by name)."""
     h = hashlib.sha256()
     for k in sorted(arrays):
-        a = np.ascontiguousarray(arrays[k])
         h.update(k.encode())
-        h.update(str(a.dtype).encode())
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
+        update_digest(h, arrays[k])
     return h.hexdigest()
 
 
