@@ -273,8 +273,13 @@ for env in ENVIRONMENTS:
 # depthnet fixed afterwards. Its depth error falls to 0.040 units (1.3 voxels), its mask IoU is 0.954
 # (table below), and its Table 1 row reaches 0.45 at view 4. The longer pretraining mostly helps the
 # first view (0.37 → 0.40). Both aims are still missed, and the depthnet's loss was still falling at
-# 12000 iterations (0.039 at 8000, 0.026 at 12000, averaged over the last 25). Not tried: training
-# the 3D part on predicted depth from the start.
+# 12000 iterations (0.039 at 8000, 0.026 at 12000, averaged over the last 25). Mirroring half the
+# training images (and their depth and mask) did not help: `DepthNetPretrain(flip=True)` (its
+# docstring says how to repeat it) had the training loss of the plain run at the same iterations
+# (0.080 against 0.080 at 3000, 0.049 against 0.046 at 6000), and at 6000 iterations a test depth
+# error of 0.0445 units, where the plain 6000-iteration pretraining above had 0.045. Likely because
+# the test scenes hold unseen object instances, which mirrored training objects do not stand in
+# for. Not tried: training the 3D part on predicted depth from the start.
 #
 # **What holds it below 0.50 is the depth, not the mask** (the second table). Given the true mask,
 # the same network gains only 0.009 at view 4 (0.454 → 0.463). Given the true depth on the true

@@ -249,6 +249,31 @@ def test_depthnet_outputs_and_loss():
     assert depthnet_loss(pred, gt_depth, gt_mask) > 0.1
 
 
+def test_depthnet_pretrain_mirrors_in_training_only():
+    """In training mode each image's prediction is either the plain one or the mirror of the
+    prediction on the mirrored image (both kinds occur); in eval mode it is the plain one."""
+    torch.manual_seed(0)
+    model = build_model("depthnet", SMOKE, flip=True)
+    b = synthetic_batch(SMOKE, B=4, T=3)
+    x = b["rgb"].reshape((-1,) + tuple(b["rgb"].shape[2:]))
+    model.eval()
+    with torch.no_grad():
+        plain = model.depthnet(x)["inv_depth"]
+        mirrored = model.depthnet(x.flip(-1))["inv_depth"].flip(-1)
+        assert torch.equal(model(b)["inv_depth"].reshape(plain.shape), plain)
+        model.train()  # group norm: the same computation in both modes
+        got = model(b)["inv_depth"].reshape(plain.shape)
+    assert not torch.allclose(plain, mirrored, atol=1e-5)  # the net is not mirror-symmetric
+    is_plain = [torch.allclose(g, p, atol=1e-6) for g, p in zip(got, plain)]
+    is_mirror = [torch.allclose(g, m, atol=1e-6) for g, m in zip(got, mirrored)]
+    assert all(a != c for a, c in zip(is_plain, is_mirror)), (is_plain, is_mirror)
+    assert 0 < sum(is_mirror) < len(is_mirror)
+    # without flip (the default), training mode is the plain forward pass
+    model.flip = False
+    assert torch.equal(model(b)["inv_depth"].reshape(plain.shape), plain)
+    assert build_model("depthnet", SMOKE).flip is False
+
+
 def test_lstm_starts_calibrated(batch):
     torch.manual_seed(0)
     model = LSTMBaseline(SMOKE)

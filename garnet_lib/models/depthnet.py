@@ -92,16 +92,36 @@ class DepthNetPretrain(Net):
     no occupancy output, so the training loop optimizes only :func:`depthnet_loss` (its auxiliary
     loss). Its state dict keys are ``depthnet.*``, the same as in ``GRNN(learnt_depth=True)``: a
     pretrained depthnet initializes ``grnn_learnt_depth`` (``train_model(..., init_from=[...])``).
+
+    ``flip`` (default off): in training mode, mirror each image left-right with probability 1/2
+    (drawn from torch's global generator, which the training loop seeds and checkpoints) and its
+    prediction back, which is training on the mirrored pair (image, depth and mask; the principal
+    point is the image center, so a mirrored view is a view of the mirrored scene). In eval mode
+    the forward pass is the plain one. Tried on the cpu profile against the depthnet's overfitting
+    (training loss 0.026 against 0.043 on the two-object test views at 12000 iterations) and not
+    adopted: its training loss followed the plain run's (0.080 against 0.080 at 3000 iterations,
+    0.049 against 0.046 at 6000) and its test depth error at 6000 iterations was 0.0445 world units,
+    where a plain 6000-iteration pretraining had given 0.045 (notebook 03, "What was tried"). To
+    repeat it: ``train_model("depthnet_flip", profile, "multi", iterations=6000,
+    overrides={"train": {"batch_size": 8}}, model_fn=lambda n, p: DepthNetPretrain(p, flip=True))``.
     """
 
-    def __init__(self, profile):
+    def __init__(self, profile, flip: bool = False):
         super().__init__()
         self.depthnet = DepthNet(profile)
+        self.flip = bool(flip)
 
     def forward(self, batch: dict) -> dict:
         rgb = batch["rgb"]
         if rgb.dim() != 5:
             raise ValueError(f"DepthNetPretrain expects rgb (B, T, 3, H, W), got {tuple(rgb.shape)}")
         B, T = rgb.shape[:2]
-        pred = self.depthnet(rgb.reshape((B * T,) + tuple(rgb.shape[2:])))
+        x = rgb.reshape((B * T,) + tuple(rgb.shape[2:]))
+        mirrored = None
+        if self.training and self.flip:
+            mirrored = (torch.rand(B * T, device=x.device) < 0.5).view(-1, 1, 1, 1)
+            x = torch.where(mirrored, x.flip(-1), x)
+        pred = self.depthnet(x)
+        if mirrored is not None:
+            pred = {k: torch.where(mirrored, v.flip(-1), v) for k, v in pred.items()}
         return {k: v.reshape((B, T) + tuple(v.shape[1:])) for k, v in pred.items()}
