@@ -120,11 +120,15 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
         it = target
 
 
+#: What the 3D part of ours + learnt depth starts from (``learnt_depth_init`` of :func:`run_reconstruction`).
+LEARNT_DEPTH_INITS = ("ours", "depthnet")
+
+
 def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dict | int | None = None,
                        retrain: bool = False, eval_walks: int = 2, progress: bool = True,
                        extra_methods: dict | None = None, train_overrides: dict | None = None,
                        pretrain_depth: int | None = None, plateau: dict | None = None,
-                       plateau_chunk: dict | None = None) -> dict:
+                       plateau_chunk: dict | None = None, learnt_depth_init: str = "ours") -> dict:
     """Train (or reuse) and evaluate every model of ``models`` on ``env``.
 
     ``iterations``: one count for all models, or ``{name: count}`` (missing names: the profile's).
@@ -134,6 +138,9 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
     iterations (model ``depthnet``, batches of ``2 x batch_size`` sequences), then start from that
     depthnet and from the trained ``grnn`` (which must come earlier in ``models``) and fine-tune
     end to end for ``iterations["grnn_learnt_depth"]``. ``None``/0: train it from scratch.
+    ``learnt_depth_init`` (with ``pretrain_depth``): what the 3D part of ``grnn_learnt_depth``
+    starts from, ``"ours"`` (the trained ``grnn``, as above) or ``"depthnet"`` (nothing: only the
+    pretrained depthnet initializes it, so the 3D part learns on predicted depth from the start).
     ``plateau``: ``{name: max_iterations}`` of the models trained until their held-out loss stops
     improving (:func:`train_until_plateau`, on :func:`val_dataset`) instead of for a fixed count;
     ``plateau_chunk``: ``{name: iterations between held-out measurements}`` (default the rule's).
@@ -145,6 +152,8 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
     """
     from .train import train_model
 
+    if learnt_depth_init not in LEARNT_DEPTH_INITS:
+        raise ValueError(f"learnt_depth_init must be one of {LEARNT_DEPTH_INITS}, got {learnt_depth_init!r}")
     test = test_dataset(profile, env, seed=seed, walks_per_scene=eval_walks)
     out = {"results": {}, "histories": {}, "models": {}, "seconds": {}, "test": test}
     overrides = train_overrides or {}
@@ -155,7 +164,7 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
         init_from = None
         t0 = time.perf_counter()
         if name == "grnn_learnt_depth" and pretrain_depth:
-            if "grnn" not in out["histories"]:
+            if learnt_depth_init == "ours" and "grnn" not in out["histories"]:
                 raise ValueError("pretrain_depth: list 'grnn' before 'grnn_learnt_depth' in models "
                                  "(the fine-tuning starts from the trained grnn)")
             dn_over = {"batch_size": 2 * profile.train.batch_size, **overrides.get("depthnet", {})}
@@ -166,7 +175,8 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
             out["models"]["depthnet"] = dn_model
             out["seconds"]["depthnet"] = 0.0 if dn_hist.get("meta", {}).get("reused") else time.perf_counter() - t0
             t0 = time.perf_counter()
-            init_from = [out["histories"]["grnn"]["meta"]["checkpoint"], dn_hist["meta"]["checkpoint"]]
+            init_from = ([out["histories"]["grnn"]["meta"]["checkpoint"]] if learnt_depth_init == "ours" else []) \
+                + [dn_hist["meta"]["checkpoint"]]
         over = overrides.get(name)
         if plateau and name in plateau:
             if val_set is None:

@@ -73,6 +73,8 @@ BASELINE_MAX_ITERATIONS = None  # {model: cap}: baselines train until their held
                                 # (None: 4 x ITERATIONS for the 1D-LSTM, 4/3 x ITERATIONS for LSM and LSM+depth)
 PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 16 x ITERATIONS; 0: none)
 FREEZE_DEPTHNET = True  # ours + learnt depth: keep the pretrained depthnet fixed while the 3D part adapts
+LEARNT_DEPTH_INIT = "ours"  # ours + learnt depth's 3D part starts from "ours" (trained on true depth, then
+                            # ITERATIONS on predicted depth) or "depthnet" (2 x ITERATIONS on predicted depth)
 TUNE = True  # search the baselines' settings on held-out training scenes first
 TUNE_ENV = "multi"  # the environment tuned on; the chosen settings apply to both
 TUNING_ITERATIONS = None  # {model: iterations} of the tuning runs (None: 1/3 x ITERATIONS for the LSTM, 1/6 for LSM)
@@ -96,6 +98,8 @@ iterations = {name: ITERATIONS for name in MODELS + MULTI_ONLY if ITERATIONS}
 caps = BASELINE_MAX_ITERATIONS or {"lstm": 4 * it, "lsm": 4 * it // 3, "lsm_depth": 4 * it // 3}
 chunks = {"lstm": max(1, 2 * it // 3), "lsm": max(1, it // 3), "lsm_depth": max(1, it // 3)}  # held-out checks
 pretrain_depth = 16 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
+if LEARNT_DEPTH_INIT == "depthnet":  # as many 3D iterations as ours' two stages
+    iterations["grnn_learnt_depth"] = 2 * it
 tuning_iterations = TUNING_ITERATIONS or {"lstm": max(2, it // 3), "lsm": max(1, it // 6), "lsm_depth": max(1, it // 6)}
 grid = Grid.from_config(profile.data)
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
@@ -138,9 +142,11 @@ print("settings used:", train_overrides)
 # interrupted run resumes). *Ours + learnt depth* is trained in two stages, which the paper does not
 # spell out: the depthnet first learns inverse depth and mask on its own (`PRETRAIN_DEPTH`
 # iterations, the paper's L2 + cross-entropy loss), then the whole model starts from that depthnet and
-# from the trained *ours + gt depth* and is fine-tuned end to end, depth loss included. Trained from
-# scratch end to end on this budget instead, the 3D network spends its iterations on depth maps that
-# are still noise (pass `PRETRAIN_DEPTH = 0` to see it).
+# from the trained *ours + gt depth* and its 3D part is fine-tuned on the depthnet's predictions (the
+# depthnet fixed, `FREEZE_DEPTHNET`; `LEARNT_DEPTH_INIT = "depthnet"` trains the 3D part on them from
+# scratch instead). Trained from scratch end to end on this budget instead, depthnet included, the
+# 3D network spends its iterations on depth maps that are still noise (pass `PRETRAIN_DEPTH = 0` to
+# see it).
 #
 # Space carving needs no training: a view frees the voxels in front of the observed surface along each
 # of its rays; a voxel behind the table top is free too (the objects stand on the table, a prior every
@@ -152,7 +158,8 @@ for env in ENVIRONMENTS:
     run = runs[env] = experiments.run_reconstruction(
         profile, env, MODELS + (MULTI_ONLY if env == "multi" else []), seed=SEED, iterations=iterations,
         retrain=RETRAIN, eval_walks=EVAL_WALKS, extra_methods={"carving": SpaceCarving(profile.data, carve_behind_table=True)},
-        train_overrides=train_overrides, pretrain_depth=pretrain_depth, plateau=caps, plateau_chunk=chunks)
+        train_overrides=train_overrides, pretrain_depth=pretrain_depth, plateau=caps, plateau_chunk=chunks,
+        learnt_depth_init=LEARNT_DEPTH_INIT)
     # the sequences the later figures show; the test set itself (~0.4 GB of arrays) is released before
     # the next environment trains, except the two-object one, which the learnt-depth section scores
     test = run["test"]
@@ -252,9 +259,9 @@ for env in ENVIRONMENTS:
 # %% [markdown] tags=[]
 # ### How good is the learnt depth?
 # *Ours + learnt depth* can only be as good as the depth and masks it unprojects. Below, the depthnet
-# on the two-object test views, after its pretraining alone and after the end-to-end fine-tuning:
-# the mean absolute z-depth error on the true foreground (world units; the grid is 1 unit wide, a
-# voxel 1/S), and the IoU of its mask with the true mask.
+# on the two-object test views, after its pretraining alone and after the fine-tuning (the same when
+# the depthnet is kept fixed): the mean absolute z-depth error on the true foreground (world units;
+# the grid is 1 unit wide, a voxel 1/S), and the IoU of its mask with the true mask.
 #
 # The second table says which of the two errors costs the reconstruction: the very same trained
 # network is scored with its own depth and mask, then with the true mask, with the true depth on the
@@ -279,7 +286,11 @@ for env in ENVIRONMENTS:
 # (0.080 against 0.080 at 3000, 0.049 against 0.046 at 6000), and at 6000 iterations a test depth
 # error of 0.0445 units, where the plain 6000-iteration pretraining above had 0.045. Likely because
 # the test scenes hold unseen object instances, which mirrored training objects do not stand in
-# for. Not tried: training the 3D part on predicted depth from the start.
+# for. Training the 3D part on predicted depth from the start (`LEARNT_DEPTH_INIT = "depthnet"`, for
+# 1500 iterations, as many as the two stages) gives 0.404 / 0.433 / 0.452 / 0.464 over views 1-4:
+# on the same test sequences, 0.010 [0.007, 0.013] above this recipe at view 4 (per-sequence
+# differences, `metrics.bootstrap_ci`). A real gain, but far from 0.50, and it would cost notebook
+# 03 750 more iterations (about 5 minutes) that the budget does not have, so the default stays.
 #
 # **What holds it below 0.50 is the depth, not the mask** (the second table). Given the true mask,
 # the same network gains only 0.009 at view 4 (0.454 → 0.463). Given the true depth on the true
@@ -293,7 +304,8 @@ if "grnn_learnt_depth" in models_multi:
     quality = {}
     if "depthnet" in models_multi:
         quality["pretrained alone"] = evaluation.depth_quality(models_multi["depthnet"].depthnet, test_multi)
-    quality["after end-to-end fine-tuning"] = evaluation.depth_quality(models_multi["grnn_learnt_depth"].depthnet, test_multi)
+    tuned = "after fine-tuning" + (" (depthnet fixed)" if FREEZE_DEPTHNET else " (end to end)")
+    quality[tuned] = evaluation.depth_quality(models_multi["grnn_learnt_depth"].depthnet, test_multi)
     display(Markdown(reports.depth_quality_table(quality, out_dir=figures_dir())))
     # what its depth and mask errors cost: the same network fed the true mask, the true depth, both
     # (its own depth and mask: Table 1's score, already at hand)

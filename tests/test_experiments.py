@@ -237,3 +237,33 @@ def test_learnt_input_ablation_with_true_inputs_is_the_gt_depth_network():
             pass
     with pytest.raises(ValueError, match="unknown variants"):
         learnt_input_ablation(learnt, data, variants=("oracle",), **kw)
+
+
+def test_learnt_depth_starts_from_ours_or_from_the_depthnet_alone(tmp_path, monkeypatch):
+    """``learnt_depth_init``: ``"ours"`` initializes ours + learnt depth from the trained grnn and the
+    pretrained depthnet, ``"depthnet"`` from the depthnet alone (its 3D part is not the grnn's); a
+    bad value is refused before anything trains."""
+    import torch
+
+    from garnet_lib.config import get_profile
+    from garnet_lib.experiments import run_reconstruction
+
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    prof = get_profile("smoke").with_overrides(train={"amp": "off"})
+    kw = dict(iterations={"grnn": 2, "grnn_learnt_depth": 0}, pretrain_depth=2, eval_walks=1, progress=False)
+    with pytest.raises(ValueError, match="learnt_depth_init must be one of"):
+        run_reconstruction(prof, "multi", ["grnn", "grnn_learnt_depth"], learnt_depth_init="grnn", **kw)
+    assert not list(tmp_path.glob("checkpoints/*"))
+    ours = run_reconstruction(prof, "multi", ["grnn", "grnn_learnt_depth"], **kw)
+    alone = run_reconstruction(prof, "multi", ["grnn_learnt_depth"], learnt_depth_init="depthnet", **kw)
+    dn_id = ours["histories"]["grnn_learnt_depth"]["meta"]["init"][-1]
+    assert ours["histories"]["grnn_learnt_depth"]["meta"]["init"] == [
+        f"{ours['histories']['grnn']['meta']['hash']}@2", dn_id]
+    assert alone["histories"]["grnn_learnt_depth"]["meta"]["init"] == [dn_id]
+    # 0 iterations: the initialized models themselves
+    grnn, a, b = (ours["models"]["grnn"].state_dict(), ours["models"]["grnn_learnt_depth"].state_dict(),
+                  alone["models"]["grnn_learnt_depth"].state_dict())
+    dn = ours["models"]["depthnet"].state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in dn)  # both start from the same pretrained depthnet
+    assert all(torch.equal(a[k], grnn[k]) for k in grnn)
+    assert any(not torch.equal(b[k], grnn[k]) for k in grnn)
