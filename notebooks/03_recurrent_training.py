@@ -269,28 +269,30 @@ for env in ENVIRONMENTS:
 # beside ours trained on true depth.
 
 # %% [markdown] tags=[]
-# **What was tried for the learnt depth** (the aims: depth error at most one voxel, 1/32 = 0.031
-# units, and ours + learnt depth at least 0.50 at view 4). The previous version of this notebook
-# (git commit `356b06d`, the old walks) pretrained the depthnet for 3750 iterations and then
-# fine-tuned everything end to end. That gave a depth error of 0.055 units (1.8 voxels), a mask IoU of
-# 0.905, which fell to 0.883 after the fine-tuning, and IoU 0.37 at view 4. The next version
-# pretrained for 6000 iterations and kept the depthnet fixed during the 750 fine-tuning iterations
-# (`FREEZE_DEPTHNET`): depth error 0.045 units (1.4 voxels) and IoU 0.44 at view 4. This version
-# pretrains twice as long, 12000 iterations (`PRETRAIN_DEPTH`: 16 x ITERATIONS), still with the
-# depthnet fixed afterwards. Its depth error falls to 0.040 units (1.3 voxels), its mask IoU is 0.954
-# (table below), and its Table 1 row reaches 0.45 at view 4. The longer pretraining mostly helps the
-# first view (0.37 → 0.40). Both aims are still missed, and the depthnet's loss was still falling at
-# 12000 iterations (0.039 at 8000, 0.026 at 12000, averaged over the last 25). Mirroring half the
-# training images (and their depth and mask) did not help: `DepthNetPretrain(flip=True)` (its
-# docstring says how to repeat it) had the training loss of the plain run at the same iterations
-# (0.080 against 0.080 at 3000, 0.049 against 0.046 at 6000), and at 6000 iterations a test depth
-# error of 0.0445 units, where the plain 6000-iteration pretraining above had 0.045. Likely because
-# the test scenes hold unseen object instances, which mirrored training objects do not stand in
-# for. Training the 3D part on predicted depth from the start (`LEARNT_DEPTH_INIT = "depthnet"`, for
-# 1500 iterations, as many as the two stages) gives 0.404 / 0.433 / 0.452 / 0.464 over views 1-4:
-# on the same test sequences, 0.010 [0.007, 0.013] above this recipe at view 4 (per-sequence
-# differences, `metrics.bootstrap_ci`). A real gain, but far from 0.50, and it would cost notebook
-# 03 750 more iterations (about 5 minutes) that the budget does not have, so the default stays.
+# **What was tried for the learnt depth.** The aims: a depth error of at most one voxel (1/32 =
+# 0.031 units), and ours + learnt depth at least 0.50 at view 4. Depth errors are on the two-object
+# test views. The first two rows are earlier versions of this notebook (the first with the old walks,
+# git commit `356b06d`); the last two are levers measured against this version and not adopted.
+#
+# | recipe | depthnet pretraining | then the 3D part | depth error (units) | mask IoU | IoU view 4 |
+# |---|---|---|---|---|---|
+# | `356b06d` | 3750 iterations | from ours, 750 iterations end to end | 0.055 | 0.905, 0.883 after | 0.37 |
+# | next version | 6000, then fixed | from ours, 750 iterations | 0.045 | - | 0.44 |
+# | **this version** | 12000, then fixed | from ours, 750 iterations | 0.040 | 0.954 | 0.454 |
+# | mirrored images (`DepthNetPretrain(flip=True)`) | 6000 | - | 0.0445 | - | - |
+# | 3D part on predicted depth from the start (`LEARNT_DEPTH_INIT = "depthnet"`) | 12000, then fixed | from scratch, 1500 iterations | 0.040 | 0.954 | 0.464 |
+#
+# - Pretraining longer helps, mostly at the first view (0.37 → 0.40 from 6000 to 12000). The
+#   depthnet's loss was still falling at 12000 (0.039 at 8000, 0.026 at 12000, averaged over the last 25).
+# - Mirroring half the training images (with their depth and mask) did not help. Its training loss
+#   was the plain run's at the same iterations (0.080 against 0.080 at 3000, 0.049 against 0.046 at
+#   6000), and so was its test error. Likely because the test scenes hold unseen object instances,
+#   which mirrored training objects do not stand in for. Its docstring says how to repeat it.
+# - Training the 3D part on predicted depth from the start, for as many iterations as the two
+#   stages, gives 0.404 / 0.433 / 0.452 / 0.464 over views 1-4. On the same test sequences that is
+#   0.010 [0.007, 0.013] above this recipe at view 4 (per-sequence differences, `metrics.bootstrap_ci`).
+#   A real gain, but far from 0.50, and it would cost this notebook 750 more iterations (about 5
+#   minutes) that the budget does not have, so the default stays.
 #
 # **What holds it below 0.50 is the depth, not the mask** (the second table). Given the true mask,
 # the same network gains only 0.009 at view 4 (0.454 → 0.463). Given the true depth on the true
