@@ -19,6 +19,24 @@ def smoke(tmp_path, monkeypatch):
                                                      "n_test": {"single": 2, "multi": 2}, "shard_size": 2})
 
 
+
+def test_arrays_digest_is_sha256_of_names_dtypes_shapes_and_c_order_bytes():
+    """Against the definition written out with hashlib and ``tobytes`` (which copies): strided and
+    transposed views hash as their C-order copies, empty and 0-d arrays as their dtype and shape."""
+    import hashlib
+
+    rng = np.random.default_rng(0)
+    arrays = {"b": rng.random((3, 4)).astype(np.float32)[:, ::2], "a": np.arange(6, dtype=np.int16).reshape(2, 3).T,
+              "e": np.zeros((0, 3)), "s": np.array(5), "m": rng.random(7) > 0.5}
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(k.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
+    assert arrays_digest(arrays) == h.hexdigest()
+    assert arrays_digest({**arrays, "b": arrays["b"].copy()}) == h.hexdigest()
+    assert arrays_digest({**arrays, "s": np.array(5.0)}) != h.hexdigest()  # the dtype counts
+    assert arrays_digest({**arrays, "e": np.zeros((3, 0))}) != h.hexdigest()  # the shape counts
+
 def test_generation_is_deterministic():
     cfg = get_profile("smoke").data
     a = generate_scene_record(cfg, "multi", "train", 3, seed=7)
