@@ -279,11 +279,18 @@ for env in ENVIRONMENTS:
 # | `356b06d` | 3750 iterations | from ours, 750 iterations end to end | 0.055 | 0.905, 0.883 after | 0.37 |
 # | next version | 6000, then fixed | from ours, 750 iterations | 0.045 | - | 0.44 |
 # | **this version** | 12000, then fixed | from ours, 750 iterations | 0.040 | 0.954 | 0.454 |
+# | twice the pretraining (`PRETRAIN_DEPTH = 24000`) | 24000, then fixed | from ours, 750 iterations | 0.037 | 0.967 | 0.474 |
 # | mirrored images (`DepthNetPretrain(flip=True)`) | 6000 | - | 0.0445 | - | - |
 # | 3D part on predicted depth from the start (`LEARNT_DEPTH_INIT = "depthnet"`) | 12000, then fixed | from scratch, 1500 iterations | 0.040 | 0.954 | 0.464 |
 #
 # - Pretraining longer helps, mostly at the first view (0.37 → 0.40 from 6000 to 12000). The
 #   depthnet's loss was still falling at 12000 (0.039 at 8000, 0.026 at 12000, averaged over the last 25).
+#   Doubling it again to 24000 (its training loss 0.013) cuts the depth error by less each time:
+#   0.045, 0.040, 0.037 at 6000, 12000, 24000. At that rate one voxel (0.031) is about two more
+#   doublings away. It lifts view 4 to 0.474, still short of 0.50, for 12000 more iterations, about
+#   9 minutes of this notebook on a quiet host (0.045 s each), which the budget does not have. (It
+#   was run in a separate `GARNET_CACHE`: more iterations continue the cached 12000-iteration run in
+#   place, and this notebook would then warn and reuse the longer one.)
 # - Mirroring half the training images (with their depth and mask) did not help. Its training loss
 #   was the plain run's at the same iterations (0.080 against 0.080 at 3000, 0.049 against 0.046 at
 #   6000), and so was its test error. Likely because the test scenes hold unseen object instances,
