@@ -272,7 +272,7 @@ for env in ENVIRONMENTS:
 # **What was tried for the learnt depth.** The aims: a depth error of at most one voxel (1/32 =
 # 0.031 units), and ours + learnt depth at least 0.50 at view 4. Depth errors are on the two-object
 # test views. The first two rows are earlier versions of this notebook (the first with the old walks,
-# git commit `356b06d`); the last two are levers measured against this version and not adopted.
+# git commit `356b06d`); the last three are levers measured against this version and not adopted.
 #
 # | recipe | depthnet pretraining | then the 3D part | depth error (units) | mask IoU | IoU view 4 |
 # |---|---|---|---|---|---|
