@@ -321,7 +321,7 @@ def learnt_input_table(ablation: dict, reference: dict | None = None, out_dir=No
 # ---------------------------------------------------------------------------------------------
 
 RUN_COST_COLUMNS = ["notebook", "profile", "caches", "wall_s", "peak_rss_mb", "peak_child_rss_mb", "cores",
-                    "cpu_s", "steal_pct", "finished_utc", "details"]
+                    "cpu_s", "steal_pct", "host_tflops", "finished_utc", "details"]
 
 #: What a notebook run found in the caches it owns (data sets, checkpoints): ``empty`` (it computed
 #: every one), ``cached`` (it reused every one and computed its evaluations), ``results`` (it reused
@@ -387,6 +387,49 @@ def steal_percent(before: list[int] | None, after: list[int] | None) -> float | 
     return 100.0 * delta[7] / total
 
 
+def gauge_workload():
+    """The :func:`host_speed_tflops` workload: ``(conv, x, flops, bf16)``, the conv3d, its input
+    ``(4, 32, 32, 32, 32)``, the FLOPs of one forward (2 x multiply-adds: 2 B C_out D H W C_in 27)
+    and whether it runs in bf16 + channels_last_3d."""
+    import torch
+    from torch import nn
+
+    from .utils import bf16_supported
+
+    bf16 = bf16_supported("cpu")
+    gen = torch.Generator().manual_seed(0)
+    conv = nn.Conv3d(32, 32, 3, padding=1)
+    x = torch.randn(4, 32, 32, 32, 32, generator=gen)
+    if bf16:
+        conv = conv.to(memory_format=torch.channels_last_3d)
+        x = x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
+    return conv, x, 2 * 4 * 32 * 32 ** 3 * 32 * 27, bf16
+
+
+def host_speed_tflops(repeats: int = 15) -> float:
+    """How fast this machine runs the workbook's main kernel right now: the TFLOP/s of one 3x3x3
+    conv3d 32 -> 32 at 32^3, batch 4, forward, in bf16 + channels_last_3d where the CPU has bf16
+    (fp32 elsewhere), the median of ``repeats`` calls after one warm-up (a few hundredths of a
+    second in all). ``tests/benchmarks/bench_models.py`` prints it as its ``peak``.
+
+    Why: a virtual machine on a shared host can run several times slower than usual without any
+    *steal* time showing (:func:`steal_percent`). On 14 December this machine's steal was 0% while
+    ours' benchmark training step took 0.54-0.76 s instead of 0.23; the gauge read 0.73-0.87 TFLOP/s
+    then, and step time x gauge stayed about 0.5 s TFLOP/s. So a recorded wall time can be read
+    against the gauge recorded with it (:class:`RunCost`'s ``host_tflops``)."""
+    import torch
+
+    conv, x, flops, bf16 = gauge_workload()
+    times = []
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        for k in range(int(repeats) + 1):
+            t0 = time.perf_counter()
+            conv(x)
+            if k:  # the first call creates oneDNN's primitive
+                times.append(time.perf_counter() - t0)
+    return flops / float(np.median(times)) / 1e12
+
+
 class RunCost:
     """Wall time and peak resident memory of one notebook run.
 
@@ -398,14 +441,16 @@ class RunCost:
     own peak (``getrusage``: the whole process lifetime, so start it in a fresh kernel), and
     ``peak_child_rss_mb`` the largest peak of its finished child processes (data workers).
     ``cpu_s``: the CPU seconds the kernel and those children used; ``steal_pct``: the machine's
-    steal time over the run (:func:`steal_percent`; empty where not measurable), which tells a run
-    on a throttled host from a slow notebook.
+    steal time over the run (:func:`steal_percent`; empty where not measurable), and ``host_tflops``
+    the mean of :func:`host_speed_tflops` at the start and at the end of the run: together they tell
+    a run on a throttled host from a slow notebook.
     """
 
     def __init__(self, notebook: str, profile: str):
         if not notebook or not isinstance(notebook, str):
             raise ValueError(f"notebook must be a non-empty name, got {notebook!r}")
         self.notebook, self.profile = notebook, str(profile)
+        self.gauge0 = host_speed_tflops()
         self.t0 = time.perf_counter()
         self.cpu0, self.ticks0 = _cpu_seconds(), host_cpu_ticks()
 
@@ -417,12 +462,15 @@ class RunCost:
         if caches not in CACHE_STATES:
             raise ValueError(f"caches must be one of {', '.join(CACHE_STATES)}; got {caches!r}")
         steal = steal_percent(self.ticks0, host_cpu_ticks())
+        wall = time.perf_counter() - self.t0
+        gauge = (self.gauge0 + host_speed_tflops()) / 2
         row = {"notebook": self.notebook, "profile": self.profile, "caches": caches,
-               "wall_s": round(time.perf_counter() - self.t0, 1),
+               "wall_s": round(wall, 1),
                "peak_rss_mb": round(_max_rss_mb(resource.RUSAGE_SELF), 1),
                "peak_child_rss_mb": round(_max_rss_mb(resource.RUSAGE_CHILDREN), 1),
                "cores": os.cpu_count(), "cpu_s": round(_cpu_seconds() - self.cpu0, 1),
-               "steal_pct": "" if steal is None else round(steal, 1), "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
+               "steal_pct": "" if steal is None else round(steal, 1), "host_tflops": round(gauge, 2),
+               "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
                "details": details}
         path = Path(out_dir or figures_dir()) / "run_costs.csv"
         rows = read_run_costs(path)
@@ -443,6 +491,7 @@ class RunCost:
         if r is None:
             return f"{self.notebook} ({self.profile}): {time.perf_counter() - self.t0:.0f} s so far"
         steal = f", host steal {r['steal_pct']:.0f}% of the CPU time" if r["steal_pct"] != "" else ""
+        steal += f", host speed gauge {r['host_tflops']:.2f} TFLOP/s" if r.get("host_tflops", "") != "" else ""
         return (f"{r['notebook']} ({r['profile']}, caches {r['caches']}): {r['wall_s']:.0f} s wall time{steal}, "
                 f"peak memory {r['peak_rss_mb']:.0f} MB "
                 f"(kernel), {r['peak_child_rss_mb']:.0f} MB (largest worker); recorded in run_costs.csv"
@@ -451,7 +500,8 @@ class RunCost:
 
 def read_run_costs(path=None) -> list[dict]:
     """The rows of ``run_costs.csv`` (``[]`` if absent); ``caches`` is ``unrecorded`` in rows written
-    before that column existed, and a column a row predates (``cpu_s``, ``steal_pct``) is ``""``."""
+    before that column existed, and a column a row predates (``cpu_s``, ``steal_pct``,
+    ``host_tflops``) is ``""``."""
     from .utils import figures_dir
 
     path = Path(path or figures_dir() / "run_costs.csv")

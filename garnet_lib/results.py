@@ -263,11 +263,13 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
     ``cached_min``/``cached_gb``/``cached_steal`` (its last run with every checkpoint and data set
     reused, evaluations computed), ``results_min``/... (its last run that reused its evaluation
     results too, :mod:`garnet_lib.evalcache`; a notebook that never recorded one, e.g. because it
-    evaluates nothing, has its ``cached`` run there), minutes, GB and the host's steal time in percent
-    (``None`` for a row recorded without it); a notebook that owns no cache (``none``) fills every
-    kind; a kind never recorded is ``None``. ``last``: the cache state, time and details of its
-    latest run of any kind. The total sums each column over the notebooks that have it (``*_count``
-    says how many); its steal is the largest of the runs it adds up.
+    evaluates nothing, has its ``cached`` run there), minutes, GB, the host's steal time in percent
+    and ``*_tflops``, the host speed gauge recorded with the run
+    (:func:`garnet_lib.reports.host_speed_tflops`; ``None`` for a row recorded without them); a
+    notebook that owns no cache (``none``) fills every kind; a kind never recorded is ``None``.
+    ``last``: the cache state, time and details of its latest run of any kind. The total sums each
+    column over the notebooks that have it (``*_count`` says how many); its steal is the largest,
+    and its gauge the smallest (the slowest host), of the runs it adds up.
     """
     by_nb = {}
     for r in run_costs:
@@ -285,6 +287,7 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
             row[kind + "_min"] = float(r["wall_s"]) / 60.0 if r else None
             row[kind + "_gb"] = max(float(r["peak_rss_mb"]), float(r["peak_child_rss_mb"])) / 1024.0 if r else None
             row[kind + "_steal"] = float(r["steal_pct"]) if r and r.get("steal_pct") not in (None, "") else None
+            row[kind + "_tflops"] = float(r["host_tflops"]) if r and r.get("host_tflops") not in (None, "") else None
         latest = max(rows, key=lambda r: r["finished_utc"])
         row["last"] = f"{latest.get('caches', 'unrecorded')}, {latest['finished_utc']}" + \
             (f": {latest['details']}" if latest.get("details") else "")
@@ -298,6 +301,8 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
             total[kind + "_gb"] = max(r[kind + "_gb"] for r in have) if have else None
             steals = [r[kind + "_steal"] for r in have if r[kind + "_steal"] is not None]
             total[kind + "_steal"] = max(steals) if steals else None
+            gauges = [r[kind + "_tflops"] for r in have if r[kind + "_tflops"] is not None]
+            total[kind + "_tflops"] = min(gauges) if gauges else None
         total["last"] = (f"from empty: {total['empty_count']} of {len(out)} notebooks recorded; "
                          f"checkpoints cached: {total['cached_count']} of {len(out)}; "
                          f"evaluations cached too: {total['results_count']} of {len(out)}")
@@ -322,11 +327,12 @@ def costs_table(run_costs: list[dict], profile: str, order=None, out_dir=None, n
     from .reports import markdown_table, write_table
 
     rows = cost_rows([r for r in run_costs if r["profile"] == profile], order)
-    cols = ["notebook"] + [f"{k}_{c}" for k in COST_KINDS for c in ("min", "gb", "steal")] + ["last"]
-    heads = ["notebook", "from empty caches (min)", "peak (GB)", "host steal (%)", "checkpoints cached (min)",
-             "peak (GB)", "host steal (%)", "evaluations cached too (min)", "peak (GB)", "host steal (%)",
+    cols = ["notebook"] + [f"{k}_{c}" for k in COST_KINDS for c in ("min", "gb", "steal", "tflops")] + ["last"]
+    host = ["host steal (%)", "host speed (TFLOP/s)"]
+    heads = ["notebook", "from empty caches (min)", "peak (GB)", *host, "checkpoints cached (min)",
+             "peak (GB)", *host, "evaluations cached too (min)", "peak (GB)", *host,
              "latest run: caches, finished (UTC), what ran"]
-    digits = {c: (0 if c.endswith("_steal") else 1) for c in cols}
+    digits = {c: (0 if c.endswith("_steal") else 2 if c.endswith("_tflops") else 1) for c in cols}
     if out_dir is not None:
         write_table(rows, cols, out_dir, name, heads, digits=digits)
     return markdown_table(rows, cols, heads, digits=digits)

@@ -116,7 +116,12 @@ print("not drawn yet:", ", ".join(missing) if missing else "none")
 # its CPU time is *stolen* (given to other guests), and the same benchmark step ran 6 times slower at
 # 42% steal than at 0%. So each run also records the host's steal time over the run (`steal_pct`,
 # from `/proc/stat`; `-` for runs recorded before it was), and a time measured at more than 10%
-# steal says more about the host than about the notebook.
+# steal says more about the host than about the notebook. The host can also slow this machine down
+# with no steal showing at all (on 14 December, 0% steal while the benchmark step took 2-4 times its
+# usual 0.23 s), so each run also records a *host speed gauge* (`host_tflops`,
+# `garnet_lib.reports.host_speed_tflops`): the TFLOP/s of one bf16 conv3d, the workbook's main kernel,
+# measured at the start and the end of the run (a fraction of a second). Compare a row's gauge with
+# the others: half the gauge means about twice the time for the same work.
 
 # %% tags=[]
 display(Markdown(results.costs_table(reports.read_run_costs(), PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
@@ -133,7 +138,9 @@ for kind, aim, what in (("empty", 120, "from empty caches"), ("cached", 10, "che
           + ("met" if done and total[kind + "_min"] < aim else "not met" if total[kind + "_min"] >= aim
              else "not known yet (notebooks missing)")
           + (f" (measured with up to {total[kind + '_steal']:.0f}% host steal)"
-             if (total.get(kind + "_steal") or 0) > 10 else ""))
+             if (total.get(kind + "_steal") or 0) > 10 else "")
+          + (f"; slowest host gauge among them {total[kind + '_tflops']:.2f} TFLOP/s"
+             if total.get(kind + "_tflops") is not None else ""))
 
 # %% tags=[]
 cost.finish(details=f"{len(tables)} tables read")

@@ -82,11 +82,26 @@ def test_run_cost_records_cpu_time_and_steal(tmp_path):
         assert 0.0 <= row["steal_pct"] <= 100.0 and "host steal" in str(cost)
     back = reports.read_run_costs(tmp_path / "run_costs.csv")[0]
     assert float(back["cpu_s"]) == pytest.approx(row["cpu_s"])
+    assert row["host_tflops"] > 0 and float(back["host_tflops"]) == row["host_tflops"]
+    assert "host speed gauge" in str(cost)
     # a row from before the columns existed reads them as empty
     (tmp_path / "old.csv").write_text("notebook,profile,caches,wall_s,peak_rss_mb,peak_child_rss_mb,cores,finished_utc,"
                                       "details\n01_x,cpu,empty,1.0,2.0,3.0,2,t,\n")
     old = reports.read_run_costs(tmp_path / "old.csv")[0]
-    assert old["steal_pct"] == "" and old["cpu_s"] == "" and old["wall_s"] == "1.0"
+    assert old["steal_pct"] == "" and old["cpu_s"] == "" and old["host_tflops"] == "" and old["wall_s"] == "1.0"
+
+
+def test_host_speed_gauge_counts_its_flops_as_torch_does():
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    conv, x, flops, bf16 = reports.gauge_workload()
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16), counter:
+        conv(x)
+    assert counter.get_total_flops() == flops
+    rate = reports.host_speed_tflops(repeats=3)
+    assert 0 < rate < 1e3 and rate == rate  # TFLOP/s, finite
 
 
 def test_cache_state():

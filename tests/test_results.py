@@ -106,11 +106,12 @@ def test_tables_4_and_5_and_3(tmp_path):
 
 
 def test_costs_table_totals(tmp_path):
-    def row(nb, profile, caches, wall, rss, child, when, details="", steal=""):
+    def row(nb, profile, caches, wall, rss, child, when, details="", steal="", gauge=""):
         return {"notebook": nb, "profile": profile, "caches": caches, "wall_s": str(wall), "peak_rss_mb": str(rss),
-                "peak_child_rss_mb": str(child), "finished_utc": when, "details": details, "steal_pct": steal}
-    rows = [row("02_b", "cpu", "none", 120, 1024, 10, "2026-01-01 00:05", steal="4.0"),
-            row("01_a", "cpu", "empty", 600, 512, 2048, "2026-01-01 00:01", steal="38.5"),
+                "peak_child_rss_mb": str(child), "finished_utc": when, "details": details, "steal_pct": steal,
+                "host_tflops": gauge}
+    rows = [row("02_b", "cpu", "none", 120, 1024, 10, "2026-01-01 00:05", steal="4.0", gauge="2.25"),
+            row("01_a", "cpu", "empty", 600, 512, 2048, "2026-01-01 00:01", steal="38.5", gauge="0.71"),
             row("01_a", "cpu", "cached", 60, 512, 10, "2026-01-01 00:02", "reused"),
             row("01_a", "cpu", "partial", 300, 512, 10, "2026-01-01 00:00"),
             row("03_c", "cpu", "cached", 30, 3072, 10, "2026-01-01 00:03"),
@@ -133,8 +134,11 @@ def test_costs_table_totals(tmp_path):
     # steal: per run where recorded, the total the largest of the runs it adds up
     assert (a["empty_steal"], a["cached_steal"], b["cached_steal"], c["cached_steal"]) == (38.5, None, 4.0, None)
     assert (total["empty_steal"], total["cached_steal"]) == (38.5, 4.0)
+    # the host speed gauge: per run where recorded, the total the slowest host of the runs it adds up
+    assert (a["empty_tflops"], a["cached_tflops"], b["cached_tflops"]) == (0.71, None, 2.25)
+    assert (total["empty_tflops"], total["cached_tflops"]) == (0.71, 2.25)
     md = results.costs_table(rows, "cpu", out_dir=tmp_path)
     assert "| total |" in md and "from empty: 2 of 3 notebooks recorded" in md and "| 03_c | - |" in md
     assert "evaluations cached too (min)" in md and "evaluations cached too: 3 of 3" in md
-    assert "host steal (%)" in md and "| 01_a | 10.0 | 2.0 | 38 |" in md
+    assert "host steal (%)" in md and "host speed (TFLOP/s)" in md and "| 01_a | 10.0 | 2.0 | 38 | 0.71 |" in md
     assert (tmp_path / "results_costs.csv").exists()

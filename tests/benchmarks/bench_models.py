@@ -35,6 +35,7 @@ import torch.nn as nn
 
 from garnet_lib.config import get_profile
 from garnet_lib.models import GRNN, MODEL_NAMES, ConvGRU3d, build_model, occupancy_loss, target_for
+from garnet_lib.reports import host_speed_tflops
 from garnet_lib.testing import Timing, synthetic_batch, time_call
 from garnet_lib.unproject import unproject_sequence
 
@@ -120,16 +121,6 @@ def time_alternately(fa, fb, repeats: int) -> tuple[Timing, Timing]:
     return timing(ts[0]), timing(ts[1])
 
 
-def peak_conv3d(repeats: int = 5) -> float:
-    """FLOP/s of a 3x3x3 conv3d 32 -> 32 at 32^3, batch 4, bf16 channels_last_3d (forward)."""
-    conv = nn.Conv3d(32, 32, 3, padding=1).to(memory_format=torch.channels_last_3d)
-    x = torch.randn(4, 32, 32, 32, 32).to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
-    flops = 2 * 4 * 32 * 32 ** 3 * 32 * 27
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        t = time_call(lambda: conv(x), repeats=repeats, warmup=1)
-    return flops / t.median
-
-
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--profile", default="cpu")
@@ -151,7 +142,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     profile = get_profile(args.profile)
     batch = synthetic_batch(profile, args.batch, args.views)
-    peak = peak_conv3d(max(args.repeats, 1))
+    peak = host_speed_tflops(max(args.repeats, 1)) * 1e12  # the run-cost records' host speed gauge
     print(f"profile {profile.name}: B={args.batch} T={args.views} images {profile.data.image_size}^2 "
           f"grid {profile.data.grid_size}^3, {torch.get_num_threads()} threads, torch {torch.__version__}")
     print(f"peak: 3x3x3 conv3d 32->32 at 32^3 B=4 bf16 channels_last_3d forward: {peak / 1e12:.2f} TFLOP/s")
