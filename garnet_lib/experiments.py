@@ -44,6 +44,19 @@ PLATEAU_RULE = {"chunk": 250, "tolerance": 0.01}
 PLATEAU_FILE = "plateau.json"
 
 
+def plateau_next(val_loss: dict, chunk: int, max_iterations: int) -> int | None:
+    """The first iteration of the rule's grid (``chunk``, ``2 chunk``, ..., and ``max_iterations``)
+    with no held-out measurement in ``val_loss``; ``None`` when every one is measured."""
+    it = chunk
+    while it <= max_iterations:
+        if it not in val_loss:
+            return it
+        if it == max_iterations:
+            return None
+        it = min(it + chunk, max_iterations)
+    return None
+
+
 def plateau_stop(val_loss: dict, chunk: int, tolerance: float, max_iterations: int) -> tuple[int | None, str]:
     """Where the rule of :data:`PLATEAU_RULE` stops, given ``{iteration: held-out loss}``.
 
@@ -95,10 +108,17 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
         except (OSError, ValueError, KeyError, TypeError):
             val_loss = {}  # unreadable: measured again
     stop, reason = plateau_stop(val_loss, chunk, tolerance, max_iterations)
-    it = stop or max([k for k in val_loss if k <= max_iterations], default=0)
+    it = max(val_loss, default=0)  # the run has been trained (at least) this far
     first = True
     while True:
-        target = stop or min(it + chunk, max_iterations)
+        target = stop or plateau_next(val_loss, chunk, max_iterations)
+        if stop is None and (target is None or target <= it):
+            raise ValueError(
+                f"{name}/{env}: its held-out record (measured at {sorted(val_loss)}) has no measurement at "
+                f"iteration {target}, which this rule (every {chunk} iterations, at most {max_iterations}) needs, "
+                f"and the run is past it, so it cannot be continued under this rule (another chunk or cap than "
+                f"the run that wrote {record_path.name} used). Pass retrain=True (a notebook's RETRAIN = True) or "
+                f"use another $GARNET_CACHE.")
         model, history = train_model(name, profile, env=env, seed=seed, iterations=target,
                                      retrain=retrain and first, progress=progress, overrides=over)
         first = False

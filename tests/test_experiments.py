@@ -94,6 +94,48 @@ def test_plateau_rule_stops_where_the_heldout_loss_stops_improving():
     assert stop == 600 and "cap of 600" in reason  # the cap is measured too (600 is not a multiple of 250)
 
 
+def test_plateau_next_is_the_first_unmeasured_point_of_the_grid():
+    from garnet_lib.experiments import plateau_next
+
+    assert plateau_next({}, 250, 1000) == 250
+    assert plateau_next({250: 1.0, 500: 0.9}, 250, 1000) == 750
+    assert plateau_next({250: 1.0, 500: 0.9, 600: 0.8}, 250, 600) is None  # the cap is a point of the grid
+    assert plateau_next({4: 1.0, 8: 0.9, 12: 0.8}, 13, 80) == 13  # a record written under another chunk
+
+
+def test_train_until_plateau_continues_a_compatible_record_and_refuses_another(tmp_path, monkeypatch):
+    """A record written under another chunk or cap is continued when this rule's grid can still be
+    measured, and refused with a clear error when the run is past a point it needs (it used to loop
+    forever: the README's short run of notebook 03 after `make test`'s smoke runs hung so)."""
+    import itertools
+    import json
+
+    from garnet_lib import experiments
+    from garnet_lib.config import get_profile
+    from garnet_lib.experiments import train_until_plateau, val_dataset
+
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    falling = itertools.count(1)  # a held-out loss that always improves: only the cap stops
+    monkeypatch.setattr(experiments, "validation_loss", lambda *a, **k: 1.0 / next(falling))
+    prof = get_profile("smoke").with_overrides(train={"amp": "off"})
+    val = val_dataset(prof, "single")
+    kw = dict(progress=False)
+    _, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=2, chunk=1, **kw)
+    assert sorted(map(int, hist["meta"]["plateau"]["val_loss"])) == [1, 2]
+    # every 2, at most 4: iteration 2 is measured, 4 is ahead of the run; it trains on to 4
+    _, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=4, chunk=2, **kw)
+    assert len(hist["loss"]) == 4 and sorted(map(int, hist["meta"]["plateau"]["val_loss"])) == [1, 2, 4]
+    path = next(tmp_path.glob("checkpoints/smoke-single-lstm-*/plateau.json"))
+    before = path.read_text()
+    # every 3: iteration 3 was never measured and the run is at 4; refused, nothing written
+    with pytest.raises(ValueError, match=r"no measurement at iteration 3(.|\n)*retrain=True"):
+        train_until_plateau("lstm", prof, "single", val, max_iterations=9, chunk=3, **kw)
+    assert path.read_text() == before
+    # retrain starts the run over under the new rule
+    _, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=6, chunk=3, retrain=True, **kw)
+    assert sorted(map(int, json.loads(path.read_text())["val_loss"])) == [3, 6] and len(hist["loss"]) == 6
+
+
 def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
     import json
 
