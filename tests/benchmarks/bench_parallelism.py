@@ -24,7 +24,7 @@ Measured on 14 December on this 2-core machine, on a contended host (ours' step 
   training at a time (which also keeps one copy of the data in memory, and the bytes of every
   checkpoint: a training's bytes depend on its thread count);
 - Adam: loop / fused 0.98x (grnn), 0.88x (LSM), 1.00x (1D-LSTM); an earlier run gave 1.01-1.06x.
-  Adam's step is 1-3% of a training step here: nothing to gain.
+  Adam's step takes 2-10% of a training step here (7.5-19 ms with the loop): little to gain.
 """
 from __future__ import annotations
 
