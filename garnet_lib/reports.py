@@ -413,10 +413,11 @@ def host_speed_tflops(repeats: int = 15) -> float:
     second in all). ``tests/benchmarks/bench_models.py`` prints it as its ``peak``.
 
     Why: a virtual machine on a shared host can run several times slower than usual without any
-    *steal* time showing (:func:`steal_percent`). On 14 December this machine's steal was 0% while
-    ours' benchmark training step took 0.54-0.76 s instead of 0.23; the gauge read 0.73-0.87 TFLOP/s
-    then, and step time x gauge stayed about 0.5 s TFLOP/s. So a recorded wall time can be read
-    against the gauge recorded with it (:class:`RunCost`'s ``host_tflops``)."""
+    *steal* time showing (:func:`steal_percent`). On 14 December this machine's steal was 0-15% while
+    ours' benchmark training step took 0.54-0.94 s instead of 0.23; the gauge read 0.28-0.87 TFLOP/s
+    over that night (an earlier session measured about 2.4 on a quiet host), and ours' step time x
+    gauge stayed about 0.5 s TFLOP/s in the three runs that printed both. So a recorded wall time can
+    be read against the gauge recorded with it (:class:`RunCost`'s ``host_tflops``)."""
     import torch
 
     conv, x, flops, bf16 = gauge_workload()
