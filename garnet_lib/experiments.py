@@ -44,35 +44,31 @@ PLATEAU_RULE = {"chunk": 250, "tolerance": 0.01}
 PLATEAU_FILE = "plateau.json"
 
 
+def plateau_grid(chunk: int, max_iterations: int) -> list[int]:
+    """The iterations where the rule measures the held-out loss: ``chunk``, ``2 chunk``, ... and the
+    cap ``max_iterations`` (measured too when it is not a multiple of ``chunk``)."""
+    return list(range(chunk, max_iterations, chunk)) + [max_iterations] if max_iterations >= chunk else []
+
+
 def plateau_next(val_loss: dict, chunk: int, max_iterations: int) -> int | None:
-    """The first iteration of the rule's grid (``chunk``, ``2 chunk``, ..., and ``max_iterations``)
-    with no held-out measurement in ``val_loss``; ``None`` when every one is measured."""
-    it = chunk
-    while it <= max_iterations:
-        if it not in val_loss:
-            return it
-        if it == max_iterations:
-            return None
-        it = min(it + chunk, max_iterations)
-    return None
+    """The first iteration of :func:`plateau_grid` with no held-out measurement in ``val_loss``;
+    ``None`` when every one is measured."""
+    return next((it for it in plateau_grid(chunk, max_iterations) if it not in val_loss), None)
 
 
 def plateau_stop(val_loss: dict, chunk: int, tolerance: float, max_iterations: int) -> tuple[int | None, str]:
     """Where the rule of :data:`PLATEAU_RULE` stops, given ``{iteration: held-out loss}``.
 
     Returns ``(iteration, reason)``; ``(None, "")`` while it must train on."""
-    best, it = None, chunk
-    while it <= max_iterations:
+    best = None
+    for it in plateau_grid(chunk, max_iterations):
         if it not in val_loss:
             return None, ""
         loss = val_loss[it]
         if best is not None and loss > best * (1.0 - tolerance):
             return it, f"held-out loss {loss:.4f} at {it} is not {tolerance:.0%} below the best before it, {best:.4f}"
         best = loss if best is None else min(best, loss)
-        if it == max_iterations:
-            return it, f"cap of {max_iterations} iterations reached (held-out loss still improving)"
-        it = min(it + chunk, max_iterations)
-    return max_iterations, f"cap of {max_iterations} iterations reached"
+    return max_iterations, f"cap of {max_iterations} iterations reached (held-out loss still improving)"
 
 
 def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDataset, max_iterations: int,

@@ -19,7 +19,6 @@ def smoke(tmp_path, monkeypatch):
                                                      "n_test": {"single": 2, "multi": 2}, "shard_size": 2})
 
 
-
 def test_arrays_digest_is_sha256_of_names_dtypes_shapes_and_c_order_bytes():
     """Against the definition written out with hashlib and ``tobytes`` (which copies): strided and
     transposed views hash as their C-order copies, empty and 0-d arrays as their dtype and shape."""
@@ -36,6 +35,7 @@ def test_arrays_digest_is_sha256_of_names_dtypes_shapes_and_c_order_bytes():
     assert arrays_digest({**arrays, "b": arrays["b"].copy()}) == h.hexdigest()
     assert arrays_digest({**arrays, "s": np.array(5.0)}) != h.hexdigest()  # the dtype counts
     assert arrays_digest({**arrays, "e": np.zeros((3, 0))}) != h.hexdigest()  # the shape counts
+
 
 def test_generation_is_deterministic():
     cfg = get_profile("smoke").data

@@ -95,12 +95,13 @@ def test_plateau_rule_stops_where_the_heldout_loss_stops_improving():
 
 
 def test_plateau_next_is_the_first_unmeasured_point_of_the_grid():
-    from garnet_lib.experiments import plateau_next
+    from garnet_lib.experiments import plateau_grid, plateau_next
 
     assert plateau_next({}, 250, 1000) == 250
     assert plateau_next({250: 1.0, 500: 0.9}, 250, 1000) == 750
     assert plateau_next({250: 1.0, 500: 0.9, 600: 0.8}, 250, 600) is None  # the cap is a point of the grid
     assert plateau_next({4: 1.0, 8: 0.9, 12: 0.8}, 13, 80) == 13  # a record written under another chunk
+    assert plateau_grid(250, 600) == [250, 500, 600] and plateau_grid(250, 750) == [250, 500, 750]
 
 
 def test_train_until_plateau_continues_a_compatible_record_and_refuses_another(tmp_path, monkeypatch):
