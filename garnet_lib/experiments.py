@@ -71,6 +71,26 @@ def plateau_stop(val_loss: dict, chunk: int, tolerance: float, max_iterations: i
     return max_iterations, f"cap of {max_iterations} iterations reached (held-out loss still improving)"
 
 
+def plateau_record(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None) -> dict | None:
+    """The held-out record :func:`train_until_plateau` wrote for this run (``plateau.json`` beside its
+    checkpoint): ``{"val_loss": {iteration (int): loss}, "stopped_at": int | None, "reason": str,
+    "rule": {...}}``; ``None`` when there is none or it cannot be read. ``overrides``: ``{train field:
+    value}``, as given to :func:`train_until_plateau`. Other notebooks that reuse such a run (notebook
+    06's LSM) read where it stopped here, so they ask for the same iterations and never continue it."""
+    from .checkpoints import checkpoint_dir, resolve_profile, run_config
+
+    prof = resolve_profile(profile, {"train": dict(overrides)} if overrides else None)
+    path = checkpoint_dir(run_config(name, prof, env, seed)) / PLATEAU_FILE
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_text())
+        record["val_loss"] = {int(k): float(v) for k, v in record["val_loss"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return record
+
+
 def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDataset, max_iterations: int,
                         chunk: int | None = None, tolerance: float | None = None, seed: int = 0,
                         overrides: dict | None = None, retrain: bool = False, progress: bool = True):
@@ -97,12 +117,8 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
     over = {"train": dict(overrides)} if overrides else None
     prof = resolve_profile(profile, over)
     record_path = checkpoint_dir(run_config(name, prof, env, seed)) / PLATEAU_FILE
-    val_loss = {}
-    if record_path.exists() and not retrain:
-        try:
-            val_loss = {int(k): float(v) for k, v in json.loads(record_path.read_text())["val_loss"].items()}
-        except (OSError, ValueError, KeyError, TypeError):
-            val_loss = {}  # unreadable: measured again
+    record = None if retrain else plateau_record(name, profile, env, seed, overrides)
+    val_loss = dict(record["val_loss"]) if record else {}  # none, or unreadable: measured again
     stop, reason = plateau_stop(val_loss, chunk, tolerance, max_iterations)
     it = max(val_loss, default=0)  # the run has been trained (at least) this far
     first = True

@@ -67,8 +67,12 @@ def train_models(profile, env: str = "single", seed: int = 0, iterations: int | 
       ``train_noise`` (default :data:`TRAIN_NOISE`, the paper's: independent, 5 degrees);
     - ``lsm`` (only when ``lsm`` is given): ``train_model("lsm", profile, env, seed=seed,
       iterations=lsm["iterations"], overrides={"train": lsm["overrides"]})``, notebook 03's run when
-      the settings match (``iterations`` None: the profile's).
+      the settings match. ``iterations`` None: where notebook 03's held-out rule stopped that run
+      (:func:`~garnet_lib.experiments.plateau_record`), so it is reused as it is and never continued
+      past that point; ``lsm["cap"]`` (default the profile's ``train.iterations``) when notebook 03
+      has not trained it.
     """
+    from .experiments import plateau_record
     from .train import train_model
 
     train_noise = dict(TRAIN_NOISE if train_noise is None else train_noise)
@@ -82,7 +86,11 @@ def train_models(profile, env: str = "single", seed: int = 0, iterations: int | 
                                     init_from=[out["grnn"][1]["meta"]["checkpoint"]], pose_noise=train_noise)
     if lsm is not None:
         over = lsm.get("overrides") or None
-        out["lsm"] = train_model("lsm", prof, env, seed=seed, iterations=lsm.get("iterations"), progress=progress,
+        n_lsm = lsm.get("iterations")
+        if n_lsm is None:
+            record = plateau_record("lsm", prof, env, seed, over)
+            n_lsm = record["stopped_at"] if record and record.get("stopped_at") else lsm.get("cap")
+        out["lsm"] = train_model("lsm", prof, env, seed=seed, iterations=n_lsm, progress=progress,
                                  overrides={"train": dict(over)} if over else None)
     for model, _ in out.values():
         model.eval()

@@ -64,7 +64,7 @@ SIGMAS = [0.0, 2.5, 5.0, 10.0, 15.0]  # the sigma curves, degrees
 EVAL_WALKS = 2  # random test sequences per test scene (notebook 03's test sequences)
 WITH_LSM = True  # draw LSM's curve too
 LSM_POS_WEIGHT = 5.0  # the setting notebook 03's tuning chose for LSM (figures/03_tuning.md)
-LSM_ITERATIONS = None  # where notebook 03's LSM stopped (None: its cap, 4/3 of the profile's iterations)
+LSM_ITERATIONS = None  # None: where notebook 03's held-out rule stopped its LSM (its cap if it has not run)
 EXAMPLE_ITEM = 0  # the test sequence reconstructed under growing noise
 RECON_SIGMAS = [0.0, 5.0, 10.0, 15.0]
 
@@ -77,7 +77,7 @@ grid = Grid.from_config(profile.data)
 noise_iterations = NOISE_ITERATIONS or max(1, profile.train.iterations // 3)
 train_noise = {"sigma_deg": SIGMA, "mode": TRAIN_NOISE_MODE}
 lsm = {"overrides": {"pos_weight": LSM_POS_WEIGHT},
-       "iterations": LSM_ITERATIONS or 4 * profile.train.iterations // 3} if WITH_LSM else None
+       "iterations": LSM_ITERATIONS, "cap": 4 * profile.train.iterations // 3} if WITH_LSM else None
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
       f"IoU threshold p >= {THRESHOLD}; training noise {train_noise}, {noise_iterations} fine-tuning steps; "
       f"sigmas {SIGMAS} deg")

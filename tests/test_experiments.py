@@ -137,6 +137,48 @@ def test_train_until_plateau_continues_a_compatible_record_and_refuses_another(t
     assert sorted(map(int, json.loads(path.read_text())["val_loss"])) == [3, 6] and len(hist["loss"]) == 6
 
 
+def test_a_run_stopped_by_the_rule_is_reused_at_its_stop_by_notebook_06(tmp_path, monkeypatch):
+    """Notebook 06 reuses notebook 03's LSM. When the held-out rule stopped that run before its cap,
+    :func:`noise_study.train_models` must ask for the stop, not the cap: asking for the cap continued
+    the checkpoint in place (iterations are not part of a run's identity), and notebook 03's next
+    cached execution then found more iterations than its record and failed."""
+    from garnet_lib import experiments, noise_study, train
+    from garnet_lib.config import get_profile
+    from garnet_lib.experiments import plateau_record, train_until_plateau, val_dataset
+
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    losses = iter([1.0, 0.5, 0.6])  # improves, then rises: the rule stops at the third measurement
+    monkeypatch.setattr(experiments, "validation_loss", lambda *a, **k: next(losses))
+    prof = get_profile("smoke").with_overrides(train={"amp": "off"})
+    over = {"pos_weight": 3.0}
+    assert plateau_record("lstm", prof, "single", overrides=over) is None
+    _, hist = train_until_plateau("lstm", prof, "single", val_dataset(prof, "single"), max_iterations=5,
+                                  chunk=1, overrides=over, progress=False)
+    record = plateau_record("lstm", prof, "single", overrides=over)
+    assert record["stopped_at"] == 3 == len(hist["loss"]) and record["val_loss"] == {1: 1.0, 2: 0.5, 3: 0.6}
+    assert plateau_record("lstm", prof, "single") is None  # another setting, another run
+    asked = {}
+    real = train.train_model
+
+    def fake(name, *a, iterations=None, **k):  # records what each model is asked for
+        asked[name] = iterations
+        if name == "lsm":  # stands for notebook 03's LSM: the run trained above
+            return real("lstm", *a, iterations=iterations, **k)
+        return torch.nn.Linear(1, 1), {"meta": {"checkpoint": "unused"}}
+
+    monkeypatch.setattr(train, "train_model", fake)
+    monkeypatch.setattr(experiments, "plateau_record", lambda name, *a, **k: plateau_record("lstm", *a, **k))
+    out = noise_study.train_models(prof, "single", iterations=1, lsm={"overrides": over, "iterations": None, "cap": 5},
+                                   progress=False)
+    assert asked["lsm"] == 3 and out["lsm"][1]["meta"]["reused"] and len(out["lsm"][1]["loss"]) == 3
+    out = noise_study.train_models(prof, "single", iterations=1, progress=False,
+                                   lsm={"overrides": {"pos_weight": 7.0}, "iterations": None, "cap": 2})
+    assert asked["lsm"] == 2 and len(out["lsm"][1]["loss"]) == 2  # no record for this setting: its cap
+    noise_study.train_models(prof, "single", iterations=1, progress=False,
+                             lsm={"overrides": over, "iterations": 4, "cap": 5})
+    assert asked["lsm"] == 4  # given explicitly: as given
+
+
 def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
     import json
 
