@@ -215,13 +215,17 @@ display(Markdown(reports.table1_claims(results, out_dir=figures_dir())))
 # here, with intervals well clear of 0. Ours outperforms every baseline after views 2-4 in both
 # environments. Ours with learnt depth outperforms LSM on two-object scenes. True depth beats learnt
 # depth at every view. Depth input helps LSM at every view. The fifth claim, "LSM outperforms ours on
-# the first view", is **reversed** here: on single objects LSM is 0.28 IoU *below* ours after view 1
-# (the paper has it 0.08 above). LSM was trained to the cap, and its held-out loss was still falling
-# there (the training table above), so a longer LSM training may narrow this gap. 1000 iterations,
-# about 1.6 times ours' wall-clock time, do not close it. The gaps are all larger than the paper's: at
-# this scale the baselines are further behind, and ours gains less from views 2-4 than in the paper
-# (+0.05 and +0.08 from view 1 to 4 here, +0.18 and +0.17 there). Our first view is already much
-# better than the paper's.
+# the first view", is **reversed** here: on single objects LSM is 0.32 IoU *below* ours after view 1
+# (the paper has it 0.08 above). How long LSM trained (the training table above): on two-object
+# scenes it reached the cap of 1000 iterations with its held-out loss still falling, 1.9 times ours'
+# wall-clock time. On single objects the rule stopped it at 750 (289 s, 1.4 times ours), where its
+# held-out loss rose 1.7% above the check before. The rule stops at the first check that does not
+# improve, so it is sensitive to such a bump: an earlier run of the same recipe (before the GRU's
+# fusion changed its rounding) went on to 1000 iterations, to a held-out loss of 0.132 (this run: 0.178
+# at 750), and to 0.39 at view 1 instead of 0.34. That is still 0.28 below ours: the claim is reversed
+# either way. The gaps are all larger than the paper's: at this scale the baselines are further
+# behind, and ours gains less from views 2-4 than in the paper (+0.06 and +0.08 from view 1 to 4
+# here, +0.18 and +0.17 there). Our first view is already much better than the paper's.
 
 # %% [markdown] tags=[]
 # ### Why the 1D-LSTM's curve is flat
@@ -303,8 +307,8 @@ for env in ENVIRONMENTS:
 #
 # **What holds it below 0.50 is the depth, not the mask** (the second table). Given the true mask,
 # the same network gains only 0.009 at view 4 (0.454 → 0.463). Given the true depth on the true
-# foreground, it gains 0.082 (0.536) and clears 0.50 from view 2 on. Given both, it reaches 0.546, still
-# below ours trained on true depth (0.612): fine-tuning on predicted depth cost the 3D part some of
+# foreground, it gains 0.084 (0.538) and clears 0.50 from view 2 on. Given both, it reaches 0.548, still
+# below ours trained on true depth (0.614): fine-tuning on predicted depth cost the 3D part some of
 # what it did with exact input. So the IoU aim goes through the depth aim: a better depthnet is the lever.
 
 # %% tags=[]
@@ -360,21 +364,20 @@ else:
     print("the example reconstruction has no voxel above the threshold: nothing to export")
 
 # %% [markdown] tags=[]
-# **How the committed run was made.** This execution reused every cached checkpoint (the line below
-# says so), and only evaluated: in bf16 as the models were trained, and LSM once per test batch for
-# both of its scores. The checkpoints were trained by earlier executions of this notebook, as
-# `03_training.md` records; the depthnet's pretraining was continued from 6000 to 12000 iterations
-# by the very `train_model` call the notebook makes (iterations are not part of a run's identity).
-# Adding up every run's recorded training, the baselines' tuning (1276 s) included, the notebook
-# needs about 6860 s, 114 minutes, from empty checkpoints, against a budget of 65.
+# **How the committed run was made.** This execution trained every model from empty checkpoints, in
+# a fresh clone, as the first `make reproduce` on a new machine does (14 December, the line below and
+# `run_costs.csv`): 4261 s, 71 minutes, at 0.1% steal, of which 3830 s of training, the tuning
+# included. That is 6 minutes over the notebook's budget of 65. Models are scored in bf16 as they
+# were trained, and LSM once per test batch for both of its scores.
 #
-# **Retraining from empty checkpoints with today's code** gives close but not identical models.
-# The 1D-LSTM's runs come out bit for bit the same: same seed, same bytes. The GRU models do not.
-# Their checkpoints were trained before the ConvGRU's element-wise work was fused, and the fused
-# backward rounds differently in bf16, so training takes another path from the same seed. Ours on
-# single objects, retrained so, scores 0.666 / 0.699 / 0.716 / 0.727 after views 1-4, against
-# 0.676 / 0.707 / 0.723 / 0.734 for the cached checkpoint on the same test sequences. That is 0.007
-# to 0.010 lower, inside the intervals of Table 1. The chosen tuning settings are unchanged.
+# **Against the previous committed run**, whose checkpoints were trained over several sessions before
+# the ConvGRU's element-wise work was fused: the 1D-LSTM's runs and the depthnet came out bit for bit
+# the same (same seed, same bytes), and so did every number they score. The GRU models did not: the
+# fused backward rounds differently in bf16, so training takes another path from the same seed. Ours
+# on single objects scores 0.666 / 0.699 / 0.716 / 0.727 after views 1-4, against 0.676 / 0.707 /
+# 0.723 / 0.734 before, within Table 1's intervals (and exactly what a retraining in session 7
+# measured). The one larger change is LSM on single objects (0.34 at view 1 instead of 0.39): the
+# held-out rule stopped it at 750 iterations this time, as the claims section above explains.
 
 # %% tags=[]
 trained = [sum(h["seconds"]) for run in runs.values() for h in run["histories"].values() if not h.get("meta", {}).get("reused")]

@@ -151,15 +151,15 @@ display(Markdown(reports.table4_claims(results, run["majority"], out_dir=figures
 # **What Table 4 says, in the committed cpu run.** All four claims hold, with intervals clear of 0.
 # - **Occupancy.** The fine-tuned model's occupancy IoU, 0.56 after one view and 0.63 after four, is
 #   close to the paper's (0.54 and 0.65). It is also slightly above notebook 03's model it started from
-#   (0.53 and 0.61): it has seen 500 more iterations.
-# - **Segmentation.** With k known, segmentation IoU rises from 0.52 to 0.59, about 0.04 below occupancy
+#   (0.54 and 0.61): it has seen 500 more iterations.
+# - **Segmentation.** With k known, segmentation IoU rises from 0.51 to 0.59, 0.04-0.05 below occupancy
 #   at every view, so the clusters cost little beyond the occupancy itself. The paper's segmentation IoU
 #   (0.60 to 0.71) is *above* its occupancy IoU, which a per-object IoU of a segmentation of the same
 #   voxels can exceed only when the objects differ in size. We do not know how the paper's numbers were
 #   computed, so only the trend is compared.
-# - **Classification** is far easier here than in the paper: 0.91 after one view, 0.95 after four. The
+# - **Classification** is far easier here than in the paper: 0.92 after one view, 0.94 after four. The
 #   procedural categories of notebook 01 differ in shape more than ShapeNet's helmets, mugs, bowls and
-#   cameras do, so the gain from more views is small (+0.03; the paper: +0.27).
+#   cameras do, so the gain from more views is small (+0.02, its interval just clear of 0; the paper: +0.27).
 # - **The majority-class floor.** It is 0.18, not the paper's 0.32. The commonest training class (mug, 172
 #   of the 640 training objects) is the rarest in the test split (44 of 240).
 
@@ -197,13 +197,13 @@ viz.save(viz.merge_threshold_figure(results, merge_threshold, run["val_results"]
 # **The paper's threshold, 1.5, is too high for this rule at this scale.** At 1.5 the merging stops
 # after two or three merges and leaves about 6 segments per two-object scene. The held-out scenes
 # choose 0.5, which gives 0.55 after four views on the test sequences, against 0.59 with k known. Even
-# there the merging rarely ends at exactly two segments (5% of the sequences): it leaves about 4. The
+# there the merging rarely ends at exactly two segments (3% of the sequences): it leaves about 4. The
 # reason is the normalization by the *larger* cluster. Once a few pieces of an object have merged
 # into one large segment, the remaining pieces share a border that is small next to that segment's
 # volume, and their R falls below the threshold. The leftover pieces are small, so the per-object IoU
 # after matching suffers less than the count suggests. At threshold 0, every adjacent pair merges:
 # the two objects, which often touch in the prediction, then become one segment (1.6 found on
-# average), and the IoU drops to 0.47. A rule normalized by the smaller cluster, or a learned merge,
+# average), and the IoU drops to 0.48. A rule normalized by the smaller cluster, or a learned merge,
 # would likely do better. The paper's rule is kept, as it is stated.
 
 # %% [markdown] tags=[]
@@ -232,11 +232,11 @@ viz.save(viz.amodal_figure(examples), "04_amodal.png", dpi=100)
 # The view shown is, for each sequence, the one where an object is most hidden.
 #
 # **What the amodal table says, in the committed cpu run.** Over all input views, the amodal masks
-# cast from the 3D segments reach a mask IoU of 0.83 and a box IoU of 0.78 against the ground-truth
-# voxels cast the same way. On each object's most occluded view they stay at 0.83 and 0.79. The
-# visible masks, scored against the renderer's instance masks, reach 0.79 (0.78 on the most occluded
-# views). On the few views where more than half of an object is hidden, the amodal mask stays at 0.82
-# while the visible one falls to 0.58. The amodal prediction does not depend on what this view shows,
+# cast from the 3D segments reach a mask IoU of 0.84 and a box IoU of 0.78 against the ground-truth
+# voxels cast the same way. On each object's most occluded view they stay at 0.84 and 0.79. The
+# visible masks, scored against the renderer's instance masks, reach 0.80 (0.79 on the most occluded
+# views). On the few views where more than half of an object is hidden, the amodal mask stays at 0.83
+# while the visible one falls to 0.56. The amodal prediction does not depend on what this view shows,
 # but the visible part is a thin sliver that a one-voxel error at 32³ can miss. **Caveat:** occlusion
 # is mild along these walks. An object is 8% hidden on average, and only 9 of the 1920 object-views
 # are more than half hidden, so the "heavily occluded" row rests on few cases.

@@ -200,35 +200,37 @@ display(Markdown(reports.table3_claims(results, out_dir=figures_dir(), name="tab
 # %% [markdown] tags=[]
 # **What Table 3 says, in the committed cpu run.** Our gains are a quarter to a half of the paper's for
 # every method. Most of the gap comes from the frozen reconstruction, not the policies: notebook 03's `grnn`
-# already reaches IoU 0.66 (single objects) and 0.54 (two objects) from the first view at 32³. So even the
-# exhaustive oracle adds only 13.3% and 21.1% by view 4; the paper's 100-walk oracle adds 38.1% and
+# already reaches IoU 0.65 (single objects) and 0.54 (two objects) from the first view at 32³. So even the
+# exhaustive oracle adds only 14.9% and 20.8% by view 4; the paper's 100-walk oracle adds 38.1% and
 # 44.7%. Our 100-walk oracle comes within 0.3 and 0.9 points of the exhaustive one at view 4
-# (13.0% and 20.2%). For these 4-view episodes, then, sampling 100 walks is a good stand-in for the
+# (14.6% and 19.9%). For these 4-view episodes, then, sampling 100 walks is a good stand-in for the
 # full search.
 #
 # The claims, on 12 test scenes × 3 first views per environment:
 #
-# - **active > random** holds for two-object scenes (+0.012 IoU after view 4, interval
-#   [+0.004, +0.020]; 14.2% against 11.9%). For single objects it is not resolved: +0.004, interval
-#   [−0.002, +0.009], though all 3 seeds are above random.
+# - **active > random** holds in both settings: +0.008 IoU after view 4 on single objects (interval
+#   [+0.004, +0.012], all 3 seeds above random; 10.4% against 9.1%), +0.010 on two-object scenes
+#   ([+0.008, +0.013], 2 of 3 seeds; 13.3% against 11.3%).
 # - **active > oneway** is not resolved in either setting. On single objects the sign is reversed:
-#   −0.007, interval [−0.015, +0.001], no seed above it (8.6% against 9.6%). On two-object scenes
-#   the two tie (14.2% each, +0.000 [−0.015, +0.015]). The val-chosen oneway (up-left for single
+#   −0.002, interval [−0.007, +0.006], 1 seed of 3 above it (10.4% against 10.6%). On two-object
+#   scenes active is slightly ahead, +0.002 [−0.009, +0.012], 2 seeds of 3 (13.3% against 12.9%). The val-chosen oneway (up-left for single
 #   objects, down-right for two) is a strong baseline on this sphere: a constant diagonal sweeps both
 #   azimuth and elevation.
-# - **active < oracle** holds against both oracles: the exhaustive one is 0.031 and 0.037 above.
-# - **active below 1-step greedy at view 2** holds (greedy is 0.014 ahead in both settings).
-# - **active above greedy by view 4** is **reversed**: greedy stays ahead, by 0.022 (single) and 0.029
-#   (two objects), with every seed below it. Here greedy does almost as well as the oracle (12.0%
-#   against 13.3%, 19.6% against 21.1%). The paper's reading, that a policy trained for the
+# - **active < oracle** holds against both oracles: the exhaustive one is 0.029 and 0.041 above.
+# - **active below 1-step greedy at view 2** holds (greedy is 0.016 and 0.014 ahead).
+# - **active above greedy by view 4** is **reversed**: greedy stays ahead, by 0.019 (single) and 0.032
+#   (two objects), with every seed below it. Here greedy does almost as well as the oracle (13.3%
+#   against 14.9%, 19.1% against 20.8%). The paper's reading, that a policy trained for the
 #   cumulative reward overtakes the myopic one, needs a policy that plans better than ours does.
 #
 # Why ours falls short: each policy had only 640 training episodes (80 updates; the paper used about
-# 10k iterations). Its entropy fell from 1.2-1.3 to 0.3-0.4 nats within those updates (history
-# `entropy`). It did learn to stop revisiting views (revisits fell from 8-18% of moves to 3-8%),
-# and its return rose on two-object scenes (0.06-0.09 to 0.09-0.10 per episode). It settles into a
-# nearly fixed sweep, which is why it ends near oneway, or between oneway and random. The seeds agree closely
-# (std ≤ 0.3 points), so what limits it is the training budget, not seed variance.
+# 10k iterations). Its entropy fell from about 1.6 to 0.25-0.43 nats within those updates (history
+# `entropy`, the first and the last 3 updates). Five of the six policies learned to stop revisiting
+# views (revisits fell from 7-13% of moves to 3-6%, the training log above); the sixth, two-object seed
+# 0, revisits more at the end (12% to 28%). The return rose in every run (0.051-0.085 to 0.059-0.100
+# per episode). A policy settles into a nearly fixed sweep, which is why it ends near oneway. The
+# seeds agree on single objects (std 0.5 points at view 4); on two-object scenes the revisiting seed
+# makes the std 1.9 points. What limits the policy is the training budget.
 
 # %% [markdown] tags=[]
 # ## IoU after each view, per policy
@@ -248,11 +250,11 @@ viz.save(viz.policy_iou_curves(results), "05_iou_curves.png")
 display(Markdown(reports.worst_first_view_table(results, out_dir=figures_dir(), name="05_worst_first_view")))
 
 # %% [markdown] tags=[]
-# **The worst first view** ranks the methods as the mean does (active and oneway, tied on the mean for two
-# objects, swap places). Starting from each
-# scene's worst first view costs every policy 0.014-0.041 IoU after view 4. It costs the active policy
-# (0.698 and 0.577) about as much as random and oneway. No policy here makes a bad start good, and
-# the exhaustive oracle loses 0.016 (single) and 0.032 (two objects) too. Three first views per scene
+# **The worst first view** ranks the methods about as the mean does, except that on two-object scenes
+# oneway falls below random from each scene's worst first view (0.562 against 0.567). Starting from
+# each scene's worst first view costs every policy 0.016-0.048 IoU after view 4. It costs the active
+# policy (0.698 and 0.573) about as much as random and oneway. No policy here makes a bad start good,
+# and the exhaustive oracle loses 0.020 (single) and 0.032 (two objects) too. Three first views per scene
 # is what fit the budget: each costs one exhaustive search, about 5 s at the cpu profile.
 
 # %% [markdown] tags=[]
@@ -269,9 +271,9 @@ viz.save(viz.trajectories_figure(results["multi"], envs["multi"]["test"].dataset
 # %% [markdown] tags=[]
 # In these three two-object episodes (the first test scene from three first views), oneway's val
 # direction is down-right: it bounces between the rings while it sweeps azimuth. Active (seed 0)
-# heads for the top ring (60°): along it from a top-ring start, zigzagging between the middle and top
-# rings from a middle-ring start. From the middle ring it ends below oneway or level with it (0.68
-# against 0.71, and 0.65 against 0.65). From the top ring it ends at 0.66 against oneway's 0.65.
+# stays between the middle and the top ring (60°). From the two middle-ring starts it ends below
+# oneway (0.67 against 0.71, and 0.61 against 0.65). From the top ring it ends at 0.68 against
+# oneway's 0.64.
 
 # %% tags=[]
 trained = [sum(h["seconds"]) for env in ENVS for _, h in policies[env].values() if not h["meta"]["reused"]]

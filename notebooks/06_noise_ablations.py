@@ -154,17 +154,17 @@ display(Markdown(reports.table5_claims_table(claims, out_dir=figures_dir(), name
 
 # %% [markdown] tags=[]
 # **What Table 5 says, in the committed cpu run.** Trained without noise, ours loses 0.06 IoU under
-# independent noise of 5° (0.68 to 0.62, 91% retained) and 0.11 under accumulating noise (to 0.57, 84%).
+# independent noise of 5° (0.66 to 0.60, 91% retained) and 0.10 under accumulating noise (to 0.56, 84%).
 # The paper loses 0.08 under both, from 0.64. *Degrades* holds for both kinds. *Gracefully* holds for
-# independent noise: the noisy later views still add 0.03 over the first view. It is **reversed** for
+# independent noise: the noisy later views still add 0.025 over the first view. It is **reversed** for
 # accumulating noise: after four views with drifting poses the clean model is 0.02 *below* its own
 # first view. The error at view 4 is the sum of three draws, a standard deviation of √3 × 5° ≈ 8.7°,
 # and views that far out of alignment hurt more than they add.
 #
 # Training with noise: under accumulating noise the noise-trained model is 0.04 better than the clean
-# one (it recovers 36% of the loss), so the claim holds. Under independent noise its gain, +0.004, is
+# one (it recovers 38% of the loss), so the claim holds. Under independent noise its gain, +0.006, is
 # not resolved. Part of the reason is visible in the first row: with exact poses the noise-trained
-# model is 0.03 below the clean one (0.65 against 0.68; the paper has 0.63 against 0.64). The
+# model is 0.03 below the clean one (0.63 against 0.66; the paper has 0.63 against 0.64). The
 # fine-tuning traded accuracy with exact poses for robustness, and at 5° independent noise the two
 # effects cancel. The sigma curves below show where the trade pays.
 
@@ -186,15 +186,15 @@ viz.save(viz.noise_curves_figure(curves, paper=noise_study.paper_curve_points(re
 
 # %% [markdown] tags=[]
 # **What the curves say.** Ours trained without noise degrades smoothly, without a cliff. At 15° it
-# keeps 74% of its exact-egomotion IoU under independent noise (0.50) and 69% under accumulating noise
-# (0.47). Trained with 5° noise, its curves are much flatter: 90% and 88% retained at 15°. They cross
-# the clean model's near 5° for independent noise and near 2.5° for accumulating noise. Beyond the
+# keeps 75% of its exact-egomotion IoU under independent noise (0.49) and 69% under accumulating noise
+# (0.46). Trained with 5° noise, its curves are much flatter: 90% and 88% retained at 15°. They cross
+# the clean model's between 2.5° and 5° for independent noise and by 2.5° for accumulating noise. Beyond the
 # crossing the noise-trained model is the better one; with exact or nearly exact poses the clean one
 # is.
 #
-# LSM degrades least in relative terms: 93% and 92% retained at 15°. Its drop is 0.16 and 0.19 smaller
-# than ours' there, with intervals clear of 0. But it starts much lower: 0.30 on chairs with exact
-# poses, below ours at 15° of accumulating noise (0.47). Its flat curve says as much about how little
+# LSM degrades least in relative terms: 95% and 94% retained at 15°. Its drop is 0.15 and 0.19 smaller
+# than ours' there, with intervals clear of 0. But it starts much lower: 0.27 on chairs with exact
+# poses, below ours at 15° of accumulating noise (0.46). Its flat curve says as much about how little
 # LSM gains from views 2-4 at this scale (notebook 03: +0.04 on single objects) as about absolute
 # poses. A model that leans less on the later views has less to lose when they are misaligned. At
 # this scale, then, LSM degrades more gracefully, and ours stays far more accurate at every sigma

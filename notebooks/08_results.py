@@ -63,17 +63,19 @@ display(Markdown(results.claims_table(tables, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
 # **What the claims table says, in the committed cpu run.**
-# - **Holds.** Ours beats the 1D-LSTM on two-object scenes by 0.32-0.40 at every view. Learnt depth stays
+# - **Holds.** Ours beats the 1D-LSTM on two-object scenes by 0.33-0.40 at every view. Learnt depth stays
 #   below true depth and above LSM at every view. On the room sub-scenes (notebook 07's procedural
 #   stand-in for SUNCG), ours beats the 1D-LSTM by 0.31-0.39 at every view.
-# - **Reversed.** On the first view of single objects, LSM is 0.28 *below* ours, not above; from view 2 on,
+# - **Reversed.** On the first view of single objects, LSM is 0.32 *below* ours, not above; from view 2 on,
 #   ours leads as the paper says. Our active policy never overtakes 1-step greedy by view 4 (greedy
-#   stays 0.02-0.03 IoU ahead).
+#   stays 0.02-0.03 IoU ahead). It does beat random in both environments and stays below the oracle,
+#   but its edge over oneway is not resolved.
 # - **Only partly resolved by non-overlapping intervals.** The growth of our IoU from view to view, the
 #   growth of classification accuracy, and the gain from training with noise go the claimed way in the
 #   means, but their intervals overlap. Paired tests resolve two of them. Notebook 04's puts the growth of
-#   classification accuracy at +0.03 [+0.02, +0.05] (`table4_claims.md`). Notebook 06's puts the gain
-#   under accumulating noise at +0.040 [+0.026, +0.054]; under independent noise it stays unresolved
+#   classification accuracy at +0.02 [+0.00, +0.04], its lower end just above 0 (`table4_claims.md`).
+#   Notebook 06's puts the gain under accumulating noise at +0.039 [+0.026, +0.053]; under independent
+#   noise it stays unresolved
 #   (`table5_claims.md`). Table 1's view-to-view growth has no paired test yet.
 
 # %% [markdown] tags=[]
