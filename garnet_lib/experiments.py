@@ -43,6 +43,32 @@ def val_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = 2) -> V
 PLATEAU_RULE = {"chunk": 250, "tolerance": 0.01}
 PLATEAU_FILE = "plateau.json"
 
+#: How long each baseline of Table 1 may train under the rule, as fractions ``(numerator,
+#: denominator)`` of ours' fixed count (``profile.train.iterations``): ``cap``, the most iterations,
+#: and ``chunk``, how often its held-out loss is measured (the cap is a multiple of it). The caps give
+#: each baseline at least ours' wall-clock time, from the bf16 step costs
+#: ``tests/benchmarks/bench_models.py`` measures on the cpu profile (it prints each cap's time over
+#: ours'): the 1D-LSTM's step is about 0.4 of ours', so 8/3 of ours' iterations; LSM's and LSM +
+#: depth's steps cost about 1.35-1.5 times ours', so as many iterations as ours. Notebook 03's
+#: training table gives each run's recorded time over ours'.
+BASELINE_BUDGET = {"lstm": {"cap": (8, 3), "chunk": (2, 3)},
+                   "lsm": {"cap": (1, 1), "chunk": (1, 3)},
+                   "lsm_depth": {"cap": (1, 1), "chunk": (1, 3)}}
+
+
+def baseline_budget(iterations: int) -> tuple[dict, dict]:
+    """``(caps, chunks)``, each ``{baseline: iterations}``, of :data:`BASELINE_BUDGET` for ours'
+    ``iterations`` (>= 1), the arguments ``plateau`` and ``plateau_chunk`` of
+    :func:`run_reconstruction`; a chunk is at least 1 iteration, a cap at least one chunk."""
+    iterations = int(iterations)
+    if iterations < 1:
+        raise ValueError(f"baseline_budget needs ours' iterations >= 1, got {iterations}")
+    caps, chunks = {}, {}
+    for name, b in BASELINE_BUDGET.items():
+        chunks[name] = max(1, iterations * b["chunk"][0] // b["chunk"][1])
+        caps[name] = max(chunks[name], iterations * b["cap"][0] // b["cap"][1])
+    return caps, chunks
+
 
 def plateau_grid(chunk: int, max_iterations: int) -> list[int]:
     """The iterations where the rule measures the held-out loss: ``chunk``, ``2 chunk``, ... and the
@@ -136,8 +162,10 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
         first = False
         done = len(history["iteration"]) and history["iteration"][-1]
         if done != target:
+            why = (f" (a cached run trained further, under another rule than this one: every {chunk}, at most "
+                   f"{max_iterations})" if done > target else "")
             raise RuntimeError(f"{name}/{env}: the checkpoint holds {done} iterations, not the {target} the held-out "
-                               f"record asks for; rerun with retrain=True")
+                               f"rule asks for{why}; rerun with retrain=True, or delete {record_path.parent}")
         if target not in val_loss:
             val_loss[target] = validation_loss(model, val_set, prof.train.pos_weight, prof.train.batch_size)
         stop, reason = plateau_stop(val_loss, chunk, tolerance, max_iterations)

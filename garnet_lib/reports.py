@@ -596,23 +596,27 @@ def table1_claims(results: dict, out_dir=None, name: str = "table1_claims", pape
 def training_table(histories: dict, out_dir=None, name: str = "03_training") -> str:
     """How long each model trained and why it stopped, for ``{env: {model: history}}``.
 
-    Columns: iterations, training seconds (as recorded step by step in the checkpoint), the rule
-    (a fixed count, or until the held-out loss stopped improving: ``history["meta"]["plateau"]``
-    of :func:`garnet_lib.experiments.train_until_plateau`), the held-out losses measured, and the
+    Columns: iterations, training seconds (as recorded step by step in the checkpoint), those seconds
+    over ours' (``grnn``'s in the same environment; ``-`` without it), the rule (a fixed count, or
+    until the held-out loss stopped improving: ``history["meta"]["plateau"]`` of
+    :func:`garnet_lib.experiments.train_until_plateau`), the held-out losses measured, and the
     reason it stopped. Markdown returned; ``<name>.csv``/``.md`` written if ``out_dir``.
     """
     rows = []
     for env, hs in histories.items():
+        ours = float(sum(hs["grnn"]["seconds"])) if "grnn" in hs else 0.0
         for model, h in hs.items():
             pl = h.get("meta", {}).get("plateau")
+            seconds = float(sum(h["seconds"]))
             rows.append({"env": env, "model": label(model), "iterations": len(h["seconds"]),
-                         "seconds": float(sum(h["seconds"])),
+                         "seconds": seconds, "vs_ours": f"{seconds / ours:.2f}x" if ours > 0 else "-",
                          "rule": (f"until the held-out loss stops improving (checked every {pl['rule']['chunk']}, "
                                   f"at most {pl['rule']['max_iterations']})") if pl else "fixed count",
                          "val_loss": ", ".join(f"{k}: {v:.4f}" for k, v in pl["val_loss"].items()) if pl else "-",
                          "reason": pl["reason"] if pl else "-"})
-    cols = ["env", "model", "iterations", "seconds", "rule", "val_loss", "reason"]
-    heads = ["env", "model", "iterations", "training s", "how long", "held-out loss at iteration", "stopped because"]
+    cols = ["env", "model", "iterations", "seconds", "vs_ours", "rule", "val_loss", "reason"]
+    heads = ["env", "model", "iterations", "training s", "time / ours'", "how long", "held-out loss at iteration",
+             "stopped because"]
     if out_dir is not None:
         write_table(rows, cols, out_dir, name, heads, digits={"seconds": 0})
     return markdown_table(rows, cols, heads, digits={"seconds": 0})

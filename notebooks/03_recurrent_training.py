@@ -69,8 +69,8 @@ SEED = 0
 MODELS = ["grnn", "lstm", "lsm", "lsm_depth"]  # trained on both environments
 MULTI_ONLY = ["grnn_learnt_depth"]  # the paper reports learnt depth on two-object scenes
 ITERATIONS = None  # iterations of ours (None: the profile's train.iterations)
-BASELINE_MAX_ITERATIONS = None  # {model: cap}: baselines train until their held-out loss stops improving
-                                # (None: 4 x ITERATIONS for the 1D-LSTM, 4/3 x ITERATIONS for LSM and LSM+depth)
+BASELINE_MAX_ITERATIONS = None  # {model: cap}: baselines train until their held-out loss stops improving, at most
+                                # this (None: experiments.BASELINE_BUDGET, at least ours' wall-clock time each)
 PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 16 x ITERATIONS; 0: none)
 FREEZE_DEPTHNET = True  # ours + learnt depth: keep the pretrained depthnet fixed while the 3D part adapts
 LEARNT_DEPTH_INIT = "ours"  # ours + learnt depth's 3D part starts from "ours" (trained on true depth, then
@@ -83,8 +83,11 @@ RETRAIN = False  # True: ignore cached checkpoints
 
 # %% [markdown] tags=[]
 # The parameters above are literals, so `papermill -p NAME VALUE` sets any of them; what follows
-# from them is computed here. The 1D-LSTM's step is about 4x cheaper than the others'
-# (`tests/benchmarks/bench_models.py`), so it gets 4x the iterations; the depthnet's step (2D,
+# from them is computed here. Each baseline's cap (`garnet_lib.experiments.BASELINE_BUDGET`) gives it
+# at least ours' wall-clock time: the 1D-LSTM's step costs about 0.4 of ours', so it may train 8/3 of
+# ours' iterations; LSM's and LSM+depth's steps cost 1.35-1.5 times ours', so they may train as many
+# as ours (`tests/benchmarks/bench_models.py` prints the caps as time over ours'; the training table
+# below gives each run's recorded ratio). The depthnet's step (2D,
 # 64x64, batches of 8) is about 6x cheaper than a 3D model's, so its 16x the iterations cost about
 # two of ours' trainings (`03_training.md`: 1014 s against 509 s).
 
@@ -95,8 +98,8 @@ seed_everything(SEED)
 THRESHOLD = profile.train.iou_threshold
 it = ITERATIONS or profile.train.iterations
 iterations = {name: ITERATIONS for name in MODELS + MULTI_ONLY if ITERATIONS}
-caps = BASELINE_MAX_ITERATIONS or {"lstm": 4 * it, "lsm": 4 * it // 3, "lsm_depth": 4 * it // 3}
-chunks = {"lstm": max(1, 2 * it // 3), "lsm": max(1, it // 3), "lsm_depth": max(1, it // 3)}  # held-out checks
+caps, chunks = experiments.baseline_budget(it)  # at most, and how often the held-out loss is checked
+caps = BASELINE_MAX_ITERATIONS or caps
 pretrain_depth = 16 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
 if LEARNT_DEPTH_INIT == "depthnet":  # as many 3D iterations as ours' two stages
     iterations["grnn_learnt_depth"] = 2 * it
@@ -138,7 +141,9 @@ print("settings used:", train_overrides)
 # `chunks[name]` iterations, and training stops at the first check that is not 1% below the best
 # before it, or at the cap `BASELINE_MAX_ITERATIONS` (`garnet_lib.experiments.train_until_plateau`;
 # the table after the training says where each stopped and why). A baseline that reaches the cap
-# was still improving: the budget, not the rule, stopped it. Checkpoints are cached by config hash (a rerun reuses them; an
+# was still improving: the budget, not the rule, stopped it, after at least ours' wall-clock time
+# (the training table's `time / ours'`). Of the issue's two options, "until its held-out loss stops
+# improving, or at least the wall-clock time ours gets", each baseline thus gets whichever comes first. Checkpoints are cached by config hash (a rerun reuses them; an
 # interrupted run resumes). *Ours + learnt depth* is trained in two stages, which the paper does not
 # spell out: the depthnet first learns inverse depth and mask on its own (`PRETRAIN_DEPTH`
 # iterations, the paper's L2 + cross-entropy loss), then the whole model starts from that depthnet and

@@ -198,6 +198,30 @@ def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="max_iterations >= chunk"):
         train_until_plateau("lstm", prof, "single", val, max_iterations=1, chunk=2, progress=False)
 
+    # a lower cap than the one the cached run was trained under: a clear error that names the folder
+    n = rec["stopped_at"]  # 2 or 3: the rule needs a measurement before the one it stops at
+    with pytest.raises(RuntimeError, match=rf"holds {n} iterations, not the {n - 1} .*another rule.*at most {n - 1}"
+                                           r".*delete .*smoke-single-lstm-"), pytest.warns(UserWarning, match="more than"):
+        train_until_plateau("lstm", prof, "single", val, max_iterations=n - 1, chunk=1, progress=False)
+
+
+def test_baseline_budget_caps_are_checks_and_follow_ours_iterations():
+    from garnet_lib.experiments import BASELINE_BUDGET, baseline_budget, plateau_grid
+
+    caps, chunks = baseline_budget(750)  # the cpu profile's
+    assert caps == {"lstm": 2000, "lsm": 750, "lsm_depth": 750} and chunks == {"lstm": 500, "lsm": 250, "lsm_depth": 250}
+    for it in (1, 2, 6, 10, 750, 10000):
+        caps, chunks = baseline_budget(it)
+        assert set(caps) == set(chunks) == set(BASELINE_BUDGET)
+        for name in caps:
+            assert chunks[name] >= 1 and caps[name] >= chunks[name]
+            grid = plateau_grid(chunks[name], caps[name])
+            assert grid[-1] == caps[name] and all(b > a for a, b in zip(grid, grid[1:]))
+            num, den = BASELINE_BUDGET[name]["cap"]
+            assert caps[name] == max(chunks[name], it * num // den)
+    with pytest.raises(ValueError, match="iterations >= 1"):
+        baseline_budget(0)
+
 
 def test_view_sensitivity_separates_first_view_models_from_integrating_ones():
     from garnet_lib.evaluation import view_sensitivity

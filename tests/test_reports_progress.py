@@ -172,8 +172,9 @@ def test_training_table_states_the_rule_and_the_stop(tmp_path):
     hs = {"multi": {"grnn": {"seconds": [0.5] * 4, "meta": {}},
                     "lsm": {"seconds": [1.0] * 500, "meta": {"plateau": plateau}}}}
     md = training_table(hs, out_dir=tmp_path)
-    assert "| multi | ours+gt depth | 4 | 2 | fixed count | - | - |" in md
-    assert "at most 1250" in md and "250: 0.0800, 500: 0.0795" in md and "| 500 | 500 |" in md
+    assert "| multi | ours+gt depth | 4 | 2 | 1.00x | fixed count | - | - |" in md
+    assert "at most 1250" in md and "250: 0.0800, 500: 0.0795" in md and "| 500 | 500 | 250.00x |" in md
+    assert "| single | LSM | 3 | 3 | - |" in training_table({"single": {"lsm": {"seconds": [1.0] * 3}}})  # no ours
     assert (tmp_path / "03_training.csv").exists()
 
 

@@ -1,8 +1,9 @@
 """Benchmark one training iteration of every model: fp32 default layout vs bf16 autocast + channels_last_3d.
 
 Run: ``python tests/benchmarks/bench_models.py [--profile cpu] [--batch 4] [--views 4] [--repeats 3]``.
-Prints, asserts nothing. One iteration = forward + occupancy loss + backward + Adam step, at
-``B x T`` views of the profile's image size and grid (default ``cpu``: 64x64 images, 32^3 grid).
+Prints, asserts nothing; last, notebook 03's caps for the baselines
+(:data:`garnet_lib.experiments.BASELINE_BUDGET`) as time over ours'. One iteration = forward +
+occupancy loss + backward + Adam step, at ``B x T`` views of the profile's image size and grid (default ``cpu``: 64x64 images, 32^3 grid).
 Times are the median (and spread, half the interquartile range) of ``--repeats`` iterations after
 one warm-up (:func:`garnet_lib.testing.time_call`); ratios are of medians measured side by side.
 
@@ -34,6 +35,7 @@ import torch
 import torch.nn as nn
 
 from garnet_lib.config import get_profile
+from garnet_lib.experiments import baseline_budget
 from garnet_lib.models import GRNN, MODEL_NAMES, ConvGRU3d, build_model, occupancy_loss, target_for
 from garnet_lib.reports import host_speed_tflops
 from garnet_lib.testing import Timing, synthetic_batch, time_call
@@ -163,6 +165,7 @@ def main(argv=None) -> None:
     def ratio(a: Timing | None, b: Timing | None, width: int) -> str:
         return ("n/a" if a is None or b is None else f"{a.median / b.median:.2f}x").rjust(width)
 
+    bf16 = {}  # model -> bf16 + CL median s/it
     for name in args.models.split(","):
         torch.manual_seed(0)
         model = build_model(name, profile)
@@ -204,7 +207,14 @@ def main(argv=None) -> None:
             del ref, new
         print(f"{name:<20}{sit(t32)}{sit(t16)}{ratio(t32, t16, 9)}{f3 / 1e9:>17.1f}{rate / 1e12:>23.3f}"
               f"{100 * rate / peak:>7.1f}%" + extra, flush=True)
+        bf16[name] = t16.median
         del model
+    if "grnn" in bf16:  # notebook 03's caps (experiments.BASELINE_BUDGET) in wall-clock, over ours' fixed count
+        caps, _ = baseline_budget(profile.train.iterations)
+        ours = profile.train.iterations * bf16["grnn"]
+        print(f"baselines' caps for ours' {profile.train.iterations} iterations, as bf16 + CL time over ours' "
+              "(>= 1: a baseline at its cap has trained at least as long as ours): "
+              + ", ".join(f"{n} {caps[n]} it {caps[n] * bf16[n] / ours:.2f}x" for n in caps if n in bf16))
 
 
 if __name__ == "__main__":
