@@ -87,9 +87,9 @@ RETRAIN = False  # True: ignore cached checkpoints
 # at least ours' wall-clock time: the 1D-LSTM's step costs about 0.4 of ours', so it may train 8/3 of
 # ours' iterations; LSM's and LSM+depth's steps cost 1.35-1.5 times ours', so they may train as many
 # as ours (`tests/benchmarks/bench_models.py` prints the caps as time over ours'; the training table
-# below gives each run's recorded ratio). The depthnet's step (2D,
-# 64x64, batches of 8) is about 6x cheaper than a 3D model's, so its 16x the iterations cost about
-# two of ours' trainings (`03_training.md`: 1014 s against 509 s).
+# below gives each run's recorded ratio). The depthnet's step (2D, 64x64, batches of 8) is about 5x
+# cheaper than ours', so its 16x the iterations cost about three of ours' trainings (`03_training.md`:
+# 643 s against 192 s).
 
 # %% tags=[]
 cost = reports.RunCost("03_recurrent_training", PROFILE)
@@ -142,8 +142,8 @@ print("settings used:", train_overrides)
 # before it, or at the cap `BASELINE_MAX_ITERATIONS` (`garnet_lib.experiments.train_until_plateau`;
 # the table after the training says where each stopped and why). A baseline that reaches the cap
 # was still improving: the budget, not the rule, stopped it, after at least ours' wall-clock time
-# (the training table's `time / ours'`). Of the issue's two options, "until its held-out loss stops
-# improving, or at least the wall-clock time ours gets", each baseline thus gets whichever comes first. Checkpoints are cached by config hash (a rerun reuses them; an
+# (the training table's `time / ours'`). Each baseline thus gets whichever comes first of two fair
+# budgets: training until its held-out loss stops improving, or at least the wall-clock time ours gets. Checkpoints are cached by config hash (a rerun reuses them; an
 # interrupted run resumes). *Ours + learnt depth* is trained in two stages, which the paper does not
 # spell out: the depthnet first learns inverse depth and mask on its own (`PRETRAIN_DEPTH`
 # iterations, the paper's L2 + cross-entropy loss), then the whole model starts from that depthnet and
@@ -222,13 +222,16 @@ display(Markdown(reports.table1_claims(results, out_dir=figures_dir())))
 # depth at every view. Depth input helps LSM at every view. The fifth claim, "LSM outperforms ours on
 # the first view", is **reversed** here: on single objects LSM is 0.32 IoU *below* ours after view 1
 # (the paper has it 0.08 above). How long LSM trained (the training table above): on two-object
-# scenes it reached the cap of 1000 iterations with its held-out loss still falling, 1.9 times ours'
-# wall-clock time. On single objects the rule stopped it at 750 (289 s, 1.4 times ours), where its
-# held-out loss rose 1.7% above the check before. The rule stops at the first check that does not
-# improve, so it is sensitive to such a bump: an earlier run of the same recipe (before the GRU's
-# fusion changed its rounding) went on to 1000 iterations, to a held-out loss of 0.132 (this run: 0.178
-# at 750), and to 0.39 at view 1 instead of 0.34. That is still 0.28 below ours: the claim is reversed
-# either way. The gaps are all larger than the paper's: at this scale the baselines are further
+# scenes it reached its cap, as many iterations as ours (750), with its held-out loss still falling,
+# after 1.48 times ours' wall-clock time. On single objects the rule stopped it at the same 750 (284 s,
+# 1.27 times ours), where its held-out loss rose 1.7% above the check before. The rule stops at the
+# first check that does not improve, so it is sensitive to such a bump: an earlier run of the same
+# recipe (before the GRU's fusion changed its rounding, and under the earlier cap of 1000) went on to
+# 1000 iterations, to a held-out loss of 0.132 (this run: 0.178 at 750), and to 0.39 at view 1
+# instead of 0.34. That is still 0.28 below ours: the claim is reversed either way. The earlier caps
+# (1000 iterations for LSM and LSM+depth, 3000 for the 1D-LSTM, 1.4-2.1 times ours' time) scored
+# the baselines 0.00-0.05 higher (LSM+depth on single objects: 0.53-0.60 against 0.48-0.56 here), and
+# every claim came out the same; they cost this notebook 71 minutes from empty, over its budget of 65. The gaps are all larger than the paper's: at this scale the baselines are further
 # behind, and ours gains less from views 2-4 than in the paper (+0.06 and +0.08 from view 1 to 4
 # here, +0.18 and +0.17 there). Our first view is already much better than the paper's.
 
@@ -255,8 +258,9 @@ display(Markdown(reports.view_sensitivity_table(sens, out_dir=figures_dir())))
 # IoU. A likely reason, not measured here, is what a single pooled vector can encode: the 1D-LSTM
 # predicts a blurred, roughly category-shaped volume, and the small changes to that blur rarely cross
 # the threshold where it would matter. The paper's 1D-LSTM gains +0.03 on single objects, and its single-object curve is
-# nearly flat too. Its held-out loss was still falling at the cap of 3000 iterations, so it is
-# under-trained on this budget as well.
+# nearly flat too. Its held-out loss was still falling at its cap of 2000 iterations (1.16-1.23
+# times ours' wall-clock time), so it is under-trained on this budget as well. Under the earlier cap
+# of 3000 its IoU was within 0.01 of this run's.
 
 # %% [markdown] tags=[]
 # ### Per category
@@ -369,20 +373,22 @@ else:
     print("the example reconstruction has no voxel above the threshold: nothing to export")
 
 # %% [markdown] tags=[]
-# **How the committed run was made.** This execution trained every model from empty checkpoints, in
-# a fresh clone, as the first `make reproduce` on a new machine does (14 December, the line below and
-# `run_costs.csv`): 4261 s, 71 minutes, at 0.1% steal, of which 3830 s of training, the tuning
-# included. That is 6 minutes over the notebook's budget of 65. Models are scored in bf16 as they
+# **How the committed run was made.** This execution trained every model from empty checkpoints
+# (14 December, 04:47-05:48 UTC, the line below and `run_costs.csv`): an empty `$GARNET_CACHE`
+# with notebook 01's cached data linked in, on a quiet host (0.2% steal, the gauge at 2.18 TFLOP/s).
+# It took 3663 s, 61.0 minutes, of which 3296 s of training, the tuning included: under the
+# notebook's budget of 65 minutes. It peaked at 3.2 GB resident. Models are scored in bf16 as they
 # were trained, and LSM once per test batch for both of its scores.
 #
-# **Against the previous committed run**, whose checkpoints were trained over several sessions before
-# the ConvGRU's element-wise work was fused: the 1D-LSTM's runs and the depthnet came out bit for bit
-# the same (same seed, same bytes), and so did every number they score. The GRU models did not: the
-# fused backward rounds differently in bf16, so training takes another path from the same seed. Ours
-# on single objects scores 0.666 / 0.699 / 0.716 / 0.727 after views 1-4, against 0.676 / 0.707 /
-# 0.723 / 0.734 before, within Table 1's intervals (and exactly what a retraining in session 7
-# measured). The one larger change is LSM on single objects (0.34 at view 1 instead of 0.39): the
-# held-out rule stopped it at 750 iterations this time, as the claims section above explains.
+# **Against the previous committed run** (the fresh-clone `make reproduce` of the same morning, under
+# the earlier caps: 71.0 minutes): the 13 trainings whose recipe did not change came out bit for bit
+# the same (same seed, same bytes; compared parameter by parameter): ours in both environments, ours
+# + learnt depth and its depthnet, LSM on single objects (the rule stopped it at 750 both times) and
+# the 8 tuning runs. So did every number they score. The other five are the baselines whose cap is
+# now lower: the 1D-LSTM (2000 iterations instead of 3000), LSM on two-object scenes and LSM+depth in
+# both environments (750 instead of 1000). Each took the earlier run's path and stopped sooner: its
+# held-out losses at the checks both runs made are the same to every printed digit. That saved 534 s
+# of training and 7 of the 27 held-out checks.
 
 # %% tags=[]
 trained = [sum(h["seconds"]) for run in runs.values() for h in run["histories"].values() if not h.get("meta", {}).get("reused")]

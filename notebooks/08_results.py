@@ -63,7 +63,7 @@ display(Markdown(results.claims_table(tables, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
 # **What the claims table says, in the committed cpu run.**
-# - **Holds.** Ours beats the 1D-LSTM on two-object scenes by 0.33-0.40 at every view. Learnt depth stays
+# - **Holds.** Ours beats the 1D-LSTM on two-object scenes by 0.32-0.40 at every view. Learnt depth stays
 #   below true depth and above LSM at every view. On the room sub-scenes (notebook 07's procedural
 #   stand-in for SUNCG), ours beats the 1D-LSTM by 0.31-0.39 at every view.
 # - **Reversed.** On the first view of single objects, LSM is 0.32 *below* ours, not above; from view 2 on,
