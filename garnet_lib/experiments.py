@@ -46,11 +46,12 @@ PLATEAU_FILE = "plateau.json"
 #: How long each baseline of Table 1 may train under the rule, as fractions ``(numerator,
 #: denominator)`` of ours' fixed count (``profile.train.iterations``): ``cap``, the most iterations,
 #: and ``chunk``, how often its held-out loss is measured (the cap is a multiple of it). The caps give
-#: each baseline at least ours' wall-clock time, from the bf16 step costs
-#: ``tests/benchmarks/bench_models.py`` measures on the cpu profile (it prints each cap's time over
-#: ours'): the 1D-LSTM's step is about 0.4 of ours', so 8/3 of ours' iterations; LSM's and LSM +
-#: depth's steps cost about 1.35-1.5 times ours', so as many iterations as ours. Notebook 03's
-#: training table gives each run's recorded time over ours'.
+#: each baseline at least ours' wall-clock time, from the per-iteration costs notebook 03's trainings
+#: record on the cpu profile (data loading included; ``figures/03_training.md``, 14 December): the
+#: 1D-LSTM's iteration costs 0.43-0.46 of ours', so 8/3 of ours' iterations (1.16-1.23 times ours'
+#: time); LSM's and LSM + depth's cost 1.27-1.57 times ours', so as many iterations as ours.
+#: ``tests/benchmarks/bench_models.py`` prints the same ratios for the model step alone, on a
+#: synthetic batch without data loading, where the 1D-LSTM's share is smaller (0.84x at its cap there).
 BASELINE_BUDGET = {"lstm": {"cap": (8, 3), "chunk": (2, 3)},
                    "lsm": {"cap": (1, 1), "chunk": (1, 3)},
                    "lsm_depth": {"cap": (1, 1), "chunk": (1, 3)}}

@@ -84,10 +84,10 @@ RETRAIN = False  # True: ignore cached checkpoints
 # %% [markdown] tags=[]
 # The parameters above are literals, so `papermill -p NAME VALUE` sets any of them; what follows
 # from them is computed here. Each baseline's cap (`garnet_lib.experiments.BASELINE_BUDGET`) gives it
-# at least ours' wall-clock time: the 1D-LSTM's step costs about 0.4 of ours', so it may train 8/3 of
-# ours' iterations; LSM's and LSM+depth's steps cost 1.35-1.5 times ours', so they may train as many
-# as ours (`tests/benchmarks/bench_models.py` prints the caps as time over ours'; the training table
-# below gives each run's recorded ratio). The depthnet's step (2D, 64x64, batches of 8) is about 5x
+# at least ours' wall-clock time: an iteration of the 1D-LSTM costs 0.43-0.46 of ours', data loading
+# included, so it may train 8/3 of ours' iterations; LSM's and LSM+depth's cost 1.27-1.57 times ours',
+# so they may train as many as ours (the training table below gives each run's recorded time over
+# ours'; `tests/benchmarks/bench_models.py` prints the same ratios for the model step alone). The depthnet's step (2D, 64x64, batches of 8) is about 5x
 # cheaper than ours', so its 16x the iterations cost about three of ours' trainings (`03_training.md`:
 # 643 s against 192 s).
 

@@ -212,8 +212,9 @@ def main(argv=None) -> None:
     if "grnn" in bf16:  # notebook 03's caps (experiments.BASELINE_BUDGET) in wall-clock, over ours' fixed count
         caps, _ = baseline_budget(profile.train.iterations)
         ours = profile.train.iterations * bf16["grnn"]
-        print(f"baselines' caps for ours' {profile.train.iterations} iterations, as bf16 + CL time over ours' "
-              "(>= 1: a baseline at its cap has trained at least as long as ours): "
+        print(f"baselines' caps for ours' {profile.train.iterations} iterations, as bf16 + CL step time over ours' "
+              "(the model step alone: notebook 03's training table adds data loading, a larger share of the "
+              "1D-LSTM's iteration): "
               + ", ".join(f"{n} {caps[n]} it {caps[n] * bf16[n] / ours:.2f}x" for n in caps if n in bf16))
 
 
