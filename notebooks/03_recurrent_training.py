@@ -231,8 +231,8 @@ display(Markdown(reports.table1_claims(results, out_dir=figures_dir())))
 # instead of 0.34. That is still 0.28 below ours: the claim is reversed either way. The earlier caps
 # (1000 iterations for LSM and LSM+depth, 3000 for the 1D-LSTM, 1.4-2.1 times ours' time) scored
 # the baselines 0.00-0.05 higher (LSM+depth on single objects: 0.53-0.60 against 0.48-0.56 here), and
-# every claim came out the same; they cost this notebook 71 minutes from empty, over its budget of 65. The gaps are all larger than the paper's: at this scale the baselines are further
-# behind, and ours gains less from views 2-4 than in the paper (+0.06 and +0.08 from view 1 to 4
+# every claim came out the same; they cost this notebook 71 minutes from empty, over its budget of
+# 65. The gaps are all larger than the paper's: at this scale the baselines are further behind, and ours gains less from views 2-4 than in the paper (+0.06 and +0.08 from view 1 to 4
 # here, +0.18 and +0.17 there). Our first view is already much better than the paper's.
 
 # %% [markdown] tags=[]
@@ -301,7 +301,8 @@ for env in ENVIRONMENTS:
 #   Doubling it again to 24000 (its training loss 0.013) cuts the depth error by less each time:
 #   0.045, 0.040, 0.037 at 6000, 12000, 24000. At that rate one voxel (0.031) is about two more
 #   doublings away. It lifts view 4 to 0.474, still short of 0.50, for 12000 more iterations, about
-#   9 minutes of this notebook on a quiet host (0.045 s each), which the budget does not have. (It
+#   9 minutes of this notebook on a quiet host (0.045 s each), which the budget does not have (61.0
+#   of its 65 minutes are spent). (It
 #   was run in a separate `GARNET_CACHE`: more iterations continue the cached 12000-iteration run in
 #   place, and this notebook would then warn and reuse the longer one.)
 # - Mirroring half the training images (with their depth and mask) did not help. Its training loss
@@ -311,8 +312,9 @@ for env in ENVIRONMENTS:
 # - Training the 3D part on predicted depth from the start, for as many iterations as the two
 #   stages, gives 0.404 / 0.433 / 0.452 / 0.464 over views 1-4. On the same test sequences that is
 #   0.010 [0.007, 0.013] above this recipe at view 4 (per-sequence differences, `metrics.bootstrap_ci`).
-#   A real gain, but far from 0.50, and it would cost this notebook 750 more iterations (about 5
-#   minutes) that the budget does not have, so the default stays.
+#   A real gain, but far from 0.50, and it would cost this notebook 750 more iterations, about 3.5
+#   minutes (ours + learnt depth's 750 took 203 s): 64.5 of the 65, too close to the budget for a
+#   host that varies by 5% from run to run, so the default stays.
 #
 # **What holds it below 0.50 is the depth, not the mask** (the second table). Given the true mask,
 # the same network gains only 0.009 at view 4 (0.454 → 0.463). Given the true depth on the true
