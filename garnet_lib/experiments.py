@@ -45,7 +45,7 @@ PLATEAU_FILE = "plateau.json"
 
 #: How long each baseline of Table 1 may train under the rule, as fractions ``(numerator,
 #: denominator)`` of ours' fixed count (``profile.train.iterations``): ``cap``, the most iterations,
-#: and ``chunk``, how often its held-out loss is measured (the cap is a multiple of it). The caps give
+#: and ``chunk``, how often its held-out loss is measured (at the cap too). The caps give
 #: each baseline at least ours' wall-clock time, from the per-iteration costs notebook 03's trainings
 #: record on the cpu profile (data loading included; ``figures/03_training.md``, 14 December): the
 #: 1D-LSTM's iteration costs 0.43-0.46 of ours', so 8/3 of ours' iterations (1.16-1.23 times ours'

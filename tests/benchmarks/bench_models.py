@@ -2,8 +2,9 @@
 
 Run: ``python tests/benchmarks/bench_models.py [--profile cpu] [--batch 4] [--views 4] [--repeats 3]``.
 Prints, asserts nothing; last, notebook 03's caps for the baselines
-(:data:`garnet_lib.experiments.BASELINE_BUDGET`) as time over ours'. One iteration = forward +
-occupancy loss + backward + Adam step, at ``B x T`` views of the profile's image size and grid (default ``cpu``: 64x64 images, 32^3 grid).
+(:data:`garnet_lib.experiments.BASELINE_BUDGET`) as step time over ours'. One iteration = forward
++ occupancy loss + backward + Adam step, at ``B x T`` views of the profile's image size and grid
+(default ``cpu``: 64x64 images, 32^3 grid).
 Times are the median (and spread, half the interquartile range) of ``--repeats`` iterations after
 one warm-up (:func:`garnet_lib.testing.time_call`); ratios are of medians measured side by side.
 
