@@ -98,16 +98,22 @@ def plateau_stop(val_loss: dict, chunk: int, tolerance: float, max_iterations: i
     return max_iterations, f"cap of {max_iterations} iterations reached (held-out loss still improving)"
 
 
+def plateau_path(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None) -> Path:
+    """Where :func:`train_until_plateau` keeps this run's held-out record: ``plateau.json`` in the
+    run's checkpoint folder. ``overrides``: ``{train field: value}``, as given to it."""
+    from .checkpoints import checkpoint_dir, resolve_profile, run_config
+
+    prof = resolve_profile(profile, {"train": dict(overrides)} if overrides else None)
+    return checkpoint_dir(run_config(name, prof, env, seed)) / PLATEAU_FILE
+
+
 def plateau_record(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None) -> dict | None:
     """The held-out record :func:`train_until_plateau` wrote for this run (``plateau.json`` beside its
     checkpoint): ``{"val_loss": {iteration (int): loss}, "stopped_at": int | None, "reason": str,
     "rule": {...}}``; ``None`` when there is none or it cannot be read. ``overrides``: ``{train field:
     value}``, as given to :func:`train_until_plateau`. Other notebooks that reuse such a run (notebook
     06's LSM) read where it stopped here, so they ask for the same iterations and never continue it."""
-    from .checkpoints import checkpoint_dir, resolve_profile, run_config
-
-    prof = resolve_profile(profile, {"train": dict(overrides)} if overrides else None)
-    path = checkpoint_dir(run_config(name, prof, env, seed)) / PLATEAU_FILE
+    path = plateau_path(name, profile, env, seed, overrides)
     if not path.exists():
         return None
     try:
@@ -132,7 +138,7 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
     ``overrides``: ``{train field: value}``. Returns ``(model, history)``; ``history["meta"]
     ["plateau"]`` holds ``val_loss`` ``{iteration: loss}``, ``stopped_at``, ``reason`` and the rule.
     """
-    from .checkpoints import checkpoint_dir, resolve_profile, run_config
+    from .checkpoints import resolve_profile
     from .train import train_model
 
     chunk = int(chunk or PLATEAU_RULE["chunk"])
@@ -143,7 +149,7 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
                          f"got chunk {chunk}, max_iterations {max_iterations}, tolerance {tolerance}")
     over = {"train": dict(overrides)} if overrides else None
     prof = resolve_profile(profile, over)
-    record_path = checkpoint_dir(run_config(name, prof, env, seed)) / PLATEAU_FILE
+    record_path = plateau_path(name, profile, env, seed, overrides)
     record = None if retrain else plateau_record(name, profile, env, seed, overrides)
     val_loss = dict(record["val_loss"]) if record else {}  # none, or unreadable: measured again
     stop, reason = plateau_stop(val_loss, chunk, tolerance, max_iterations)

@@ -69,10 +69,10 @@ def train_models(profile, env: str = "single", seed: int = 0, iterations: int | 
       iterations=lsm["iterations"], overrides={"train": lsm["overrides"]})``, notebook 03's run when
       the settings match. ``iterations`` None: where notebook 03's held-out rule stopped that run
       (:func:`~garnet_lib.experiments.plateau_record`), so it is reused as it is and never continued
-      past that point; ``lsm["cap"]`` (default the profile's ``train.iterations``) when notebook 03
-      has not trained it.
+      past that point; ``lsm["cap"]`` when notebook 03 has not trained it (default LSM's cap in
+      notebook 03, :func:`~garnet_lib.experiments.baseline_budget`).
     """
-    from .experiments import plateau_record
+    from .experiments import baseline_budget, plateau_record
     from .train import train_model
 
     train_noise = dict(TRAIN_NOISE if train_noise is None else train_noise)
@@ -89,7 +89,8 @@ def train_models(profile, env: str = "single", seed: int = 0, iterations: int | 
         n_lsm = lsm.get("iterations")
         if n_lsm is None:
             record = plateau_record("lsm", prof, env, seed, over)
-            n_lsm = record["stopped_at"] if record and record.get("stopped_at") else lsm.get("cap")
+            cap = lsm.get("cap") or baseline_budget(prof.train.iterations)[0]["lsm"]
+            n_lsm = record["stopped_at"] if record and record.get("stopped_at") else cap
         out["lsm"] = train_model("lsm", prof, env, seed=seed, iterations=n_lsm, progress=progress,
                                  overrides={"train": dict(over)} if over else None)
     for model, _ in out.values():

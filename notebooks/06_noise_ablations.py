@@ -77,7 +77,7 @@ grid = Grid.from_config(profile.data)
 noise_iterations = NOISE_ITERATIONS or max(1, profile.train.iterations // 3)
 train_noise = {"sigma_deg": SIGMA, "mode": TRAIN_NOISE_MODE}
 lsm = {"overrides": {"pos_weight": LSM_POS_WEIGHT},
-       "iterations": LSM_ITERATIONS, "cap": experiments.baseline_budget(profile.train.iterations)[0]["lsm"]} if WITH_LSM else None
+       "iterations": LSM_ITERATIONS} if WITH_LSM else None
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
       f"IoU threshold p >= {THRESHOLD}; training noise {train_noise}, {noise_iterations} fine-tuning steps; "
       f"sigmas {SIGMAS} deg")

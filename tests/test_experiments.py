@@ -177,6 +177,9 @@ def test_a_run_stopped_by_the_rule_is_reused_at_its_stop_by_notebook_06(tmp_path
     noise_study.train_models(prof, "single", iterations=1, progress=False,
                              lsm={"overrides": over, "iterations": 4, "cap": 5})
     assert asked["lsm"] == 4  # given explicitly: as given
+    noise_study.train_models(prof, "single", iterations=1, progress=False,
+                             lsm={"overrides": {"pos_weight": 9.0}, "iterations": None})
+    assert asked["lsm"] == experiments.baseline_budget(prof.train.iterations)[0]["lsm"]  # no cap given: notebook 03's
 
 
 def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
