@@ -81,16 +81,64 @@ def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def bf16_supported(device: torch.device | str = "cpu") -> bool:
-    """True where bf16 autocast is fast: CUDA with bf16, or a CPU with AMX / AVX512-BF16."""
+#: ``ONEDNN_MAX_CPU_ISA`` values (oneDNN's names, upper case) that still allow native bf16
+#: (AVX512-BF16 or AMX). Any other value caps oneDNN below them: its bf16 convolutions are then
+#: emulated, as on a CPU without those instructions.
+ONEDNN_BF16_ISAS = frozenset({
+    "ALL", "DEFAULT", "AVX512_CORE_BF16", "AVX512_CORE_FP16", "AVX10_1_512", "AVX512_CORE_AMX",
+    "AVX10_1_512_AMX", "AVX512_CORE_AMX_FP16", "AVX10_1_512_AMX_FP16", "AVX10_2_512", "AVX10_2_512_AMX_2",
+})
+
+
+def cpu_bf16_flags(path: str = "/proc/cpuinfo") -> tuple[str, ...]:
+    """The CPU's native bf16 instruction sets that ``path`` lists: a subset of ``("amx_bf16",
+    "avx512_bf16")``, empty where the file is missing (not Linux)."""
+    try:
+        with open(path) as f:
+            flags = set(f.read().split())
+    except OSError:
+        return ()
+    return tuple(f for f in ("amx_bf16", "avx512_bf16") if f in flags)
+
+
+def cpu_isa_restrictions(environ=None) -> dict:
+    """The switches of this process that make the CPU behave as one with fewer instructions, as a
+    dict of the ones set: ``ONEDNN_MAX_CPU_ISA`` (oneDNN, hence every convolution),
+    ``ATEN_CPU_CAPABILITY`` (ATen's element-wise kernels) and ``NPY_DISABLE_CPU_FEATURES`` (numpy).
+    ``make unit-noamx`` sets all three to run the suite as on a CPU with AVX2 only."""
+    environ = os.environ if environ is None else environ
+    return {k: environ[k] for k in ("ONEDNN_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY", "NPY_DISABLE_CPU_FEATURES")
+            if environ.get(k)}
+
+
+def bf16_supported(device: torch.device | str = "cpu", *, environ=None, cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """True where bf16 autocast is fast: CUDA with bf16, or a CPU with AMX / AVX512-BF16
+    (:func:`cpu_bf16_flags`) that this process may use. A CPU restriction of
+    :func:`cpu_isa_restrictions` turns it off: ``ONEDNN_MAX_CPU_ISA`` below
+    :data:`ONEDNN_BF16_ISAS`, or ATen's capability below AVX512 (``ATEN_CPU_CAPABILITY``, as
+    ``torch.backends.cpu.get_cpu_capability()`` reports it). Elsewhere bf16 is emulated, many times
+    slower than fp32, so every ``"auto"`` precision choice of the workbook runs fp32 there."""
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    try:
-        flags = open("/proc/cpuinfo").read()
-    except OSError:
+    if not cpu_bf16_flags(cpuinfo):
         return False
-    return ("amx_bf16" in flags) or ("avx512_bf16" in flags)
+    environ = os.environ if environ is None else environ
+    isa = environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
+    if isa and isa not in ONEDNN_BF16_ISAS:
+        return False
+    # torch reads ATEN_CPU_CAPABILITY once, at start-up; an ``environ`` passed in (tests) may set it
+    capability = environ.get("ATEN_CPU_CAPABILITY") or torch.backends.cpu.get_cpu_capability()
+    return capability.strip().lower().startswith("avx512")
+
+
+def cpu_kind() -> str:
+    """One word-like label of the CPU path this process computes on, for run records:
+    ATen's capability (``AVX2``, ``AVX512``, ...), ``+bf16`` where :func:`bf16_supported`, and
+    ``restricted`` where a switch of :func:`cpu_isa_restrictions` is set; e.g. ``AVX512+bf16``,
+    ``AVX2``, ``AVX2 restricted``."""
+    label = torch.backends.cpu.get_cpu_capability() + ("+bf16" if bf16_supported("cpu") else "")
+    return label + (" restricted" if cpu_isa_restrictions() else "")
 
 
 def autocast(device: torch.device | str, mode: str = "auto"):

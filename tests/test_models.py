@@ -12,6 +12,7 @@ from garnet_lib import camera
 from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.config import get_profile
 from garnet_lib.testing import synthetic_batch
+from garnet_lib.utils import bf16_supported
 from garnet_lib.models import (
     LSM, MODEL_NAMES, ConvGRU3d, DepthNet, GRNN, LSTMBaseline, MaxPoolMemory, MeanPoolMemory, PolicyNet, UNet2d,
     UNet3d, build_model, contrastive_embedding_loss, depthnet_loss, downsample_labels, occupancy_loss,
@@ -380,22 +381,29 @@ def test_two_step_unprojection_model(batch):
 # the paper profile builds and runs (CPU, batch 1, 2 views)
 # ---------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name", MODEL_NAMES)
+#: The paper profile's step runs in the precision the workbook would choose here: bf16 autocast
+#: where the CPU has it natively (AMX / AVX512-BF16), fp32 elsewhere, where emulated bf16 took more
+#: than 5 minutes for one of these models (an AMD EPYC with AVX2 only). The test ids say which.
+PAPER_PRECISION = "bf16" if bf16_supported("cpu") else "fp32"
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES, ids=lambda n: f"{n}-{PAPER_PRECISION}")
 def test_paper_profile_forward_backward(name):
-    """Measured: 13 s for the five models on an idle 2-core machine (bf16; the LSTM's 4096-wide
-    layers take 5 s), so not marked slow; ~75 s when other jobs share the cores."""
+    """The paper profile (64^3 grid, 128x128 images) builds and runs a training step: forward,
+    occupancy loss and backward, batch 1, 2 views, channels_last_3d, in :data:`PAPER_PRECISION`."""
     paper = get_profile("paper")
     torch.manual_seed(0)
     model = build_model(name, paper).to(memory_format=torch.channels_last_3d)
     b = synthetic_batch(paper, B=1, T=2)
     t0 = time.perf_counter()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=PAPER_PRECISION == "bf16"):
         out = model(b)
     S = paper.data.grid_size
     assert out["occupancy_logits"].shape == (1, 2, 1, S, S, S)
+    assert torch.isfinite(out["occupancy_logits"]).all()
     occupancy_loss(out["occupancy_logits"], target_for(model, b), 2.0).backward()
-    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
-    print(f"paper {name}: forward+backward {time.perf_counter() - t0:.1f} s")
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
+    print(f"paper {name} ({PAPER_PRECISION}): forward+backward {time.perf_counter() - t0:.1f} s")
 
 
 @pytest.mark.parametrize("name", MODEL_NAMES)

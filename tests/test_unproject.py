@@ -85,7 +85,10 @@ def test_sequence_matches_single_view_functions():
             n = b * T + t
             one = unproject_to_reference(rgb[n:n + 1], depth[n:n + 1], mask[n:n + 1], ang[b, :1], ang[b, t:t + 1],
                                          SPH, Grid(S, EXTENT))
-            torch.testing.assert_close(fused[b, t], one[0], atol=1e-6, rtol=0)
+            # the batched path rounds sampling coordinates differently from one view alone on some CPU
+            # kernels (AVX2: up to 6.3e-6 measured, AVX-512: within 1e-6): a float32 coordinate's last
+            # bit times the image's gradient, far below one colour level (1/255)
+            torch.testing.assert_close(fused[b, t], one[0], atol=2e-5, rtol=0)
     # the first view is the reference: fused == two-step == camera frame there
     cam0 = unproject_camera_frame(seq(rgb)[:, 0], seq(depth)[:, 0], seq(mask)[:, 0], SPH, Grid(S, EXTENT))
     torch.testing.assert_close(fused[:, 0], cam0, atol=1e-5, rtol=0)
