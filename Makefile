@@ -11,7 +11,7 @@ NOTEBOOKS := $(sort $(wildcard notebooks/[0-9][0-9]_*.ipynb))
 KERNEL := garnet
 STAMP := $(VENV)/.installed
 
-.PHONY: env reproduce test unit nbtest sync lab bench clean-cache system-libs
+.PHONY: env reproduce test unit unit-noamx nbtest sync lab bench clean-cache system-libs estimate
 
 env: $(STAMP)
 
@@ -59,6 +59,22 @@ test: env unit nbtest lab-check
 
 unit: env
 	$(PY) -m pytest tests -q
+
+# The unit tests as on a CPU without AMX, AVX-512 or native bf16 (an AMD CPU with AVX2 only), on any
+# machine: oneDNN, ATen and numpy are capped at AVX2 by their own switches, and the workbook's
+# precision choice (garnet_lib.utils.bf16_supported) follows them, so every "auto" run is fp32.
+NOAMX := ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR"
+unit-noamx: env
+	$(NOAMX) $(PY) -m pytest tests -q
+
+# What `make reproduce PROFILE=$(PROFILE)` will cost on this machine, before it starts: times a few
+# iterations of each model, a few scenes of data generation and a few batches of loading here, and
+# prints each notebook's expected wall time from the recorded counts (figures/run_costs.csv and the
+# training tables of the profile's figure folder, as `make reproduce` writes them). Takes a minute or
+# two; writes nothing.
+estimate: env
+	@if [ "$(PROFILE)" = cpu ]; then figs=$(CURDIR)/figures; else figs=$(CURDIR)/build/$(PROFILE)/figures; fi; \
+		GARNET_FIGURES=$$figs $(PY) -m garnet_lib.estimate --profile $(PROFILE)
 
 nbtest: env
 	GARNET_PROFILE=smoke MPLBACKEND=Agg GARNET_FIGURES=$(CURDIR)/build/smoke-figures \

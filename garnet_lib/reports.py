@@ -321,7 +321,7 @@ def learnt_input_table(ablation: dict, reference: dict | None = None, out_dir=No
 # ---------------------------------------------------------------------------------------------
 
 RUN_COST_COLUMNS = ["notebook", "profile", "caches", "wall_s", "peak_rss_mb", "peak_child_rss_mb", "cores",
-                    "cpu_s", "steal_pct", "host_tflops", "finished_utc", "details"]
+                    "cpu_s", "steal_pct", "host_tflops", "cpu", "finished_utc", "details"]
 
 #: What a notebook run found in the caches it owns (data sets, checkpoints): ``empty`` (it computed
 #: every one), ``cached`` (it reused every one and computed its evaluations), ``results`` (it reused
@@ -444,7 +444,9 @@ class RunCost:
     ``cpu_s``: the CPU seconds the kernel and those children used; ``steal_pct``: the machine's
     steal time over the run (:func:`steal_percent`; empty where not measurable), and ``host_tflops``
     the mean of :func:`host_speed_tflops` at the start and at the end of the run: together they tell
-    a run on a throttled host from a slow notebook.
+    a run on a throttled host from a slow notebook. ``cpu``: the CPU path the run computed on
+    (:func:`garnet_lib.utils.cpu_kind`: ATen's capability, ``+bf16`` where bf16 autocast was native
+    and used by ``"auto"``), since a wall time means little without it.
     """
 
     def __init__(self, notebook: str, profile: str):
@@ -458,7 +460,7 @@ class RunCost:
     def finish(self, details: str = "", out_dir=None, caches: str = "none") -> dict:
         """Record the run; returns its row. ``caches``: one of :data:`CACHE_STATES` (see
         :func:`cache_state`). ``out_dir`` defaults to :func:`garnet_lib.utils.figures_dir`."""
-        from .utils import figures_dir
+        from .utils import cpu_kind, figures_dir
 
         if caches not in CACHE_STATES:
             raise ValueError(f"caches must be one of {', '.join(CACHE_STATES)}; got {caches!r}")
@@ -471,6 +473,7 @@ class RunCost:
                "peak_child_rss_mb": round(_max_rss_mb(resource.RUSAGE_CHILDREN), 1),
                "cores": os.cpu_count(), "cpu_s": round(_cpu_seconds() - self.cpu0, 1),
                "steal_pct": "" if steal is None else round(steal, 1), "host_tflops": round(gauge, 2),
+               "cpu": cpu_kind(),
                "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
                "details": details}
         path = Path(out_dir or figures_dir()) / "run_costs.csv"
@@ -502,7 +505,7 @@ class RunCost:
 def read_run_costs(path=None) -> list[dict]:
     """The rows of ``run_costs.csv`` (``[]`` if absent); ``caches`` is ``unrecorded`` in rows written
     before that column existed, and a column a row predates (``cpu_s``, ``steal_pct``,
-    ``host_tflops``) is ``""``."""
+    ``host_tflops``, ``cpu``) is ``""``."""
     from .utils import figures_dir
 
     path = Path(path or figures_dir() / "run_costs.csv")

@@ -205,6 +205,33 @@ def freeze_modules(net: nn.Module, names) -> None:
         modules[n].requires_grad_(False)
 
 
+def training_step(model_: nn.Module, net: nn.Module, batch: dict, optimizer, tcfg, device, where: str = ""):
+    """One optimizer step of :func:`train_model`: forward under ``tcfg.amp``'s autocast, the
+    occupancy loss (``tcfg.pos_weight``) plus :func:`auxiliary_losses`, backward, ``optimizer.step()``.
+
+    ``model_``: the module called (``net`` itself, or its DDP wrapper); ``batch``: a collated batch
+    on ``device``. Returns the detached-able ``(loss, occupancy_loss, aux)`` tensors (a model
+    without ``occupancy_logits``, the depthnet trained alone, has an occupancy loss of 0). A
+    non-finite loss raises ``FloatingPointError`` naming ``where``."""
+    with autocast(device, tcfg.amp):
+        out = model_(batch)
+    aux = auxiliary_losses(net, out, batch)
+    if "occupancy_logits" in out:
+        occ = occupancy_loss(out["occupancy_logits"].float(), target_for(net, batch), tcfg.pos_weight)
+        loss = occ + sum(aux.values()) if aux else occ
+    elif aux:  # a part trained on its own (the depthnet): its auxiliary losses only
+        occ = torch.zeros((), device=device)
+        loss = sum(aux.values())
+    else:
+        raise ValueError(f"model {type(net).__name__} returned neither occupancy_logits nor an auxiliary loss")
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"non-finite loss {loss.item()} at {where or 'a training step'}")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss, occ, aux
+
+
 def dist_env() -> tuple[int, int, int]:
     """``(world_size, rank, local_rank)`` from torchrun's environment (``(1, 0, 0)`` without)."""
     ws = int(os.environ.get("WORLD_SIZE", "1"))
@@ -409,22 +436,8 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
             if pose_noise is not None:
                 batch["angle_noise"] = training_pose_noise(pose_noise, seed, draws, dataset.T)
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            with autocast(device, tcfg.amp):
-                out = model_(batch)
-            aux = auxiliary_losses(net, out, batch)
-            if "occupancy_logits" in out:
-                occ = occupancy_loss(out["occupancy_logits"].float(), target_for(net, batch), tcfg.pos_weight)
-                loss = occ + sum(aux.values()) if aux else occ
-            elif aux:  # a part trained on its own (the depthnet): its auxiliary losses only
-                occ = torch.zeros((), device=device)
-                loss = sum(aux.values())
-            else:
-                raise ValueError(f"model {name!r} returned neither occupancy_logits nor an auxiliary loss")
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite loss {loss.item()} at iteration {it} of {name}/{env}")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            loss, occ, aux = training_step(model_, net, batch, optimizer, tcfg, device,
+                                           where=f"iteration {it} of {name}/{env}")
             it += 1
             vals = torch.stack([loss.detach(), occ.detach()] + [v.detach() for v in aux.values()]).float()
             if distributed:

@@ -55,7 +55,7 @@ def test_layers_import_downward_only():
     -> metrics/evaluation -> reports and viz: a module never imports one of a later layer."""
     order = ["config", "utils", "evalcache", "progress", "camera", "shapes", "scenes", "render", "voxels", "rooms", "data",
              "unproject", "carving", "models", "checkpoints", "train", "metrics", "evaluation", "segmentation",
-             "experiments", "policy", "noise_study", "reports", "results", "viz_unproject", "viz", "testing"]
+             "experiments", "policy", "noise_study", "reports", "results", "estimate", "viz_unproject", "viz", "testing"]
     rank = {f"garnet_lib.{m}": i for i, m in enumerate(order)}
 
     def layer(mod):

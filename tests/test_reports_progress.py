@@ -9,6 +9,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pytest  # noqa: E402
+import torch  # noqa: E402
 from tqdm.std import tqdm as std_tqdm  # noqa: E402
 
 from garnet_lib import progress, reports, viz  # noqa: E402
@@ -39,6 +40,9 @@ def test_run_cost_rows_are_replaced_per_notebook_and_profile(tmp_path):
     rows = reports.read_run_costs(tmp_path / "run_costs.csv")
     assert [(r["notebook"], r["profile"], r["details"]) for r in rows] == [("01_x", "cpu", ""), ("01_x", "smoke", "second")]
     assert "recorded in run_costs.csv" in str(a) and "first" in str(a)
+    from garnet_lib.utils import cpu_kind
+
+    assert {r["cpu"] for r in rows} == {cpu_kind()} and cpu_kind().startswith(torch.backends.cpu.get_cpu_capability())
     with pytest.raises(ValueError, match="notebook must be a non-empty name"):
         reports.RunCost("", "cpu")
 

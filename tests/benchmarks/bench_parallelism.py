@@ -1,7 +1,8 @@
 """Benchmark: two ways to use the cores that one training does not, measured side by side.
 
 Run: ``.venv/bin/python tests/benchmarks/bench_parallelism.py [--models grnn,lsm,lstm] [--steps 30]``.
-Prints, asserts nothing. Each training step is bf16 autocast + channels_last_3d forward, occupancy
+Prints, asserts nothing. Each training step is a channels_last_3d forward in the workbook's precision
+(``utils.autocast``: bf16 where native, fp32 elsewhere), occupancy
 loss, backward and Adam, on a synthetic batch of the cpu profile (B=4, T=4), after warm-up steps.
 
 1. **Threads.** One step on 1 thread against one on all threads, alternated in one process.
@@ -38,10 +39,11 @@ import torch
 from garnet_lib.config import get_profile
 from garnet_lib.models import build_model, occupancy_loss, target_for
 from garnet_lib.testing import synthetic_batch
+from garnet_lib.utils import autocast
 
 
 def make_step(name: str, profile: str = "cpu", adam: dict | None = None):
-    """A closure running one training step of ``name`` (bf16 + channels-last, synthetic batch)."""
+    """A closure running one training step of ``name`` (channels-last, the workbook's precision, synthetic batch)."""
     prof = get_profile(profile)
     batch = synthetic_batch(prof, 4, 4)
     torch.manual_seed(0)
@@ -51,7 +53,7 @@ def make_step(name: str, profile: str = "cpu", adam: dict | None = None):
 
     def step():
         opt.zero_grad(set_to_none=True)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast("cpu"):
             out = model(batch)
         occupancy_loss(out["occupancy_logits"], target, 2.0).backward()
         opt.step()

@@ -3,7 +3,8 @@
 Run: ``.venv/bin/python tests/benchmarks/bench_train_loop.py [--model grnn] [--env single] [--rounds 4] [--steps 15]``.
 Prints, asserts nothing. It answers whether notebook 03's training costs more per iteration than
 ``bench_models.py``'s step: a bare step (collate 4 random sequences of the cached training split,
-bf16 autocast + channels_last_3d forward, occupancy loss, backward, Adam) is timed ``--steps`` times,
+channels_last_3d forward in the workbook's precision (``utils.autocast``: bf16 where native, else
+fp32), occupancy loss, backward, Adam) is timed ``--steps`` times,
 then :func:`garnet_lib.train.train_model` continues its run by ``--steps`` iterations (its per-iteration
 ``seconds``: the data stream, the loop's bookkeeping and the progress bar included, the checkpoint
 save excluded), ``--rounds`` times in turn, so both see the same machine. ``train_model`` writes to a
@@ -23,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from garnet_lib.utils import autocast
 
 
 def main() -> None:
@@ -60,7 +63,7 @@ def main() -> None:
             t0 = time.perf_counter()
             b = collate([ds[int(i)] for i in rng.integers(len(ds), size=p.train.batch_size)])
             opt.zero_grad(set_to_none=True)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with autocast("cpu"):
                 out = model(b)
             loss = occupancy_loss(out["occupancy_logits"].float(), target_for(model, b), p.train.pos_weight)
             loss.backward()
