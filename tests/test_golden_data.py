@@ -15,7 +15,7 @@ AMX and an AMD CPU with AVX2 only. A byte digest recorded on one kind failed on 
 type (``rgb`` is rounded to uint8, ``depth`` stored as float16), and a few pixels on a shadow or
 silhouette edge may flip. ``python tests/test_golden_data.py --compare`` prints, for each array,
 the largest difference and how many values fall outside the value tolerance, on the running
-machine; the README quotes what it printed on both kinds.
+machine (the README's section on CPUs says what differs between the two kinds measured).
 
 When the generated data change on purpose, bump ``GENERATOR_VERSION`` (or
 ``ROOMS_GENERATOR_VERSION``) and record new references: ``python tests/test_golden_data.py --record``.
