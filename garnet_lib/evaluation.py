@@ -46,7 +46,7 @@ def _frame_of(model, frame: str | None) -> str:
     return frame
 
 
-def _device_of(model, device=None) -> torch.device:
+def device_of(model, device=None) -> torch.device:
     """``device``, or that of the model's first parameter (CPU for a callable or no parameters)."""
     if device is None:
         p = next(model.parameters(), None) if isinstance(model, torch.nn.Module) else None
@@ -55,7 +55,7 @@ def _device_of(model, device=None) -> torch.device:
 
 
 @contextmanager
-def _inference(model):
+def inference(model):
     """No gradients, and an ``nn.Module`` in eval mode (put back in train mode afterwards if it was)."""
     was_training = isinstance(model, torch.nn.Module) and model.training
     if isinstance(model, torch.nn.Module):
@@ -68,7 +68,7 @@ def _inference(model):
             model.train()
 
 
-def _batches(dataset, n: int, batch_size: int, device: torch.device, progress: bool = False, desc: str = ""):
+def dataset_batches(dataset, n: int, batch_size: int, device: torch.device, progress: bool = False, desc: str = ""):
     """Collated batches of the first ``n`` items of ``dataset`` on ``device``: ``(count, batch)``."""
     for s0 in progress_bar(range(0, n, batch_size), desc=desc, disable=not progress):
         items = [dataset[i] for i in range(s0, min(n, s0 + batch_size))]
@@ -91,12 +91,12 @@ def _score(model, dataset, threshold: float, targets: dict, batch_size: int = 4,
     (``None``: as predicted). The options are :func:`evaluate`'s. Returns ``{label: evaluate-dict}``.
     Cached on disk by :func:`garnet_lib.evalcache.memoize` (every caller of it is).
     """
-    device = _device_of(model, device)
+    device = device_of(model, device)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
     ious = {label: [] for label in targets}
     scenes, views, cats = [], [], []
-    with _inference(model):
-        for _, batch in _batches(dataset, n, batch_size, device, progress, desc="evaluate"):
+    with inference(model):
+        for _, batch in dataset_batches(dataset, n, batch_size, device, progress, desc="evaluate"):
             with autocast(device, amp):
                 probs = predict_probs(model, batch)
             for label, (key, transform) in targets.items():
@@ -144,13 +144,13 @@ def validation_loss(model: torch.nn.Module, dataset, pos_weight: float, batch_si
     from .models import target_for
     from .models.losses import occupancy_loss
 
-    device = _device_of(model, device)
+    device = device_of(model, device)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
     if n < 1:
         raise ValueError("validation_loss needs a non-empty dataset")
     total = 0.0
-    with _inference(model):
-        for count, batch in _batches(dataset, n, batch_size, device):
+    with inference(model):
+        for count, batch in dataset_batches(dataset, n, batch_size, device):
             logits = model(batch)["occupancy_logits"].float()
             total += float(occupancy_loss(logits, target_for(model, batch), pos_weight)) * count
     return total / n
@@ -175,7 +175,7 @@ def view_sensitivity(model, batch: dict, threshold: float, grid: Grid | None = N
     for k in ("rgb", "depth", "mask", "angles", "views"):
         if k in batch:
             rep[k] = batch[k][:, :1].expand_as(batch[k]).contiguous()
-    with _inference(model):
+    with inference(model):
         p = probs(batch)[:, :, 0].float()
         p_rep = probs(rep)[:, :, 0].float()
     T = p.shape[1]

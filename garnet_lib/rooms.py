@@ -43,9 +43,9 @@ import numpy as np
 import trimesh
 
 from .config import CATEGORIES, MULTI_CATEGORIES, RoomConfig
-from .scenes import Scene, SceneObject, _rot_z, place
+from .scenes import Scene, SceneObject, rotation_z, place
 from .shapes import Part, Shape, make_shape
-from .shapes import _box_between as _box, _color, _near  # the generators' own box and palette helpers
+from .shapes import box_between as _box, palette_color, near_color  # the generators' own box and palette helpers
 
 ROOMS_KIND = "rooms"
 CLUTTER_KINDS = ("table", "shelf", "box", "object")
@@ -82,7 +82,7 @@ def _table_piece(rng) -> Shape:
     """A table: a top on four legs, largest side 1 (raw, then normalized by :func:`place`)."""
     L, W, H = 1.0, float(rng.uniform(0.5, 0.9)), float(rng.uniform(0.55, 0.8))
     t, leg = float(rng.uniform(0.05, 0.08)), float(rng.uniform(0.06, 0.09))
-    c = _color(rng, "wood")
+    c = palette_color(rng, "wood")
     parts = [Part("top", _box([-L / 2, -W / 2, H - t], [L / 2, W / 2, H]), c)]
     for sx in (-1, 1):
         for sy in (-1, 1):
@@ -95,7 +95,7 @@ def _shelf_piece(rng) -> Shape:
     """A shelf: two sides, a back, a top, a bottom and one to three planks; its height is 1."""
     H, W, D = 1.0, float(rng.uniform(0.4, 0.8)), float(rng.uniform(0.25, 0.4))
     t = 0.05
-    c = _color(rng, "wood")
+    c = palette_color(rng, "wood")
     parts = [Part("side", _box([-D / 2, -W / 2, 0], [D / 2, -W / 2 + t, H]), c),
              Part("side", _box([-D / 2, W / 2 - t, 0], [D / 2, W / 2, H]), c),
              Part("back", _box([-D / 2, -W / 2, 0], [-D / 2 + t, W / 2, H]), c),
@@ -112,11 +112,11 @@ def _box_piece(rng) -> Shape:
     """A box (crate, cabinet), sometimes with a smaller box on top; largest side 1."""
     e = np.array([1.0, rng.uniform(0.5, 1.0), rng.uniform(0.4, 1.0)])[rng.permutation(3)]
     parts = [Part("box", _box([-e[0] / 2, -e[1] / 2, 0], [e[0] / 2, e[1] / 2, e[2]]),
-                  _color(rng, "wood" if rng.random() < 0.5 else "plastic"))]
+                  palette_color(rng, "wood" if rng.random() < 0.5 else "plastic"))]
     if rng.random() < 0.3:
         f = rng.uniform(0.4, 0.7, 3) * e
         parts.append(Part("box", _box([-f[0] / 2, -f[1] / 2, e[2] - 1e-3], [f[0] / 2, f[1] / 2, e[2] + f[2]]),
-                          _color(rng, "plastic")))
+                          palette_color(rng, "plastic")))
     return Shape("box", parts, {"extents": [float(x) for x in e]})
 
 
@@ -211,10 +211,10 @@ def make_room_scene(rng: np.random.Generator, cfg: RoomConfig = RoomConfig(), ex
                                         [hi[0], -R, top], normal=[-1, 0, 0]), wall_color))
     if n_walls >= 2:  # the plane y = d, facing -y
         walls.append(Part("wall", _quad([-R, hi[1], floor_z], [hi[0], hi[1], floor_z], [hi[0], hi[1], top],
-                                        [-R, hi[1], top], normal=[0, -1, 0]), _near(rng, wall_color)))
+                                        [-R, hi[1], top], normal=[0, -1, 0]), near_color(rng, wall_color)))
 
     yaw = float(rng.uniform(0, 360))
-    T = _rot_z(yaw)
+    T = rotation_z(yaw)
     for o in pieces:
         o.shape = o.shape.transformed(T)
     floor = Part("floor", floor.mesh.copy().apply_transform(T), floor.color)

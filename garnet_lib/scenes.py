@@ -80,13 +80,13 @@ class Scene:
         return np.stack([b[:, 0].min(0), b[:, 1].max(0)])
 
 
-def _rot_z(deg: float) -> np.ndarray:
+def rotation_z(deg: float) -> np.ndarray:
     return trimesh.transformations.rotation_matrix(np.deg2rad(deg), [0, 0, 1])
 
 
 def place(shape: Shape, size: float, yaw_deg: float, xy: np.ndarray, bottom_z: float) -> Shape:
     """Scale a unit-cube shape to ``size``, rotate about Z, put its AABB bottom at ``bottom_z``."""
-    T = _rot_z(yaw_deg) @ np.diag([size, size, size, 1.0])
+    T = rotation_z(yaw_deg) @ np.diag([size, size, size, 1.0])
     s = shape.transformed(T)
     b = s.bounds()
     shift = np.eye(4)

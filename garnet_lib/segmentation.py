@@ -325,17 +325,17 @@ def evaluate_segmentation(model, dataset, occupancy_threshold: float, batch_size
     ``sweep_seg_iou``/``sweep_n_found (N, T, K)``, ``n_objects (N,)``, ``object_classes (N, n)``,
     ``scene (N,)``.
     """
-    from .evaluation import _batches, _device_of, _inference
+    from .evaluation import dataset_batches, device_of, inference
 
-    device = _device_of(model, device)
+    device = device_of(model, device)
     thresholds = np.asarray(default_thresholds() if merge_thresholds is None else merge_thresholds, dtype=np.float64)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
     keys = ("occupancy_iou", "seg_iou_known", "seg_iou_estimated", "accuracy_known", "accuracy_estimated",
             "n_found", "sweep_seg_iou", "sweep_n_found")
     res = {k: [] for k in keys}
     scenes, n_objects, classes_all = [], [], []
-    with _inference(model):
-        for count, batch in _batches(dataset, n, batch_size, device, progress, desc="segment"):
+    with inference(model):
+        for count, batch in dataset_batches(dataset, n, batch_size, device, progress, desc="segment"):
             out = model(batch)
             probs = torch.sigmoid(out["occupancy_logits"].float())
             res["occupancy_iou"].append(per_view_iou(probs, batch["occupancy"], occupancy_threshold).numpy())
@@ -382,9 +382,9 @@ def segment_batch(model, batch: dict, seed: int | None = None, threshold: float 
     oversegmentation with :data:`OVERSEGMENT_K`; merged at ``threshold``), ``classes_known`` and
     ``classes_merged`` (per view, each segment's class, :func:`segment_classes`), ``match_known``
     (per view, :func:`match_segments`) and ``occupancy`` ``(T, S, S, S)`` probabilities."""
-    from .evaluation import _inference
+    from .evaluation import inference
 
-    with _inference(model):
+    with inference(model):
         out = model(batch)
     probs = _np(torch.sigmoid(out["occupancy_logits"].float()))[:, :, 0]
     emb, logits = _np(out["embeddings"].float()), _np(out["class_logits"].float())
@@ -559,14 +559,14 @@ def evaluate_amodal(model, dataset, sphere: ViewSphere, grid: Grid, batch_size: 
     true amodal mask not visible in the rendering. Returns ``{column: (R,) array}`` for the
     :data:`AMODAL_COLUMNS`, one row per (sequence, view, object).
     """
-    from .evaluation import _batches, _device_of, _inference
+    from .evaluation import dataset_batches, device_of, inference
 
-    device = _device_of(model, device)
+    device = device_of(model, device)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
     rows = {k: [] for k in AMODAL_COLUMNS}
     s0 = 0
-    with _inference(model):
-        for count, batch in _batches(dataset, n, batch_size, device, progress, desc="amodal"):
+    with inference(model):
+        for count, batch in dataset_batches(dataset, n, batch_size, device, progress, desc="amodal"):
             out = model(batch)
             probs = _np(torch.sigmoid(out["occupancy_logits"].float()))
             emb = _np(out["embeddings"].float())

@@ -300,7 +300,7 @@ class ShapeNetSource:
                 f"({len(self.model_ids(category))} models of the synset {SHAPENET_SYNSETS[category]} in all; "
                 f"a model's split is sha256(model_id) % 10 in {SHAPENET_BUCKETS}, the rest trains)")
         model = ids[int(rng.integers(len(ids)))]
-        return load_shapenet(self.root, category, model, color=_color(rng, SHAPENET_PALETTES[category]))
+        return load_shapenet(self.root, category, model, color=palette_color(rng, SHAPENET_PALETTES[category]))
 
     def identity(self) -> dict:
         """What names the data cache: a digest of the model ids per category (not the folder's path)."""
@@ -370,7 +370,7 @@ def _box(size, center) -> trimesh.Trimesh:
     return trimesh.creation.box(extents=np.asarray(size, float), transform=translation_matrix(center))
 
 
-def _box_between(lower, upper) -> trimesh.Trimesh:
+def box_between(lower, upper) -> trimesh.Trimesh:
     """Axis-aligned box spanning corners ``lower`` (3,) and ``upper`` (3,)."""
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
     return _box(upper - lower, (lower + upper) / 2.0)
@@ -550,14 +550,14 @@ PALETTES = {
 }
 
 
-def _color(rng: np.random.Generator, palette: str, jitter: float = 0.04) -> np.ndarray:
+def palette_color(rng: np.random.Generator, palette: str, jitter: float = 0.04) -> np.ndarray:
     """A (3,) RGB in [0, 1]: a random entry of ``PALETTES[palette]`` plus Gaussian jitter."""
     options = PALETTES[palette]
     base = np.array(options[int(rng.integers(len(options)))], dtype=np.float64)
     return np.clip(base + rng.normal(0.0, jitter, 3), 0.0, 1.0)
 
 
-def _near(rng: np.random.Generator, color: np.ndarray, jitter: float = 0.03) -> np.ndarray:
+def near_color(rng: np.random.Generator, color: np.ndarray, jitter: float = 0.03) -> np.ndarray:
     """A (3,) RGB close to ``color`` (the same material on another part)."""
     return np.clip(color + rng.normal(0.0, jitter, 3), 0.0, 1.0)
 
@@ -585,9 +585,9 @@ def _chair(rng: np.random.Generator):
     has_armrests = _flag(rng, 0.4)
     frame_material = _choice(rng, ["wood", "metal", "plastic"], p=[0.5, 0.3, 0.2])
     upholstered = _flag(rng, 0.5)
-    frame_color = _color(rng, frame_material)
-    seat_color = _color(rng, "fabric") if upholstered else _near(rng, frame_color)
-    back_color = _near(rng, seat_color) if back_style == "solid" else _near(rng, frame_color)
+    frame_color = palette_color(rng, frame_material)
+    seat_color = palette_color(rng, "fabric") if upholstered else near_color(rng, frame_color)
+    back_color = near_color(rng, seat_color) if back_style == "solid" else near_color(rng, frame_color)
 
     parts = []
     seat_bottom = seat_height - seat_thickness
@@ -614,7 +614,7 @@ def _chair(rng: np.random.Generator):
                 leg = _box([leg_thickness, leg_thickness, seat_bottom + 0.01], [x, y, (seat_bottom + 0.01) / 2])
             else:
                 leg = _cylinder(leg_thickness / 2, [x, y, 0.0], [x, y, seat_bottom + 0.01], sections=16)
-            parts.append(Part("leg", leg, _near(rng, frame_color, 0.01)))
+            parts.append(Part("leg", leg, near_color(rng, frame_color, 0.01)))
         if has_stretchers:
             z = _u(rng, 0.10, 0.18)
             bar = thin
@@ -632,17 +632,17 @@ def _chair(rng: np.random.Generator):
         spoke_thickness = thin * 1.1
         spoke_z = caster_height + spoke_thickness / 2
         parts.append(Part("column", _cylinder(column_radius, [0, 0, spoke_z], [0, 0, seat_bottom + 0.01]),
-                          _color(rng, "metal")))
+                          palette_color(rng, "metal")))
         for k in range(n_spokes):
             angle = 2 * np.pi * k / n_spokes + np.pi / n_spokes
             spoke = _box([spoke_length, spoke_thickness * 1.3, spoke_thickness], [spoke_length / 2, 0, spoke_z])
             spoke = _transform(spoke, rotation_matrix(angle, [0, 0, 1]))
-            parts.append(Part("spoke", spoke, _near(rng, frame_color, 0.01)))
+            parts.append(Part("spoke", spoke, near_color(rng, frame_color, 0.01)))
             if has_casters:
                 cx, cy = (spoke_length - 0.02) * np.cos(angle), (spoke_length - 0.02) * np.sin(angle)
                 caster = _cylinder(caster_height / 2 + 0.005, [cx, cy - 0.025, caster_height / 2],
                                    [cx, cy + 0.025, caster_height / 2], sections=12)
-                parts.append(Part("caster", caster, _color(rng, "rubber")))
+                parts.append(Part("caster", caster, palette_color(rng, "rubber")))
 
     # ---- back (built upright at x = -seat_depth/2, then tilted about the seat's back edge)
     back_parts = []
@@ -687,7 +687,7 @@ def _chair(rng: np.random.Generator):
         arm_length = seat_depth * _u(rng, 0.75, 0.95)
         z_arm = seat_height + arm_height
         params.update(arm_height=arm_height)
-        arm_color = _near(rng, frame_color)
+        arm_color = near_color(rng, frame_color)
         for sy in (1, -1):
             y = sy * (seat_width / 2 - arm_width / 2 + 0.01)
             x_front = -seat_depth / 2 + arm_length
@@ -712,8 +712,8 @@ def _car(rng: np.random.Generator):
     body_height = _u(rng, 0.14, 0.20) * (1.2 if style == "suv" else 1.0)
     hood_drop = _u(rng, 0.0, 0.05)
     cabin_height = _u(rng, 0.13, 0.18) * (1.25 if style == "suv" else 1.0)
-    paint = _color(rng, "car_paint")
-    glass = _color(rng, "glass", 0.02)
+    paint = palette_color(rng, "car_paint")
+    glass = palette_color(rng, "glass", 0.02)
     thin = 0.045 * length
 
     half_l, half_w = length / 2, width / 2
@@ -757,8 +757,8 @@ def _car(rng: np.random.Generator):
         parts.append(Part("tailgate", _box([thin, width, bed_height + 0.01], [x0 + thin / 2, 0, z_top + bed_height / 2 - 0.005]), paint))
 
     # wheels: axis along Y, slightly proud of the body sides
-    tire = _color(rng, "tire", 0.01)
-    hub = _color(rng, "chrome")
+    tire = palette_color(rng, "tire", 0.01)
+    hub = palette_color(rng, "chrome")
     front_axle = wheelbase / 2 + length * _u(rng, 0.0, 0.04)
     for x in (front_axle, front_axle - wheelbase):
         for sy in (1, -1):
@@ -770,8 +770,8 @@ def _car(rng: np.random.Generator):
     # lights
     light_z = z_bottom + 0.62 * body_height
     light_size = [0.05, _u(rng, 0.07, 0.11), max(thin * 0.7, 0.035)]
-    light = _color(rng, "light", 0.02)
-    red = _color(rng, "taillight", 0.03)
+    light = palette_color(rng, "light", 0.02)
+    red = palette_color(rng, "taillight", 0.03)
     for sy in (1, -1):
         y = sy * (half_w - light_size[1] / 2 - 0.03)
         x_front_face = half_l - 0.03 * (light_z - z_bottom - 0.35 * body_height) / (0.65 * body_height - hood_drop + 1e-9)
@@ -806,8 +806,8 @@ def _airplane(rng: np.random.Generator):
     root_thickness = max(thin * 1.2, root_chord * 0.14)
     tip_thickness = thin
 
-    body_color = _color(rng, "aircraft")
-    livery = _color(rng, "livery")
+    body_color = palette_color(rng, "aircraft")
+    livery = palette_color(rng, "livery")
 
     # fuselage profile (radius, position along the length), revolved about +Z then turned to +X
     nose_length = length * _u(rng, 0.10, 0.18)
@@ -842,7 +842,7 @@ def _airplane(rng: np.random.Generator):
     def wing_zc(y_abs):
         return wing_z + tip_rise * y_abs / half_span
 
-    wing_color = _near(rng, body_color)
+    wing_color = near_color(rng, body_color)
     for sy in (1, -1):
         points = section(x_le_root, root_chord, 0.0, wing_z, root_thickness) + \
                  section(x_le_root - sweep_offset, tip_chord, sy * half_span, wing_z + tip_rise, tip_thickness)
@@ -876,12 +876,12 @@ def _airplane(rng: np.random.Generator):
                  [(stab_le - stab_chord, 0.0, stab_z + dz) for dz in (thin / 2, -thin / 2)] + \
                  [(stab_le - stab_sweep, sy * stab_half_span, stab_z + dz) for dz in (thin / 2, -thin / 2)] + \
                  [(stab_le - stab_sweep - stab_chord * 0.55, sy * stab_half_span, stab_z + dz) for dz in (thin / 2, -thin / 2)]
-        parts.append(Part("stabilizer", _hull(points), _near(rng, livery if tail_style == "t_tail" else body_color)))
+        parts.append(Part("stabilizer", _hull(points), near_color(rng, livery if tail_style == "t_tail" else body_color)))
 
     # engines
     engine_radius = _u(rng, 0.032, 0.05)
     engine_length = _u(rng, 0.12, 0.18)
-    engine_color = _color(rng, "metal")
+    engine_color = palette_color(rng, "metal")
     if engine_layout in ("wing2", "wing4"):
         fractions = [0.35] if engine_layout == "wing2" else [0.28, 0.58]
         for fraction in fractions:
@@ -892,8 +892,8 @@ def _airplane(rng: np.random.Generator):
                 x_front = x_le + engine_length * 0.45
                 parts.append(Part("engine", _cylinder(engine_radius, [x_front - engine_length, y, zc], [x_front, y, zc]),
                                   engine_color))
-                parts.append(Part("pylon", _box_between([x_le - 0.09, y - thin / 2, zc], [x_le + 0.01, y + thin / 2, wing_zc(abs(y))]),
-                                  _near(rng, body_color)))
+                parts.append(Part("pylon", box_between([x_le - 0.09, y - thin / 2, zc], [x_le + 0.01, y + thin / 2, wing_zc(abs(y))]),
+                                  near_color(rng, body_color)))
     elif engine_layout == "rear2":
         for sy in (1, -1):
             x_center = x_tail + tail_length * 0.75
@@ -901,8 +901,8 @@ def _airplane(rng: np.random.Generator):
             zc = radius * 0.35
             parts.append(Part("engine", _cylinder(engine_radius, [x_center - engine_length / 2, y, zc],
                                                   [x_center + engine_length / 2, y, zc]), engine_color))
-            parts.append(Part("pylon", _box_between([x_center - 0.05, min(0, y), zc - thin / 2],
-                                                    [x_center + 0.03, max(0, y), zc + thin / 2]), _near(rng, body_color)))
+            parts.append(Part("pylon", box_between([x_center - 0.05, min(0, y), zc - thin / 2],
+                                                    [x_center + 0.03, max(0, y), zc + thin / 2]), near_color(rng, body_color)))
 
     params = dict(span=span, fuselage_radius=radius, wing_style=wing_style, sweep_deg=sweep_deg,
                   root_chord=root_chord, taper=taper, wing_mount=wing_mount, dihedral_deg=dihedral_deg,
@@ -929,7 +929,7 @@ def _helmet(rng: np.random.Generator):
     size = stretch_x * (2 * radius + front_extra + (brim_width if brim == "full" else 0.0))
     thin = 0.045 * size
     wall = _u(rng, 0.045, 0.07) * size / min(1.0, stretch_z)
-    shell_color = _color(rng, "helmet")
+    shell_color = palette_color(rng, "helmet")
     deform = _scale_matrix(stretch_x, 1.0, stretch_z)
 
     latitudes = np.radians(np.linspace(bottom_deg, 90.0, 10))
@@ -951,7 +951,7 @@ def _helmet(rng: np.random.Generator):
                [(r_in * np.cos(a), r_in * np.sin(a)) for a in lats[::-1]]
         half_angle = np.radians(_u(rng, 40, 62))
         visor = _partial_revolve(band, -half_angle, half_angle, cap="strip")
-        parts.append(Part("visor", _transform(visor, deform), _color(rng, "visor", 0.02)))
+        parts.append(Part("visor", _transform(visor, deform), palette_color(rng, "visor", 0.02)))
     brim_thickness = thin * 1.1 / min(1.0, stretch_z)
     if brim != "none":
         r0 = rim_r - wall * 0.5
@@ -964,7 +964,7 @@ def _helmet(rng: np.random.Generator):
         else:
             half_angle = np.radians(_u(rng, 45, 70))
             ring = _partial_revolve(profile, -half_angle, half_angle, cap="fan")
-        parts.append(Part("brim", _transform(ring, deform), _near(rng, shell_color)))
+        parts.append(Part("brim", _transform(ring, deform), near_color(rng, shell_color)))
     if has_ridge:  # crest over the top from front to back, in the XZ plane
         ridge_width = max(thin, _u(rng, 0.05, 0.08))
         ridge_height = _u(rng, 0.02, 0.04)
@@ -973,7 +973,7 @@ def _helmet(rng: np.random.Generator):
                    (radius + ridge_height, ridge_width / 2), (radius - wall / 2, ridge_width / 2)]
         arc = _partial_revolve(profile, start, np.pi - start, cap="fan")  # in the XY plane, over +Y
         arc = _transform(arc, rotation_matrix(np.pi / 2, [1, 0, 0]))  # +Y -> +Z
-        parts.append(Part("ridge", _transform(arc, deform), _near(rng, shell_color, 0.06)))
+        parts.append(Part("ridge", _transform(arc, deform), near_color(rng, shell_color, 0.06)))
 
     params = dict(radius=radius, wall=wall, rim_latitude_deg=bottom_deg, stretch_x=stretch_x,
                   stretch_z=stretch_z, has_visor=has_visor, brim=brim, brim_width=brim_width,
@@ -996,7 +996,7 @@ def _mug(rng: np.random.Generator):
     handle_thickness = max(0.045 * size, _u(rng, 0.05, 0.075) * size)
     handle_span = height * _u(rng, 0.45, 0.75)  # vertical distance between the attachment points
     handle_center = height * _u(rng, 0.45, 0.58)
-    body_color = _color(rng, "ceramic")
+    body_color = palette_color(rng, "ceramic")
 
     profile = [(0.0, 0.0), (radius_bottom, 0.0), (radius_top, height), (radius_top - wall, height),
                (radius_bottom - wall + (radius_top - radius_bottom) * floor / height, floor), (0.0, floor)]
@@ -1010,13 +1010,13 @@ def _mug(rng: np.random.Generator):
     z_mid, half_span = (z_top + z_bottom) / 2, (z_top - z_bottom) / 2
     y_top = wall_radius(z_top) - wall * 0.35  # attachment points, sunk into the wall
     y_bottom = wall_radius(z_bottom) - wall * 0.35
-    handle_color = _near(rng, body_color, 0.02)
+    handle_color = near_color(rng, body_color, 0.02)
     if handle_style == "square":
         bar = handle_thickness
         y_out = max(y_top, y_bottom) + wall * 0.35 + handle_reach
-        parts.append(Part("handle", _box_between([-bar / 2, y_top, z_top - bar / 2], [bar / 2, y_out, z_top + bar / 2]), handle_color))
-        parts.append(Part("handle", _box_between([-bar / 2, y_bottom, z_bottom - bar / 2], [bar / 2, y_out, z_bottom + bar / 2]), handle_color))
-        parts.append(Part("handle", _box_between([-bar / 2, y_out - bar, z_bottom - bar / 2], [bar / 2, y_out, z_top + bar / 2]), handle_color))
+        parts.append(Part("handle", box_between([-bar / 2, y_top, z_top - bar / 2], [bar / 2, y_out, z_top + bar / 2]), handle_color))
+        parts.append(Part("handle", box_between([-bar / 2, y_bottom, z_bottom - bar / 2], [bar / 2, y_out, z_bottom + bar / 2]), handle_color))
+        parts.append(Part("handle", box_between([-bar / 2, y_out - bar, z_bottom - bar / 2], [bar / 2, y_out, z_top + bar / 2]), handle_color))
     else:
         # planar path in the YZ plane from the top attachment, out to +Y and back to the bottom one
         t = np.linspace(0.0, np.pi, 17)
@@ -1050,7 +1050,7 @@ def _bowl(rng: np.random.Generator):
     wall = _u(rng, 0.045, 0.07)
     min_floor = _u(rng, 0.045, 0.07)
     has_foot = _flag(rng, 0.5)
-    color = _color(rng, "ceramic")
+    color = palette_color(rng, "ceramic")
 
     s = np.linspace(0.0, 1.0, 12)
     outer = np.stack([base_radius + (radius - base_radius) * (1 - (1 - s) ** roundness), depth * s], 1)
@@ -1074,7 +1074,7 @@ def _bowl(rng: np.random.Generator):
         foot_inner = foot_outer - max(0.045, _u(rng, 0.045, 0.07))
         parts.append(Part("foot", trimesh.creation.annulus(
             r_min=foot_inner, r_max=foot_outer, height=foot_height + 0.01, sections=SECTIONS,
-            transform=translation_matrix([0, 0, -foot_height / 2 + 0.005])), _near(rng, color)))
+            transform=translation_matrix([0, 0, -foot_height / 2 + 0.005])), near_color(rng, color)))
     params = dict(radius=radius, depth=depth, base_radius=base_radius, roundness=roundness,
                   wall=wall, floor=floor, has_foot=has_foot)
     return parts, params
@@ -1095,8 +1095,8 @@ def _camera(rng: np.random.Generator):
     has_grip = _flag(rng, {"dslr": 0.95, "mirrorless": 0.7, "compact": 0.3}[style])
     size = max(body_width, body_depth + lens_length + 0.05)
     thin = 0.045 * size
-    body_color = _color(rng, "camera")
-    black = _color(rng, "rubber", 0.02)
+    body_color = palette_color(rng, "camera")
+    black = palette_color(rng, "rubber", 0.02)
 
     half_w, front = body_width / 2, body_depth / 2
     parts = [Part("body", _box([body_depth, body_width, body_height], [0, 0, body_height / 2]), body_color)]
@@ -1112,16 +1112,16 @@ def _camera(rng: np.random.Generator):
     mount_length = max(thin, 0.04)
     x0 = front - 0.005
     parts.append(Part("lens_mount", _cylinder(lens_radius * 1.1, [x0, lens_y, lens_z], [x0 + mount_length, lens_y, lens_z]),
-                      _color(rng, "chrome") if style != "compact" else body_color))
+                      palette_color(rng, "chrome") if style != "compact" else body_color))
     x1 = x0 + mount_length + lens_length
     parts.append(Part("lens", _cylinder(lens_radius, [x0 + mount_length - 0.005, lens_y, lens_z], [x1, lens_y, lens_z]), black))
     ring_length = max(thin, lens_length * 0.3)
     ring_start = x0 + mount_length + lens_length * _u(rng, 0.1, 0.5)
     ring_end = min(ring_start + ring_length, x1)
     parts.append(Part("focus_ring", _cylinder(lens_radius * 1.06, [ring_end - ring_length, lens_y, lens_z], [ring_end, lens_y, lens_z]),
-                      _near(rng, black, 0.05)))
+                      near_color(rng, black, 0.05)))
     parts.append(Part("lens_glass", _cylinder(lens_radius * 0.75, [x1 - 0.02, lens_y, lens_z], [x1 + 0.012, lens_y, lens_z]),
-                      _color(rng, "lens_glass", 0.03)))
+                      palette_color(rng, "lens_glass", 0.03)))
 
     top = body_height
     if has_viewfinder:
@@ -1132,28 +1132,28 @@ def _camera(rng: np.random.Generator):
         points = [(sx * hump_depth / 2, y + sy * hump_width / 2, top - 0.01) for sx in (1, -1) for sy in (1, -1)] + \
                  [(sx * hump_depth * 0.3 - hump_depth * 0.1, y + sy * hump_width * 0.3, top + hump_height)
                   for sx in (1, -1) for sy in (1, -1)]
-        parts.append(Part("viewfinder", _hull(points), _near(rng, body_color)))
+        parts.append(Part("viewfinder", _hull(points), near_color(rng, body_color)))
     if has_flash:
         flash_size = [max(thin, body_depth * 0.35), body_width * _u(rng, 0.12, 0.18), max(thin, 0.05)]
         y = half_w - flash_size[1] / 2 - 0.04 if not has_viewfinder else lens_y - body_width * 0.28
         if style == "compact":  # a window on the front face, upper corner
             parts.append(Part("flash", _box([max(thin, 0.045), flash_size[1], flash_size[1] * 0.6],
                                             [front, half_w - flash_size[1] / 2 - 0.04, top - flash_size[1] * 0.5]),
-                              _color(rng, "flash", 0.02)))
+                              palette_color(rng, "flash", 0.02)))
         else:
             parts.append(Part("flash", _box(flash_size, [front - flash_size[0] / 2 - 0.02, y, top + flash_size[2] / 2 - 0.005]),
-                              _color(rng, "flash", 0.02)))
+                              palette_color(rng, "flash", 0.02)))
     if has_grip:
         grip_depth = _u(rng, 0.06, 0.12)
-        grip = _box_between([front - 0.02, -half_w, 0.02], [front + grip_depth, -half_w + grip_width, body_height * _u(rng, 0.8, 0.95)])
+        grip = box_between([front - 0.02, -half_w, 0.02], [front + grip_depth, -half_w + grip_width, body_height * _u(rng, 0.8, 0.95)])
         parts.append(Part("grip", grip, black))
     button_y = -half_w + grip_width * 0.5
     parts.append(Part("shutter_button", _cylinder(max(thin / 2, 0.035), [front - 0.07, button_y, top - 0.01],
                                                   [front - 0.07, button_y, top + max(thin, 0.04)], sections=16),
-                      _color(rng, "chrome")))
+                      palette_color(rng, "chrome")))
     dial_y = -half_w + grip_width + 0.09
     parts.append(Part("mode_dial", _cylinder(_u(rng, 0.05, 0.08), [-0.02, dial_y, top - 0.01],
-                                             [-0.02, dial_y, top + max(thin, 0.045)], sections=16), _near(rng, body_color, 0.08)))
+                                             [-0.02, dial_y, top + max(thin, 0.045)], sections=16), near_color(rng, body_color, 0.08)))
 
     params = dict(style=style, body_width=body_width, body_height=body_height, body_depth=body_depth,
                   lens_radius=lens_radius, lens_length=lens_length, lens_y=lens_y,

@@ -62,10 +62,13 @@ def test_layers_import_downward_only():
         parts = mod.split(".")
         return rank.get(".".join(parts[:2]))
 
+    graph = _imports()
+    unlisted = sorted(m for m in graph if m != "garnet_lib" and layer(m) is None)
+    assert not unlisted, f"modules missing from the layer order (add them where they belong): {unlisted}"
     bad = []
-    for m, deps in _imports().items():
+    for m, deps in graph.items():
         for d in deps:
-            if layer(m) is not None and layer(d) is not None and layer(d) > layer(m):
+            if "garnet_lib" not in (m, d) and layer(d) > layer(m):
                 bad.append(f"{m} imports {d}")
     assert not bad, bad
 
@@ -81,4 +84,18 @@ def test_one_focal_length_and_one_projection():
     where = sorted(str(p.relative_to(PKG)) for p in PKG.rglob("*.py") if pattern.search(p.read_text()))
     assert where == ["camera.py", "testing.py"], where
     for name in ("unproject.py", "carving.py", "models/baselines.py"):
-        assert "project_normalized" in (PKG / name).read_text(), name
+        tree = ast.parse((PKG / name).read_text())
+        calls = {n.func.attr if isinstance(n.func, ast.Attribute) else getattr(n.func, "id", None)
+                 for n in ast.walk(tree) if isinstance(n, ast.Call)}
+        assert "project_normalized" in calls, f"{name} does not call camera.project_normalized"
+
+
+def test_no_module_imports_another_modules_private_names():
+    """What one module uses of another is public: no ``from .x import _name`` across modules."""
+    bad = []
+    for path in PKG.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").startswith("garnet_lib")):
+                bad += [f"{path.relative_to(PKG)} imports {node.module}.{a.name}" for a in node.names
+                        if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not bad, bad

@@ -44,7 +44,7 @@ def test_room_contents_follow_the_config():
         b = sc.objects[0].shape.bounds()
         size = float((b[1] - b[0]).max())
         assert cfg.object_size[0] - 1e-6 <= size <= cfg.object_size[1] + 1e-6
-        back = sc.objects[0].shape.transformed(np.linalg.inv(rooms._rot_z(sc.params["yaw"]))).bounds()  # room frame
+        back = sc.objects[0].shape.transformed(np.linalg.inv(rooms.rotation_z(sc.params["yaw"]))).bounds()  # room frame
         assert np.all(np.abs((back[0] + back[1]) / 2) <= rooms.CENTER_JITTER * np.array([1, 1, 1]) + 1e-6)
         n_clutter = sc.n_objects - 1
         assert n_clutter >= 1 and len(sc.params["clutter"]) == n_clutter
