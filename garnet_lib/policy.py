@@ -50,6 +50,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import pickle
 import time
 from dataclasses import dataclass, field
 
@@ -477,7 +478,11 @@ def train_policy(env: ActiveEnv, profile, env_name: str, seed: int, recon_id: st
     h = config_hash(run)
     path = policy_checkpoint_path(run)
     if save and not retrain and path.exists():
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        try:  # tensors and plain data only: a checkpoint file can never run code
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as e:
+            raise CheckpointMismatchError(f"policy checkpoint {path} holds more than tensors and plain data; "
+                                          f"refusing to load it (delete it to retrain): {e}") from e
         if state.get("hash") != h or state.get("config") != run:
             raise CheckpointMismatchError(f"policy checkpoint {path} was written for another run "
                                           f"(stored hash {state.get('hash')}, requested {h}); refusing to reuse it")

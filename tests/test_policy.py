@@ -237,11 +237,30 @@ def test_seeded_training_is_reproducible_and_checkpointed(env, cache):
         assert torch.equal(v, r.state_dict()[k])
     _, ho = P.train_policy(env, PROFILE, "multi", 3, "recon@2", cfg, progress=False)
     assert ho["meta"]["checkpoint"] != path and not ho["meta"]["reused"]
-    state = torch.load(path, weights_only=False)
+    state = torch.load(path, weights_only=True)
     state["config"]["seed"] = 99  # a file whose stored identity differs from its name
     torch.save(state, path)
     with pytest.raises(CheckpointMismatchError):
         P.train_policy(env, PROFILE, "multi", 3, "recon@1", cfg, progress=False)
+    # a file that would run code when unpickled is refused before anything of it runs
+    state["config"]["seed"] = 3
+    state["payload"] = _RunsCodeWhenUnpickled()
+    torch.save(state, path)
+    with pytest.raises(CheckpointMismatchError, match="more than tensors and plain data"):
+        P.train_policy(env, PROFILE, "multi", 3, "recon@1", cfg, progress=False)
+    assert not _RunsCodeWhenUnpickled.ran
+
+
+class _RunsCodeWhenUnpickled:
+    ran = False
+
+    def __reduce__(self):
+        return (_mark_ran, ())
+
+
+def _mark_ran():
+    _RunsCodeWhenUnpickled.ran = True
+    return None
 
 
 # -- bad inputs ----------------------------------------------------------------------------------

@@ -355,7 +355,7 @@ def test_cli_pose_noise_reaches_the_run(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
     assert main(["--model", "grnn", "--profile", "smoke", "--iterations", "1", "--no-progress", "--pose-noise", "5",
                  "--pose-noise-mode", "accumulating"]) == 0
-    ckpt = torch.load(next((tmp_path / "checkpoints").glob("*/checkpoint.pt")), weights_only=False)
+    ckpt = torch.load(next((tmp_path / "checkpoints").glob("*/checkpoint.pt")), weights_only=True)
     assert ckpt["config"]["pose_noise"] == {"sigma_deg": 5.0, "mode": "accumulating"}
 
 
