@@ -3,6 +3,7 @@ errors, paired with a jupytext text form that has the same cells, and settable w
 import ast
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -62,7 +63,11 @@ def test_there_are_notebooks():
     # the workbook's order: 01 data, 02 unprojection, 03 training, 04 segmentation, 05 policy, 06 noise, ...
     assert numbers[:4] == [1, 2, 3, 4] and len(set(numbers)) == len(numbers), \
         f"notebooks must be numbered 01, 02, 03, 04, ... once each, got {[p.name for p in NOTEBOOKS]}"
-    assert not (ROOT / "tools" / "nbbuild.py").exists(), "notebooks are their own source: no generator scripts"
+    # notebooks are their own source: no script of the project writes or builds notebooks
+    writers = re.compile(r"nbformat\.(write|v4\.new_notebook)|jupytext\.write|new_(code|markdown)_cell")
+    scripts = [p for d in ("garnet_lib", "tools", "tests") for p in (ROOT / d).rglob("*.py")]
+    assert len(scripts) > 20
+    assert not [p.name for p in scripts if p.name != Path(__file__).name and writers.search(p.read_text())]
 
 
 def test_papermill_parameters_take_effect(tmp_path):

@@ -67,8 +67,13 @@ def _closed_and_oriented(mesh: trimesh.Trimesh) -> tuple[bool, float]:
 
 
 def test_categories_match_config():
-    assert CATEGORIES == CONFIG_CATEGORIES
-    assert set(SHAPENET_SYNSETS) == set(CATEGORIES)
+    """Every category of the config has a generator (and a ShapeNet synset), and nothing else does:
+    ``make_shape`` builds each by its name and refuses a name outside the config."""
+    for category in CONFIG_CATEGORIES:
+        assert make_shape(category, 0).category == category
+    with pytest.raises(ValueError, match="unknown category"):
+        make_shape("sofa", 0)
+    assert set(SHAPENET_SYNSETS) == set(CONFIG_CATEGORIES) and len(CONFIG_CATEGORIES) == 7
 
 
 @pytest.mark.parametrize("category", CATEGORIES)
