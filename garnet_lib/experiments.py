@@ -47,11 +47,12 @@ PLATEAU_FILE = "plateau.json"
 #: denominator)`` of ours' fixed count (``profile.train.iterations``): ``cap``, the most iterations,
 #: and ``chunk``, how often its held-out loss is measured (at the cap too). The caps give
 #: each baseline at least ours' wall-clock time, from the per-iteration costs notebook 03's trainings
-#: record on the cpu profile (data loading included; ``figures/03_training.md``, 14 December): the
-#: 1D-LSTM's iteration costs 0.43-0.46 of ours', so 8/3 of ours' iterations (1.16-1.23 times ours'
-#: time); LSM's and LSM + depth's cost 1.27-1.57 times ours', so as many iterations as ours.
-#: ``tests/benchmarks/bench_models.py`` prints the same ratios for the model step alone, on a
-#: synthetic batch without data loading, where the 1D-LSTM's share is smaller (0.84x at its cap there).
+#: recorded on the cpu profile, in bf16 on an AMX machine (data loading included;
+#: ``figures/03_training.md``): the 1D-LSTM's iteration costs 0.43-0.46 of ours', so 8/3 of ours'
+#: iterations (1.16-1.23 times ours' time); LSM's and LSM + depth's cost 1.27-1.57 times ours', so as
+#: many iterations as ours. ``tests/benchmarks/bench_models.py`` prints the same ratios for the model
+#: step alone, on a synthetic batch without data loading. In fp32 on an AVX2 machine the ratios
+#: differ (the 1D-LSTM's step is a smaller share there: its cap then buys less than ours' time).
 BASELINE_BUDGET = {"lstm": {"cap": (8, 3), "chunk": (2, 3)},
                    "lsm": {"cap": (1, 1), "chunk": (1, 3)},
                    "lsm_depth": {"cap": (1, 1), "chunk": (1, 3)}}

@@ -375,9 +375,9 @@ def steal_percent(before: list[int] | None, after: list[int] | None) -> float | 
     """The share of the machine's CPU time between two :func:`host_cpu_ticks` readings that the
     hypervisor gave to someone else (*steal*, the 8th counter), in percent of all its CPU time
     (guest counters excluded: the kernel counts them in user time already). ``None`` when a reading
-    is missing or no time passed. A virtual machine whose host is oversubscribed shows it here: on
-    13 December this machine ran the same benchmark training step (``bench_models.py``, ours in
-    bf16) in 0.23 s at 0% steal and in 1.44 s at 42%."""
+    is missing or no time passed. A virtual machine whose host is oversubscribed shows it here, and
+    a wall time measured at a high steal says more about the host than about the work (the README
+    gives measured examples)."""
     if before is None or after is None:
         return None
     delta = [b - a for a, b in zip(before[:8], after[:8])]
@@ -410,14 +410,14 @@ def host_speed_tflops(repeats: int = 15) -> float:
     """How fast this machine runs the workbook's main kernel right now: the TFLOP/s of one 3x3x3
     conv3d 32 -> 32 at 32^3, batch 4, forward, in bf16 + channels_last_3d where the CPU has bf16
     (fp32 elsewhere), the median of ``repeats`` calls after one warm-up (a few hundredths of a
-    second in all). ``tests/benchmarks/bench_models.py`` prints it as its ``peak``.
+    second in all). ``tests/benchmarks/bench_models.py`` and ``make estimate`` print it too.
 
     Why: a virtual machine on a shared host can run several times slower than usual without any
-    *steal* time showing (:func:`steal_percent`). On 14 December this machine's steal was 0-15% while
-    ours' benchmark training step took 0.54-0.94 s instead of 0.23; the gauge read 0.28-0.87 TFLOP/s
-    over that night (an earlier session measured about 2.4 on a quiet host), and ours' step time x
-    gauge stayed about 0.5 s TFLOP/s in the three runs that printed both. So a recorded wall time can
-    be read against the gauge recorded with it (:class:`RunCost`'s ``host_tflops``)."""
+    *steal* time showing (:func:`steal_percent`), and a training step's time scales about inversely
+    with the gauge (the README gives the measurements). So a recorded wall time can be read against
+    the gauge recorded with it (:class:`RunCost`'s ``host_tflops``). The gauge is in the workbook's
+    precision, so its values are comparable between runs of one CPU kind only
+    (:func:`garnet_lib.utils.cpu_kind`)."""
     import torch
 
     conv, x, flops, bf16 = gauge_workload()
