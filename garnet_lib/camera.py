@@ -261,14 +261,6 @@ def extrinsics(elev_deg: float, azim_deg: float, radius: float) -> np.ndarray:
     return T
 
 
-def project(points_world: np.ndarray, K: np.ndarray, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Project ``(N, 3)`` world points: returns pixel coords ``(N, 2)`` as (u, v) and z-depth ``(N,)``."""
-    pts = np.asarray(points_world, dtype=np.float64)
-    cam = pts @ T_wc[:3, :3].T + T_wc[:3, 3]
-    uvw = cam @ K.T
-    return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
-
-
 def project_normalized(X: torch.Tensor, H: int, W: int, fov_deg: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Camera-frame points ``(..., 3)`` to grid_sample coordinates ``(..., 2)`` and an in-frustum mask ``(...)``.
 

@@ -268,7 +268,3 @@ def parameter_digest(model: nn.Module) -> str:
     bytes), to compare replicas."""
     return arrays_digest({k: v.detach().float().cpu().contiguous().numpy()
                           for k, v in unwrap(model).state_dict().items()})
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -160,20 +160,6 @@ def count_per_category(results: dict) -> dict:
             if np.any(cats == ci)}
 
 
-def summary_rows(results: dict, method: str = "") -> list[dict]:
-    """Rows ``{method, category, n, view_1..T, auc}``: ``all`` first, then each category."""
-    rows = []
-    groups = [("all", results["iou"].mean(axis=0), len(results["iou"]))]
-    counts = count_per_category(results)
-    groups += [(c, v, counts[c]) for c, v in per_category(results).items()]
-    for name, pv, n in groups:
-        row = {"method": method, "category": name, "n": n}
-        row.update({f"view_{t + 1}": float(x) for t, x in enumerate(pv)})
-        row["auc"] = area_under_curve(pv)
-        rows.append(row)
-    return rows
-
-
 # ---------------------------------------------------------------------------------------------
 # Surface shells against ground truth (notebook 02)
 # ---------------------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ Exhaustive search (:func:`search_tree`)
     so on: at most ``1 + 8 + 64 + 512`` GRU steps and decodes without the mask. With it (3 rings),
     a middle-ring first view has 296 valid 4-view trajectories and 273 tree nodes that see a new view,
     a top or bottom one 206 and 195 (a revisit copies its parent and costs nothing). Running every
-    trajectory from scratch (:func:`brute_force_final_iou`) costs about 4 steps and 4 decodes per
+    trajectory from scratch (:func:`garnet_lib.testing.brute_force_final_iou`) costs about 4 steps and 4 decodes per
     trajectory instead. Every node is decoded (in batches), so the tree holds the IoU after every
     prefix: greedy, oneway, random and both oracles are then look-ups in it.
 Checkpoints (:func:`train_policy`)
@@ -654,29 +654,6 @@ def search_tree(env: ActiveEnv, scene: int, first_view: int, n_views: int = 4, c
                       np.array(paths_i, np.float64), steps, decodes)
 
 
-def brute_force_final_iou(env: ActiveEnv, tree: SearchTree, batch_size: int = 16) -> np.ndarray:
-    """The final IoU of every path of ``tree``, each run from scratch by ``GRNN.forward`` on the
-    sequence of its distinct views (a revisit adds no view): ``(P,)`` float64. The reference for
-    :func:`search_tree` (tests, benchmark)."""
-    model = env.model
-    ds = env.dataset
-    seqs = [list(dict.fromkeys(int(v) for v in p)) for p in tree.views]
-    out = np.zeros(len(seqs))
-    by_len: dict = {}
-    for i, s in enumerate(seqs):
-        by_len.setdefault(len(s), []).append(i)
-    for n, idx in by_len.items():
-        for s0 in range(0, len(idx), batch_size):
-            part = idx[s0:s0 + batch_size]
-            items = [ds.sample(tree.scene, seqs[i]) for i in part]
-            batch = {k: torch.stack([it[k] for it in items]).to(env.device) for k in ("rgb", "depth", "mask", "angles")}
-            occ = torch.stack([it["occupancy"] for it in items]).to(env.device)
-            with torch.no_grad(), autocast(env.device, env.amp):
-                logits = model(batch)["occupancy_logits"][:, -1]
-            out[part] = env.score(logits, occ)
-    return out
-
-
 # ---------------------------------------------------------------------------------------------
 # Evaluation: every policy on the same scenes and first views
 # ---------------------------------------------------------------------------------------------
@@ -819,12 +796,3 @@ def evaluate_test(env: ActiveEnv, n_scenes: int, per_scene: int, policies: dict,
     res = evaluate_policies(env, np.arange(n), fv, pols, oneway, n_views, n_random, n_oracle_samples, seed)
     res["active"] = sorted(pols)
     return res
-
-
-def active_summary(res: dict) -> dict:
-    """Per method ``{"pct": (T,) or (n_seeds, T), "iou": (T,) mean IoU}``: the active policy's
-    rows are one per seed, the baselines' one."""
-    out = {}
-    for k, v in res["iou"].items():
-        out[k] = {"pct": percent_increase(v), "iou": v.mean(0), "worst": worst_first_view(v, res["scene"])}
-    return out

@@ -5,7 +5,6 @@
 - :func:`table1_rows`: the paper's Table 1 layout (ours beside the paper's, ``paper_tables.csv``);
 - :func:`tuning_table`, :func:`per_category_table`, :func:`depth_quality_table`: the other
   tables of notebook 03;
-- :func:`save_results_csv`: one row per evaluated sequence;
 - :class:`RunCost`: each notebook's wall time and peak memory, recorded by the run itself in
   ``figures/run_costs.csv`` (one row per notebook, profile and cache state).
 
@@ -99,22 +98,6 @@ def write_table(rows: list[dict], columns: list[str], out_dir, name: str, header
     with atomic_path(md_path, suffix=".md") as tmp:
         tmp.write_text(markdown_table(rows, columns, headers, digits, title))
     return csv_path, md_path
-
-
-def save_results_csv(results: dict, path) -> Path:
-    """One row per evaluated sequence: item, scene, category, views, iou per view, auc."""
-    path = Path(path)
-    T = results["iou"].shape[1]
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["item", "scene", "category", "views"] + [f"iou_view_{t + 1}" for t in range(T)] + ["auc"])
-    for i in range(len(results["iou"])):
-        w.writerow([int(results["item"][i]), int(results["scene"][i]), results["category"][i],
-                    " ".join(str(int(v)) for v in results["views"][i])]
-                   + [f"{x:.6f}" for x in results["iou"][i]] + [f"{results['iou'][i].mean():.6f}"])
-    with atomic_path(path, suffix=".csv") as tmp:
-        tmp.write_text(buf.getvalue())
-    return path
 
 
 # ---------------------------------------------------------------------------------------------

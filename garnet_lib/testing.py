@@ -4,7 +4,11 @@
 - an analytic scene, a textured sphere: exact views (:func:`analytic_sphere_views`), exact ray hits
   and the exact unprojected channels at every voxel (:func:`exact_sphere_reference_channels`);
 - :func:`naive_unproject`: a per-voxel numpy loop, the reference of the batched unprojection;
-- :func:`time_call`: the benchmarks' one timing helper (warm-up, repeats, median and spread).
+- :func:`time_call`: the benchmarks' one timing helper (warm-up, repeats, median and spread);
+- references only tests and benchmarks use: :func:`project` (world points to pixels),
+  :func:`project_volume_to_image` (a volume read back at the observed surface), the voxel helpers
+  :func:`grid_points_world`, :func:`voxelize_views`, :func:`category_grid`, and
+  :func:`brute_force_final_iou` (every path of a policy search tree run from scratch).
 
 Nothing here is used by the workbook's experiments; it lives in the package so that tests and
 benchmarks import it like any other module (no ``sys.path`` edits).
@@ -14,11 +18,19 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
-from .camera import ViewSphere, focal_length, rotation_world_to_camera, voxel_centers
+from .camera import (Grid, ViewSphere, focal_length, relative_rotation_torch, rotation_world_to_camera,
+                     voxel_centers)
+from .utils import autocast
+from .voxels import PartOccupancy
+
+if TYPE_CHECKING:  # annotations only
+    from .policy import ActiveEnv, SearchTree
 
 #: The analytic sphere of the tests: off-center, so that rotations matter.
 SPHERE_CENTER = (0.1, -0.05, 0.05)
@@ -241,3 +253,96 @@ def time_call(fn, repeats: int = 5, warmup: int = 1) -> Timing:
         ts.append(time.perf_counter() - t0)
     q1, q3 = np.percentile(ts, [25, 75])
     return Timing(float(np.median(ts)), float((q3 - q1) / 2), float(min(ts)), len(ts))
+
+
+# ---------------------------------------------------------------------------------------------
+# References that only the tests and benchmarks use (they were in the modules they check)
+# ---------------------------------------------------------------------------------------------
+
+def project(points_world: np.ndarray, K: np.ndarray, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Project ``(N, 3)`` world points: returns pixel coords ``(N, 2)`` as (u, v) and z-depth ``(N,)``."""
+    pts = np.asarray(points_world, dtype=np.float64)
+    cam = pts @ T_wc[:3, :3].T + T_wc[:3, 3]
+    uvw = cam @ K.T
+    return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
+
+
+def project_volume_to_image(volume: torch.Tensor, depth: torch.Tensor, ref_angles: torch.Tensor,
+                            cur_angles: torch.Tensor, sphere: ViewSphere, grid: Grid) -> torch.Tensor:
+    """Read a reference-frame volume back into a view, at the view's observed surface.
+
+    Each pixel's 3D surface point ``X = depth * K^-1 (u + .5, v + .5, 1)`` (current camera) is
+    mapped to the reference grid, ``p = R_rel^T (X - t)``, and the volume is sampled there
+    trilinearly. Pixels with ``depth == 0`` (background) read 0. The inverse of unprojection on the
+    observed surface: ``project_volume_to_image(unproject(...))[:, :3] + 0.5`` reproduces the RGB
+    inside the mask up to interpolation.
+
+    Args:
+        volume: ``(B, C, S, S, S)`` reference frame; depth: ``(B, 1, H, W)``; angles ``(B, 2)``;
+        sphere: the cameras; grid: the memory grid.
+    Returns:
+        ``(B, C, H, W)``.
+    """
+    B = volume.shape[0]
+    if volume.dim() != 5 or depth.dim() != 4 or depth.shape[:2] != (B, 1) \
+            or ref_angles.shape != (B, 2) or cur_angles.shape != (B, 2):
+        raise ValueError(f"project_volume_to_image needs volume (B, C, S, S, S), depth (B, 1, H, W) and angles "
+                         f"(B, 2); got {tuple(volume.shape)}, {tuple(depth.shape)}, {tuple(ref_angles.shape)}, "
+                         f"{tuple(cur_angles.shape)}")
+    H, W = depth.shape[2:]
+    dtype, device = volume.dtype, volume.device
+    radius, extent = sphere.radius, grid.extent
+    f = focal_length(W, sphere.fov_deg)
+    u = (torch.arange(W, dtype=dtype, device=device) + 0.5 - W / 2.0) / f
+    v = (torch.arange(H, dtype=dtype, device=device) + 0.5 - H / 2.0) / f
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    ray = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1)  # (H, W, 3), z = 1
+    d = depth[:, 0].to(dtype)
+    X = ray[None] * d[..., None]  # (B, H, W, 3)
+    X = X - torch.tensor([0.0, 0.0, radius], dtype=dtype, device=device)
+    R_rel = relative_rotation_torch(ref_angles, cur_angles).to(dtype)
+    p = torch.einsum("bji,bhwj->bhwi", R_rel, X)  # R_rel^T (X - t)
+    coords = (p / (extent / 2.0))[:, None]  # (B, 1, H, W, 3)
+    out = F.grid_sample(volume, coords, mode="bilinear", padding_mode="zeros", align_corners=False)[:, :, 0]
+    return out * (d > 0)[:, None].to(dtype)
+
+
+def grid_points_world(rotation: np.ndarray, grid_size: int, extent: float) -> np.ndarray:
+    """``(S^3, 3)`` world coordinates of the voxel centers of a grid with axes ``rotation`` (world->grid)."""
+    p = voxel_centers(grid_size, extent).reshape(-1, 3)
+    return p @ np.asarray(rotation)  # R^T p for row vectors
+
+
+def voxelize_views(scene, sphere, grid_size: int, extent: float = 1.0, views=None) -> np.ndarray:
+    """``(V, S, S, S)`` instance labels in the memory frame of each view (default: all 54)."""
+    views = range(sphere.n_views) if views is None else views
+    return PartOccupancy(scene).labels_in_frames([sphere.rotation(v) for v in views], grid_size, extent)
+
+
+def category_grid(labels: np.ndarray, object_categories) -> np.ndarray:
+    """Map instance labels to category ids: ``object_categories[i-1]`` for label ``i``, -1 for empty."""
+    lut = np.concatenate([[-1], np.asarray(object_categories, dtype=np.int64)])
+    return lut[labels]
+
+
+def brute_force_final_iou(env: ActiveEnv, tree: SearchTree, batch_size: int = 16) -> np.ndarray:
+    """The final IoU of every path of ``tree``, each run from scratch by ``GRNN.forward`` on the
+    sequence of its distinct views (a revisit adds no view): ``(P,)`` float64. The reference for
+    :func:`search_tree` (tests, benchmark)."""
+    model = env.model
+    ds = env.dataset
+    seqs = [list(dict.fromkeys(int(v) for v in p)) for p in tree.views]
+    out = np.zeros(len(seqs))
+    by_len: dict = {}
+    for i, s in enumerate(seqs):
+        by_len.setdefault(len(s), []).append(i)
+    for n, idx in by_len.items():
+        for s0 in range(0, len(idx), batch_size):
+            part = idx[s0:s0 + batch_size]
+            items = [ds.sample(tree.scene, seqs[i]) for i in part]
+            batch = {k: torch.stack([it[k] for it in items]).to(env.device) for k in ("rgb", "depth", "mask", "angles")}
+            occ = torch.stack([it["occupancy"] for it in items]).to(env.device)
+            with torch.no_grad(), autocast(env.device, env.amp):
+                logits = model(batch)["occupancy_logits"][:, -1]
+            out[part] = env.score(logits, occ)
+    return out

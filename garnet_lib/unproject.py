@@ -63,7 +63,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .camera import Grid, ViewSphere, focal_length, project_normalized, relative_rotation_torch
+from .camera import Grid, ViewSphere, project_normalized, relative_rotation_torch
 
 CHANNELS = ("r", "g", "b", "depth", "mask", "surface", "grid_depth")
 N_CHANNELS = len(CHANNELS)
@@ -375,42 +375,3 @@ def noise_angles(rng, B: int, T: int, sigma_deg: float, mode: str = "independent
         steps = np.cumsum(steps, axis=1)
     out = np.concatenate([np.zeros((B, 1, 2)), steps], axis=1)
     return torch.as_tensor(out, dtype=torch.float32)
-
-
-def project_volume_to_image(volume: torch.Tensor, depth: torch.Tensor, ref_angles: torch.Tensor,
-                            cur_angles: torch.Tensor, sphere: ViewSphere, grid: Grid) -> torch.Tensor:
-    """Read a reference-frame volume back into a view, at the view's observed surface.
-
-    Each pixel's 3D surface point ``X = depth * K^-1 (u + .5, v + .5, 1)`` (current camera) is
-    mapped to the reference grid, ``p = R_rel^T (X - t)``, and the volume is sampled there
-    trilinearly. Pixels with ``depth == 0`` (background) read 0. The inverse of unprojection on the
-    observed surface: ``project_volume_to_image(unproject(...))[:, :3] + 0.5`` reproduces the RGB
-    inside the mask up to interpolation.
-
-    Args:
-        volume: ``(B, C, S, S, S)`` reference frame; depth: ``(B, 1, H, W)``; angles ``(B, 2)``;
-        sphere: the cameras; grid: the memory grid.
-    Returns:
-        ``(B, C, H, W)``.
-    """
-    _check(volume, "volume", "(B, C, S, S, S)", 5, {})
-    B = volume.shape[0]
-    _check(depth, "depth", f"(B, 1, H, W) with B = {B}", 4, {0: B, 1: 1})
-    _angles_check(ref_angles, "ref_angles", B)
-    _angles_check(cur_angles, "cur_angles", B)
-    H, W = depth.shape[2:]
-    dtype, device = volume.dtype, volume.device
-    radius, extent = sphere.radius, grid.extent
-    f = focal_length(W, sphere.fov_deg)
-    u = (torch.arange(W, dtype=dtype, device=device) + 0.5 - W / 2.0) / f
-    v = (torch.arange(H, dtype=dtype, device=device) + 0.5 - H / 2.0) / f
-    vv, uu = torch.meshgrid(v, u, indexing="ij")
-    ray = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1)  # (H, W, 3), z = 1
-    d = depth[:, 0].to(dtype)
-    X = ray[None] * d[..., None]  # (B, H, W, 3)
-    X = X - torch.tensor([0.0, 0.0, radius], dtype=dtype, device=device)
-    R_rel = relative_rotation_torch(ref_angles, cur_angles).to(dtype)
-    p = torch.einsum("bji,bhwj->bhwi", R_rel, X)  # R_rel^T (X - t)
-    coords = (p / (extent / 2.0))[:, None]  # (B, 1, H, W, 3)
-    out = F.grid_sample(volume, coords, mode="bilinear", padding_mode="zeros", align_corners=False)[:, :, 0]
-    return out * (d > 0)[:, None].to(dtype)

@@ -71,26 +71,8 @@ class PartOccupancy:
         return out
 
 
-def grid_points_world(rotation: np.ndarray, grid_size: int, extent: float) -> np.ndarray:
-    """``(S^3, 3)`` world coordinates of the voxel centers of a grid with axes ``rotation`` (world->grid)."""
-    p = voxel_centers(grid_size, extent).reshape(-1, 3)
-    return p @ np.asarray(rotation)  # R^T p for row vectors
-
-
 def voxelize(scene, rotation: np.ndarray, grid_size: int, extent: float = 1.0,
              occupancy: PartOccupancy | None = None) -> np.ndarray:
     """``(S, S, S)`` uint8 instance labels, indexed ``[k, j, i]`` = (z, y, x) of the grid frame."""
     occ = occupancy or PartOccupancy(scene)
     return occ.labels_in_frames(rotation, grid_size, extent)[0]
-
-
-def voxelize_views(scene, sphere, grid_size: int, extent: float = 1.0, views=None) -> np.ndarray:
-    """``(V, S, S, S)`` instance labels in the memory frame of each view (default: all 54)."""
-    views = range(sphere.n_views) if views is None else views
-    return PartOccupancy(scene).labels_in_frames([sphere.rotation(v) for v in views], grid_size, extent)
-
-
-def category_grid(labels: np.ndarray, object_categories) -> np.ndarray:
-    """Map instance labels to category ids: ``object_categories[i-1]`` for label ``i``, -1 for empty."""
-    lut = np.concatenate([[-1], np.asarray(object_categories, dtype=np.int64)])
-    return lut[labels]

@@ -3,12 +3,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from garnet_lib.camera import ACTIONS, ViewSphere, intrinsics, project, relative_rotation_torch
+from garnet_lib.camera import ACTIONS, ViewSphere, intrinsics, relative_rotation_torch
 from garnet_lib.config import get_profile
 from garnet_lib.render import camera_rays, render_views
 from garnet_lib.scenes import Scene, SceneObject
 from garnet_lib.shapes import Part, Shape
-from garnet_lib.voxels import voxelize, voxelize_views
+from garnet_lib.testing import category_grid, grid_points_world, project, voxelize_views
+from garnet_lib.voxels import voxelize
 
 SPHERE = ViewSphere()
 
@@ -119,7 +120,6 @@ def test_voxel_occupancy_matches_analytic_inside_test():
     scene = one_part_scene(box)
     S = 32
     labels = voxelize_views(scene, SPHERE, S, 1.0, views=[0, 11, 40])
-    from garnet_lib.voxels import grid_points_world
 
     for k, v in enumerate([0, 11, 40]):
         p = grid_points_world(SPHERE.rotation(v), S, 1.0)
@@ -133,7 +133,6 @@ def test_voxel_occupancy_matches_analytic_inside_test():
 
 
 def test_two_objects_lower_id_wins_and_categories():
-    from garnet_lib.voxels import category_grid
 
     a = trimesh.creation.box(extents=[0.3, 0.3, 0.3])
     b = trimesh.creation.box(extents=[0.3, 0.3, 0.3])

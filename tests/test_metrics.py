@@ -13,8 +13,8 @@ from garnet_lib.carving import SpaceCarving, carve_sequence
 from garnet_lib.config import CATEGORIES, get_profile
 from garnet_lib.data import ViewSequenceDataset, collate
 from garnet_lib.evaluation import depth_quality, evaluate
-from garnet_lib.metrics import area_under_curve, iou, mean_per_view, per_category, per_view_iou, summary_rows
-from garnet_lib.reports import paper_table1, paper_tables_path, save_results_csv, table1_rows
+from garnet_lib.metrics import area_under_curve, iou, mean_per_view, per_category, per_view_iou
+from garnet_lib.reports import paper_table1, paper_tables_path, table1_rows
 
 # ---------------------------------------------------------------------------------------------
 # Analytic scenes: a sphere (optionally above a table plane), exact z-depth from camera.py
@@ -264,13 +264,6 @@ def test_evaluate_oracle_and_carving(cfg, tmp_path):
     np.testing.assert_allclose(carve["iou"], direct.numpy())
     pv = mean_per_view(carve)
     assert np.all(np.diff(pv) >= -1e-9)
-    rows = summary_rows(carve, "carving")
-    assert rows[0]["category"] == "all" and rows[0]["n"] == 6
-    assert rows[0]["auc"] == pytest.approx(pv.mean())
-    path = save_results_csv(carve, tmp_path / "res.csv")
-    with open(path) as f:
-        back = list(csv.DictReader(f))
-    assert len(back) == 6 and float(back[0]["iou_view_1"]) == pytest.approx(carve["iou"][0, 0], abs=1e-6)
 
 
 def test_depth_quality_against_hand_computed_errors():

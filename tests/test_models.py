@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from garnet_lib import camera
 from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.config import get_profile
-from garnet_lib.testing import synthetic_batch
+from garnet_lib.testing import project as reference_project, synthetic_batch
 from garnet_lib.utils import bf16_supported
 from garnet_lib.models import (
     LSM, MODEL_NAMES, ConvGRU3d, DepthNet, GRNN, LSTMBaseline, MaxPoolMemory, MeanPoolMemory, PolicyNet, UNet2d,
@@ -175,7 +175,7 @@ def test_lsm_projection_matches_camera_project():
         # hot pixel: the one containing the projection of a known world point (a voxel center)
         k, j, i = 5, 2, 6
         p = camera.voxel_centers(S, E)[k, j, i]
-        uv, z = camera.project(p[None], K, T_wc)
+        uv, z = reference_project(p[None], K, T_wc)
         u0, v0 = int(np.floor(uv[0, 0])), int(np.floor(uv[0, 1]))
         img = torch.zeros(1, 1, H, H)
         img[0, 0, v0, u0] = 1.0
@@ -185,7 +185,7 @@ def test_lsm_projection_matches_camera_project():
         w = (1 - abs(uv[0, 0] - (u0 + 0.5))) * (1 - abs(uv[0, 1] - (v0 + 0.5)))
         assert vol[0, 0, k, j, i].item() == pytest.approx(w, abs=1e-5)
         # and every voxel matches an independent computation from camera.project
-        uv_all, z_all = camera.project(centers, K, T_wc)
+        uv_all, z_all = reference_project(centers, K, T_wc)
         wu = np.clip(1 - np.abs(uv_all[:, 0] - (u0 + 0.5)), 0, None)
         wv = np.clip(1 - np.abs(uv_all[:, 1] - (v0 + 0.5)), 0, None)
         inside = (uv_all >= 0).all(1) & (uv_all <= H).all(1) & (z_all > 0)

@@ -15,6 +15,7 @@ from garnet_lib import policy as P
 from garnet_lib.camera import ACTIONS, ViewSphere
 from garnet_lib.checkpoints import CheckpointMismatchError
 from garnet_lib.config import get_profile
+from garnet_lib.testing import brute_force_final_iou
 from garnet_lib.data import ViewSequenceDataset
 from garnet_lib.models import build_model
 from garnet_lib.models.policy import PolicyNet
@@ -155,7 +156,7 @@ def test_prefix_sharing_search_equals_brute_force(env):
     assert len(tree.actions) == n_paths(1, 3) == 296  # every valid path of a middle-ring first view
     assert len({tuple(a) for a in tree.actions}) == len(tree.actions)
     assert tree.gru_steps <= 1 + 8 + 64 + 512
-    brute = P.brute_force_final_iou(env, tree)
+    brute = brute_force_final_iou(env, tree)
     assert np.ptp(brute) > 1e-4  # the paths really differ
     # fp32 convolutions over different batch sizes differ by ~1e-7, which can flip a voxel whose
     # probability sits at the threshold (here the median): allow a rare one-voxel difference only

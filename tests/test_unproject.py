@@ -13,6 +13,7 @@ import torch.nn.functional as F
 
 from garnet_lib.camera import Grid, ViewSphere, relative_rotation_torch, rotation_world_to_camera, voxel_centers
 from garnet_lib.testing import (
+    project_volume_to_image,
     SPHERE_CENTER,
     SPHERE_RADIUS,
     analytic_sphere_views,
@@ -22,7 +23,6 @@ from garnet_lib.testing import (
 from garnet_lib.unproject import (
     CHANNELS,
     noise_angles,
-    project_volume_to_image,
     rotate_to_reference,
     unproject_camera_frame,
     unproject_sequence,

@@ -50,7 +50,6 @@ import warnings
 
 import numpy as np
 import torch
-import torch.nn as nn
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
 

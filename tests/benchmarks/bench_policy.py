@@ -6,7 +6,7 @@ Prints, asserts nothing. Uses notebook 03's cached ``grnn`` of the profile (trai
 and the first test scene.
 
 - Oracle: :func:`garnet_lib.policy.search_tree` (one GRU step and one decode per tree node, nodes
-  batched) against :func:`garnet_lib.policy.brute_force_final_iou` (every trajectory run from
+  batched) against :func:`garnet_lib.testing.brute_force_final_iou` (every trajectory run from
   scratch by ``GRNN.forward``, 4 views each), measured side by side on the same scene and first
   views, one middle-ring and one bottom-ring first view; with their final IoUs compared.
 - Training: :func:`garnet_lib.policy.train_policy` for ``--episodes`` episodes (not saved):
@@ -21,6 +21,7 @@ import numpy as np
 
 from garnet_lib import policy as P
 from garnet_lib.config import get_profile
+from garnet_lib.testing import brute_force_final_iou
 
 
 def main(argv=None) -> None:
@@ -40,7 +41,7 @@ def main(argv=None) -> None:
         tree = P.search_tree(test, 0, first)
         t_tree = time.perf_counter() - t0
         t0 = time.perf_counter()
-        brute = P.brute_force_final_iou(test, tree)
+        brute = brute_force_final_iou(test, tree)
         t_brute = time.perf_counter() - t0
         ring = test.sphere.view_coords(first)[0]
         print(f"first view {first} (ring {ring}): {len(tree.actions)} paths | prefix sharing {t_tree:.2f} s "
