@@ -233,6 +233,18 @@ def focal_length(image_size: int, fov_deg: float) -> float:
     return (image_size / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
 
 
+def pixel_ray_directions(image_size: int, fov_deg: float) -> np.ndarray:
+    """``(H, W, 3)`` float64 camera-frame directions of the rays through the pixel centers of a
+    square ``image_size`` image: ``((u + 0.5 - W/2) / f, (v + 0.5 - H/2) / f, 1)`` for pixel
+    ``[v, u]``, ``f`` of :func:`focal_length`. Their ``z`` is 1, so a ray's parameter ``t`` at a hit
+    *is* the hit's z-depth. The one back-projection of pixels (the renderer's camera rays, the
+    amodal masks' rays)."""
+    f = focal_length(image_size, fov_deg)
+    c = np.arange(image_size) + 0.5 - image_size / 2.0
+    u, v = np.meshgrid(c / f, c / f, indexing="xy")
+    return np.stack([u, v, np.ones_like(u)], -1)
+
+
 def intrinsics(image_size: int, fov_deg: float) -> np.ndarray:
     """``(3, 3)`` pinhole intrinsics of a square image, principal point at the image center."""
     f = focal_length(image_size, fov_deg)

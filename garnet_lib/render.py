@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from .camera import ViewSphere
+from .camera import ViewSphere, pixel_ray_directions
 from .utils import import_open3d, to_o3d_mesh
 
 # Open3D is imported lazily (and quietly) by garnet_lib.utils; the short name keeps the code below.
@@ -70,10 +70,7 @@ def camera_rays(sphere: ViewSphere, views, image_size: int) -> np.ndarray:
 
     Directions have camera-frame ``z = 1``, so a ray's ``t_hit`` *is* the z-depth of its hit.
     """
-    K = sphere.intrinsics(image_size)
-    c = np.arange(image_size) + 0.5
-    u, v = np.meshgrid(c, c, indexing="xy")
-    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    d_cam = pixel_ray_directions(image_size, sphere.fov_deg)
     out = np.empty((len(views), image_size, image_size, 6), dtype=np.float32)
     for i, view in enumerate(views):
         R = sphere.rotation(view)

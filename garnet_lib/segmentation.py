@@ -38,7 +38,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .camera import Grid, ViewSphere, relative_rotation_torch
+from .camera import Grid, ViewSphere, pixel_ray_directions, relative_rotation_torch
 from .config import multi_class_index
 from .evalcache import memoize
 from .metrics import per_view_iou
@@ -471,13 +471,9 @@ def voxel_box_mesh(mask: np.ndarray, grid: Grid, radius: float, R_rel: np.ndarra
 
 
 def _pixel_rays(image_size: int, fov_deg: float) -> np.ndarray:
-    from .camera import focal_length
-
-    f = focal_length(image_size, fov_deg)
-    c = (np.arange(image_size) + 0.5 - image_size / 2.0) / f
-    u, v = np.meshgrid(c, c, indexing="xy")
+    """``(H, W, 6)`` float32 rays from the camera's origin through the pixel centers (camera frame)."""
     rays = np.zeros((image_size, image_size, 6), np.float32)
-    rays[..., 3], rays[..., 4], rays[..., 5] = u, v, 1.0
+    rays[..., 3:] = pixel_ray_directions(image_size, fov_deg)
     return rays
 
 

@@ -213,3 +213,17 @@ def test_boxed_in_walks_jump_to_the_nearest_unvisited_view():
     assert sorted(walk.tolist()) == list(range(SPHERE.n_views))  # every view once
     with pytest.raises(ValueError, match="1..54"):
         SPHERE.random_walk(np.random.default_rng(0), 55)
+
+
+@pytest.mark.parametrize("size", [16, 64])
+def test_pixel_rays_project_back_onto_their_pixel_centers(size):
+    """K d = (u + 0.5, v + 0.5, 1) for the ray d of pixel [v, u]: the back-projection inverts the
+    pinhole intrinsics, z = 1."""
+    from garnet_lib.camera import pixel_ray_directions
+
+    d = pixel_ray_directions(size, 30.0)
+    assert d.shape == (size, size, 3) and np.all(d[..., 2] == 1.0)
+    back = d @ intrinsics(size, 30.0).T
+    v, u = np.mgrid[:size, :size]
+    np.testing.assert_allclose(back[..., 0], u + 0.5, atol=1e-9)
+    np.testing.assert_allclose(back[..., 1], v + 0.5, atol=1e-9)
