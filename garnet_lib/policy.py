@@ -212,7 +212,8 @@ class ActiveEnv:
 
     def image(self, scene: int, view: int) -> torch.Tensor:
         """The RGB image ``(3, H, W)`` in [0, 1] of ``view`` of ``scene`` (what the policy sees), on the device."""
-        return torch.from_numpy(self.dataset.a["rgb"][int(scene), int(view)]).permute(2, 0, 1).float().div_(255.0) \
+        # a copy: the cached arrays are read-only, and torch warns on a tensor that views one
+        return torch.tensor(self.dataset.a["rgb"][int(scene), int(view)]).permute(2, 0, 1).float().div_(255.0) \
             .to(self.device)
 
     def advance(self, x: torch.Tensor, state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
