@@ -157,6 +157,14 @@ def recorded_trainings(figures: Path) -> list[dict]:
     return runs
 
 
+def recorded_iteration_s(figures: Path) -> float:
+    """Ours' recorded seconds per training iteration (``03_training.csv``, both environments)."""
+    ours = [r for r in recorded_trainings(figures) if r["model"] == "grnn" and r["seconds"]]
+    if not ours:
+        raise FileNotFoundError(f"no recorded training of ours in {figures / '03_training.csv'}")
+    return sum(r["seconds"] for r in ours) / sum(r["iterations"] for r in ours)
+
+
 def _seconds_in(details: str, pattern: str) -> float | None:
     m = re.search(pattern, details or "")
     return float(m.group(1)) if m else None
@@ -172,11 +180,7 @@ def estimate(profile, measured: Measured, figures=None) -> list[dict]:
         raise FileNotFoundError(f"no recorded {profile.name} run in {figures / 'run_costs.csv'}: run "
                                 f"`make reproduce PROFILE={profile.name}` once (an estimate rescales a recorded run)")
     runs = recorded_trainings(figures)
-    ours = [r for r in runs if r["model"] == "grnn" and r["seconds"]]
-    if not ours:
-        raise FileNotFoundError(f"no recorded training of ours in {figures / '03_training.csv'}")
-    recorded_it = sum(r["seconds"] for r in ours) / sum(r["iterations"] for r in ours)
-    ratio = measured.iteration_s["grnn"] / recorded_it
+    ratio = measured.iteration_s["grnn"] / recorded_iteration_s(figures)
     by_nb: dict = {}
     for r in rows:
         by_nb.setdefault(r["notebook"], {})[r["caches"]] = r
@@ -186,28 +190,30 @@ def estimate(profile, measured: Measured, figures=None) -> list[dict]:
         wall = {k: float(v["wall_s"]) for k, v in rec.items()}
         warm = wall.get("results", wall.get("cached", wall.get("none")))
         cached = wall.get("cached", warm)
-        cached_here = warm + (cached - warm) * ratio
+        # a notebook recorded from empty caches only: everything it did is rescaled as its empty run
+        cached_here = None if warm is None else warm + (cached - warm) * ratio
+        cached0, cached_here0 = cached or 0.0, cached_here or 0.0
         empty_here = None
         if "empty" in wall:
-            extra = wall["empty"] - cached
+            extra = wall["empty"] - cached0
             details = rec["empty"].get("details", "")
             if nb.startswith("01_"):  # data generation: every split of the profile, measured here
                 here = sum(measured.data[env][0] + measured.data[env][1] * int(getattr(profile.data, f"n_{s}")[env])
                            for env in ENVIRONMENTS for s in ("train", "test", "val"))
-                empty_here = cached_here + here
+                empty_here = cached_here0 + here
             elif nb.startswith("03_"):  # every recorded training, at this machine's seconds per iteration
                 trained_s = _seconds_in(details, r"trainings ran \((\d+(?:\.\d+)?) s\)") or \
                     sum(r["seconds"] or 0.0 for r in runs)
                 here = sum(r["iterations"] * measured.iteration_s[r["model"]] for r in runs)
-                empty_here = cached_here + here + max(extra - trained_s, 0.0) * ratio
+                empty_here = cached_here0 + here + max(extra - trained_s, 0.0) * ratio
             elif nb.startswith("07_") and ROOMS in measured.data:  # the rooms' data, then the rest
                 rc = room_config(profile.name)
                 data_here = sum(measured.data[ROOMS][0] + measured.data[ROOMS][1] * getattr(rc, f"n_{s}")
                                 for s in ("train", "test", "val"))
                 trained = sum(float(x) for x in re.findall(r"(\d+(?:\.\d+)?) s", details))
-                empty_here = cached_here + data_here + trained * ratio
+                empty_here = cached_here0 + data_here + trained * ratio
             else:
-                empty_here = cached_here + extra * ratio
+                empty_here = cached_here0 + extra * ratio
         out.append({"notebook": nb, "empty_s": empty_here, "cached_s": cached_here, "results_s": warm,
                     "recorded": {k: v for k, v in wall.items()},
                     "recorded_cpu": sorted({v.get("cpu") or "unrecorded" for v in rec.values()})})
@@ -230,11 +236,15 @@ def format_estimate(profile, measured: Measured, rows: list[dict], recorded_it: 
                      f"other work scaled by {measured.iteration_s['grnn'] / recorded_it:.2f}")
     lines.append(f"  {'notebook':<30}{'from empty':>11}{'ckpt cached':>12}{'all cached':>11}   recorded (min: "
                  "empty / cached / results) on")
-    tot = {"empty_s": 0.0, "cached_s": 0.0, "results_s": 0.0}
+    # a notebook without its own estimate of a kind (no such recorded run) counts with the next
+    # kind that has one: its cached run for the empty column, its empty run for the cached ones
+    order = {"empty_s": ("empty_s", "cached_s"), "cached_s": ("cached_s", "empty_s"),
+             "results_s": ("results_s", "cached_s", "empty_s")}
+    tot = {k: 0.0 for k in order}
     for r in rows:
         rec = r["recorded"]
-        for k in tot:
-            tot[k] += r[k] if r[k] is not None else r["cached_s"]
+        for k, keys in order.items():
+            tot[k] += next((r[x] for x in keys if r[x] is not None), 0.0)
         lines.append(f"  {r['notebook']:<30}{m(r['empty_s']):>11}{m(r['cached_s']):>12}{m(r['results_s']):>11}   "
                      f"{m(rec.get('empty'))} / {m(rec.get('cached', rec.get('none')))} / "
                      f"{m(rec.get('results', rec.get('none')))} on {', '.join(r['recorded_cpu'])}")
@@ -252,9 +262,7 @@ def main(argv=None) -> int:
     profile = get_profile(args.profile)
     measured = measure(profile, repeats=args.repeats)
     rows = estimate(profile, measured)
-    ours = [r for r in recorded_trainings(figures_dir()) if r["model"] == "grnn" and r["seconds"]]
-    rec_it = sum(r["seconds"] for r in ours) / sum(r["iterations"] for r in ours)
-    print(format_estimate(profile, measured, rows, rec_it))
+    print(format_estimate(profile, measured, rows, recorded_iteration_s(figures_dir())))
     return 0
 
 

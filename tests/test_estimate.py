@@ -33,6 +33,7 @@ def recorded(tmp_path):
         {"notebook": "04_segmentation_clustering", "profile": "cpu", "caches": "empty", "wall_s": 300, "details": ""},
         {"notebook": "04_segmentation_clustering", "profile": "cpu", "caches": "cached", "wall_s": 100, "details": ""},
         {"notebook": "04_segmentation_clustering", "profile": "smoke", "caches": "empty", "wall_s": 9, "details": ""},
+        {"notebook": "05_policy_learning", "profile": "cpu", "caches": "empty", "wall_s": 50, "details": ""},
     ]
     _write(tmp_path / "run_costs.csv", RUN_COST_COLUMNS, cost)
     _write(tmp_path / "03_training.csv", ["env", "model", "iterations", "seconds"],
@@ -48,7 +49,7 @@ def test_estimate_rescales_the_recorded_run_as_documented(recorded):
     measured = E.Measured({"grnn": 0.6, "lsm": 0.9}, data, 1.0, "AVX2")  # ours twice as slow as recorded
     rows = {r["notebook"]: r for r in E.estimate(CPU, measured, recorded)}
     assert set(rows) == {"01_data_rendering", "02_unprojection_walkthrough", "03_recurrent_training",
-                         "04_segmentation_clustering"}  # the smoke row is another profile's
+                         "04_segmentation_clustering", "05_policy_learning"}  # the smoke row is another profile's
     r = 0.6 / 0.3
     n_scenes = {env: sum(getattr(CPU.data, f"n_{s}")[env] for s in ("train", "test", "val")) for env in ENVIRONMENTS}
     assert rows["01_data_rendering"]["cached_s"] == pytest.approx(20)
@@ -61,6 +62,8 @@ def test_estimate_rescales_the_recorded_run_as_documented(recorded):
     # trainings at the measured s/it, the rest of (empty - cached) (600 - 500 s) scaled by r
     assert rows["03_recurrent_training"]["empty_s"] == pytest.approx(cached03 + 1500 * 0.6 + 100 * 0.9 + 100 * r)
     assert rows["04_segmentation_clustering"]["empty_s"] == pytest.approx(100 + 200 * r)
+    # recorded from empty caches only: all of it rescaled, nothing to say about a cached run
+    assert rows["05_policy_learning"]["empty_s"] == pytest.approx(50 * r) and rows["05_policy_learning"]["cached_s"] is None
     text = E.format_estimate(CPU, measured, list(rows.values()), 0.3)
     assert "AVX2" in text and "03_recurrent_training" in text and "total" in text
 
