@@ -240,8 +240,8 @@ def pixel_ray_directions(image_size: int, fov_deg: float) -> np.ndarray:
     *is* the hit's z-depth. The one back-projection of pixels (the renderer's camera rays, the
     amodal masks' rays)."""
     f = focal_length(image_size, fov_deg)
-    c = np.arange(image_size) + 0.5 - image_size / 2.0
-    u, v = np.meshgrid(c / f, c / f, indexing="xy")
+    c = (np.arange(image_size) + 0.5 - image_size / 2.0) / f
+    u, v = np.meshgrid(c, c, indexing="xy")
     return np.stack([u, v, np.ones_like(u)], -1)
 
 

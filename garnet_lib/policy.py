@@ -35,8 +35,8 @@ Exhaustive search (:func:`search_tree`)
     so on: at most ``1 + 8 + 64 + 512`` GRU steps and decodes without the mask. With it (3 rings),
     a middle-ring first view has 296 valid 4-view trajectories and 273 tree nodes that see a new view,
     a top or bottom one 206 and 195 (a revisit copies its parent and costs nothing). Running every
-    trajectory from scratch (:func:`garnet_lib.testing.brute_force_final_iou`) costs about 4 steps and 4 decodes per
-    trajectory instead. Every node is decoded (in batches), so the tree holds the IoU after every
+    trajectory from scratch (:func:`garnet_lib.testing.brute_force_final_iou`) costs about 4 steps
+    and 4 decodes per trajectory instead. Every node is decoded (in batches), so the tree holds the IoU after every
     prefix: greedy, oneway, random and both oracles are then look-ups in it.
 Checkpoints (:func:`train_policy`)
     ``cache_root()/checkpoints/<profile>-<env>-policy-<hash>/policy.pt``; the hash is of

@@ -210,7 +210,7 @@ def training_step(model_: nn.Module, net: nn.Module, batch: dict, optimizer, tcf
     occupancy loss (``tcfg.pos_weight``) plus :func:`auxiliary_losses`, backward, ``optimizer.step()``.
 
     ``model_``: the module called (``net`` itself, or its DDP wrapper); ``batch``: a collated batch
-    on ``device``. Returns the detached-able ``(loss, occupancy_loss, aux)`` tensors (a model
+    on ``device``. Returns ``(loss, occupancy_loss, aux)``, still attached to the graph (a model
     without ``occupancy_logits``, the depthnet trained alone, has an occupancy loss of 0). A
     non-finite loss raises ``FloatingPointError`` naming ``where``."""
     with autocast(device, tcfg.amp):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import io
 import os
@@ -90,9 +91,11 @@ ONEDNN_BF16_ISAS = frozenset({
 })
 
 
+@functools.lru_cache(maxsize=8)
 def cpu_bf16_flags(path: str = "/proc/cpuinfo") -> tuple[str, ...]:
     """The CPU's native bf16 instruction sets that ``path`` lists: a subset of ``("amx_bf16",
-    "avx512_bf16")``, empty where the file is missing (not Linux)."""
+    "avx512_bf16")``, empty where the file is missing (not Linux). Read once per path: the
+    precision choice asks at every training step."""
     try:
         with open(path) as f:
             flags = set(f.read().split())

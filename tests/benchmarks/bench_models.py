@@ -140,21 +140,9 @@ def use_reference(model):
 
 
 def time_alternately(fa, fb, repeats: int) -> tuple[Timing, Timing]:
-    """Median and spread of ``fa`` and ``fb`` timed in alternation (a, b, a, b, ...) after one
-    warm-up call of each: a drift in machine speed then affects both alike."""
-    fa(), fb()
-    ts = ([], [])
-    for _ in range(repeats):
-        for f, out in ((fa, ts[0]), (fb, ts[1])):
-            t0 = time.perf_counter()
-            f()
-            out.append(time.perf_counter() - t0)
-
-    def timing(v):
-        q1, q3 = np.percentile(v, [25, 75])
-        return Timing(float(np.median(v)), float((q3 - q1) / 2), float(min(v)), len(v))
-
-    return timing(ts[0]), timing(ts[1])
+    """:func:`time_interleaved` of two closures: ``fa`` and ``fb`` timed in alternation."""
+    t = time_interleaved({"a": fa, "b": fb}, repeats)
+    return t["a"], t["b"]
 
 
 @contextlib.contextmanager
