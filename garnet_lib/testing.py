@@ -346,3 +346,48 @@ def brute_force_final_iou(env: ActiveEnv, tree: SearchTree, batch_size: int = 16
                 logits = model(batch)["occupancy_logits"][:, -1]
             out[part] = env.score(logits, occ)
     return out
+
+
+class TinyReconstruction(torch.nn.Module):
+    """A reconstruction model that trains in milliseconds, for tests of the training loop and the run
+    store: a learned per-voxel prior ``(1, 1, S, S, S)`` mixed with each view's mean masked depth by a
+    3^3 convolution; occupancy logits ``(B, T, 1, S, S, S)`` in the first view's frame."""
+
+    output_frame = "reference"
+
+    def __init__(self, name=None, profile=None):
+        super().__init__()
+        S = profile.data.grid_size
+        self.S = S
+        self.prior = torch.nn.Parameter(torch.zeros(1, 1, S, S, S))
+        self.conv = torch.nn.Conv3d(2, 1, 3, padding=1)
+        self.calls = 0
+
+    def forward(self, batch):
+        self.calls += 1
+        B, T = batch["depth"].shape[:2]
+        S = self.S
+        stat = (batch["depth"] * batch["mask"]).mean(dim=(2, 3, 4)).reshape(B * T, 1, 1, 1, 1)
+        x = torch.cat([self.prior.expand(B * T, 1, S, S, S), stat.expand(B * T, 1, S, S, S)], 1)
+        return {"occupancy_logits": self.conv(x).reshape(B, T, 1, S, S, S)}
+
+
+def golden_main(doc: str, record, compare, setup=None) -> None:
+    """The command line of a golden test file: ``--record`` calls ``record()``, ``--compare`` calls
+    ``compare()``, anything else prints the help and exits 2. ``setup()`` runs first when given."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--record", action="store_true", help="recompute and write the references")
+    ap.add_argument("--compare", action="store_true", help="print this machine's differences from them")
+    args = ap.parse_args()
+    if setup is not None:
+        setup()
+    if args.record:
+        record()
+    elif args.compare:
+        compare()
+    else:
+        ap.print_help()
+        sys.exit(2)

@@ -22,9 +22,8 @@ When the generated data change on purpose, bump ``GENERATOR_VERSION`` (or
 """
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+
 from pathlib import Path
 
 import numpy as np
@@ -198,14 +197,6 @@ def compare() -> None:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--record", action="store_true", help="regenerate and write the reference arrays")
-    ap.add_argument("--compare", action="store_true", help="print this machine's differences from them")
-    args = ap.parse_args()
-    if args.record:
-        record()
-    elif args.compare:
-        compare()
-    else:
-        ap.print_help()
-        sys.exit(2)
+    from garnet_lib.testing import golden_main
+
+    golden_main(__doc__, record, compare)
