@@ -1,27 +1,50 @@
-"""Run identity and checkpoint files: what names a training run, where it lives, how it is read.
+"""The run store: what names a trained run, where its files live, how they are written, read and resumed.
 
-A training run is identified by :func:`run_config`: the profile (every field but
-``train.iterations``, so that more iterations continue the same run), the environment, the model
-name and version, the seed, the walks per scene and their rule (:data:`garnet_lib.camera.WALK_RULE`), the world size, the data (the cache folder's
-name, which carries :data:`garnet_lib.data.GENERATOR_VERSION`, or the digest of arrays passed in)
-and, for a run started from other checkpoints, their identities. Its hash names the folder
-(:func:`checkpoint_dir`, the one path function):
+Every trained thing of the workbook goes through this module: reconstruction models, depthnets and
+segmentation fine-tunes (:func:`garnet_lib.train.train_model`), the baselines' held-out records
+(:func:`garnet_lib.experiments.train_until_plateau`) and policies
+(:func:`garnet_lib.policy.train_policy`).
 
-``<cache_root()>/checkpoints/<profile>-<env>-<model>-<hash>/`` holding ``checkpoint.pt`` (model,
-optimizer, iteration, history, config, hash, RNG states, ``done``) and ``history.json``.
-
-Both files are written to a temporary name and renamed (:func:`save_checkpoint`), so an
-interrupted write never leaves a truncated checkpoint under the real name; an unreadable file is
-moved aside and never reused (:func:`load_checkpoint`); a stored config that differs from the
-request raises :class:`CheckpointMismatchError`. The loop that writes them is
-:mod:`garnet_lib.train`.
+Identity
+    A reconstruction run is identified by :func:`run_config`: the profile (every field but
+    ``train.iterations``: a run's length is not its identity, see below), the environment, the
+    model name and version, the seed, the walks per scene and their rule
+    (:data:`garnet_lib.camera.WALK_RULE`), the world size, the data (the cache folder's name, which
+    carries :data:`garnet_lib.data.GENERATOR_VERSION`, or the digest of arrays passed in) and, for a
+    run started from other checkpoints, their identities. A policy's identity is
+    :func:`garnet_lib.policy.policy_run_config` (``"kind": "policy"``). Its hash names the folder.
+Paths
+    :func:`checkpoint_dir` is the one place a run's folder is built,
+    ``<cache_root()>/checkpoints/<profile>-<env>-<model or kind>-<hash>/``, and :func:`run_file` the
+    one place a file in it is named: ``checkpoint.pt`` (:data:`CHECKPOINT_FILE`) and ``history.json``
+    of a reconstruction run, ``policy.pt`` (:data:`POLICY_FILE`) of a policy, ``plateau.json``
+    (:data:`PLATEAU_FILE`) of a held-out record.
+Writing
+    Every file is written to a temporary name and renamed (:func:`save_state`, :func:`save_json`),
+    so an interrupted write never leaves a truncated file under the real name.
+Reading
+    :func:`read_state` loads with ``torch.load(..., weights_only=True)`` only: a file that holds
+    more than tensors and plain data is refused (:class:`CheckpointMismatchError`, nothing of it
+    runs); an unreadable (truncated) one is moved aside with a warning and never reused; a stored
+    identity that differs from the request raises :class:`CheckpointMismatchError`
+    (:func:`check_identity`).
+Length and resume
+    A checkpoint stores how far the run got (``iteration``: iterations or updates), its **target**
+    length (``target``: what the run was asked to reach) and its chunking (``checkpoint_every``).
+    :func:`plan_run` decides what a request for a length does with what is stored: a finished run of
+    exactly that length is reused; an interrupted run of that target resumes from its last
+    checkpoint; anything else raises :class:`RunLengthError`: a finished shorter run is continued
+    only when the caller says so (``extend=True``), and a run is never cut to a shorter request nor
+    silently reused for it.
 """
 from __future__ import annotations
 
 import json
 import os
+import pickle
 import random
 import warnings
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -38,9 +61,23 @@ CHECKPOINT_FORMAT = 1
 DEFAULT_WALKS_PER_SCENE = 1000
 DATA_SEED = 0
 
+#: The files of a run folder (:func:`run_file`).
+CHECKPOINT_FILE = "checkpoint.pt"
+HISTORY_FILE = "history.json"
+POLICY_FILE = "policy.pt"
+PLATEAU_FILE = "plateau.json"
+#: The keys every stored training state has (:func:`read_state`).
+STATE_KEYS = frozenset({"model", "optimizer", "iteration", "history", "config", "hash", "done"})
+
 
 class CheckpointMismatchError(ValueError):
-    """A checkpoint was found whose stored config/hash differs from the requested run."""
+    """A stored run differs from the requested one (identity, length), or its file is not one the
+    store may load (it holds more than tensors and plain data)."""
+
+
+class RunLengthError(CheckpointMismatchError):
+    """A stored run of the requested identity has another length than the one asked for: a finished
+    run of another length, or an interrupted run of another target (:func:`plan_run`)."""
 
 
 def resolve_profile(profile, overrides: dict | None = None) -> Profile:
@@ -63,7 +100,9 @@ def _normalize(obj):
 def run_config(name: str, profile: Profile, env: str, seed: int = 0, walks_per_scene: int = DEFAULT_WALKS_PER_SCENE,
                world_size: int = 1, data_id: str | None = None, init_id: list | None = None,
                pose_noise: dict | None = None) -> dict:
-    """The dict that identifies a training run (hashed into the checkpoint folder name).
+    """The dict that identifies a training run (hashed into the checkpoint folder name). The run's
+    length (``train.iterations``) is not part of it: a checkpoint stores its target length, and
+    :func:`plan_run` decides what another length asks of it.
 
     ``init_id``: the identities of the checkpoints the run starts from (see ``init_from`` of
     :func:`train_model`); absent from the dict when the run starts from scratch.
@@ -72,7 +111,7 @@ def run_config(name: str, profile: Profile, env: str, seed: int = 0, walks_per_s
     identities (and hashes) of runs without it are those they always had.
     """
     prof = profile.to_dict()
-    prof["train"].pop("iterations", None)  # more iterations continue the same run
+    prof["train"].pop("iterations", None)  # the length is the checkpoint's target, not the identity
     cfg = {
         "format": CHECKPOINT_FORMAT,
         "profile": prof,
@@ -98,10 +137,25 @@ def run_hash(cfg: dict) -> str:
     return config_hash(cfg)
 
 
+def checkpoints_root() -> Path:
+    """``cache_root()/checkpoints``, the folder of every run folder."""
+    return cache_root() / "checkpoints"
+
+
 def checkpoint_dir(cfg: dict) -> Path:
-    """The folder of a run, ``cache_root()/checkpoints/<profile>-<env>-<model>-<hash>``, from its
-    :func:`run_config`: the one place a checkpoint path is built."""
-    return cache_root() / "checkpoints" / f"{cfg['profile']['name']}-{cfg['env']}-{cfg['model']}-{run_hash(cfg)}"
+    """The folder of a run, ``cache_root()/checkpoints/<profile>-<env>-<label>-<hash>``, from its
+    identity (:func:`run_config`, or a policy's ``policy_run_config``): the one place a checkpoint
+    path is built. ``label``: the identity's ``model``, else its ``kind`` (``policy``)."""
+    label = cfg["model"] if "model" in cfg else cfg["kind"]
+    return checkpoints_root() / f"{cfg['profile']['name']}-{cfg['env']}-{label}-{run_hash(cfg)}"
+
+
+def run_file(cfg: dict, name: str = CHECKPOINT_FILE) -> Path:
+    """The file ``name`` (:data:`CHECKPOINT_FILE`, :data:`HISTORY_FILE`, :data:`POLICY_FILE`,
+    :data:`PLATEAU_FILE`) of the run identified by ``cfg``, in its :func:`checkpoint_dir`."""
+    if name not in (CHECKPOINT_FILE, HISTORY_FILE, POLICY_FILE, PLATEAU_FILE):
+        raise ValueError(f"run_file: unknown file {name!r} of a run folder")
+    return checkpoint_dir(cfg) / name
 
 
 def find_runs(name: str, profile: Profile, env: str, seed: int = 0) -> list[tuple[dict, Path]]:
@@ -113,8 +167,8 @@ def find_runs(name: str, profile: Profile, env: str, seed: int = 0) -> list[tupl
     ``train`` section. This finds, e.g., notebook 03's tuned 1D-LSTM without repeating its tuning.
     """
     found = []
-    for folder in sorted((cache_root() / "checkpoints").glob(f"{profile.name}-{env}-{name}-*")):
-        path = folder / "checkpoint.pt"
+    for folder in sorted(checkpoints_root().glob(f"{profile.name}-{env}-{name}-*")):
+        path = folder / CHECKPOINT_FILE
         state = load_checkpoint(path) if path.exists() else None
         if state is None or not state.get("done"):
             continue
@@ -166,57 +220,156 @@ def unwrap(model: nn.Module) -> nn.Module:
 
 
 
+def save_state(path: Path, state: dict) -> None:
+    """``torch.save(state)`` to ``path`` atomically (a temporary file, then a rename)."""
+    with atomic_path(path, suffix=".tmp") as tmp:
+        torch.save(state, tmp)
+
+
+def save_json(path: Path, obj, indent: int | None = None) -> None:
+    """``obj`` as JSON text to ``path`` atomically (a temporary file, then a rename)."""
+    with atomic_path(path, suffix=".tmp") as tmp:
+        Path(tmp).write_text(json.dumps(obj, indent=indent))
+
+
 def save_checkpoint(path: Path, model: nn.Module, optimizer, iteration: int, history: dict, config: dict,
-                    h: str, done: bool) -> None:
-    """Write ``checkpoint.pt`` and ``history.json`` beside it, each atomically (temp file, rename)."""
+                    h: str, done: bool, target: int | None = None, checkpoint_every: int | None = None) -> None:
+    """Write ``checkpoint.pt`` and ``history.json`` beside it, each atomically (temp file, rename).
+
+    ``target``: the iterations the run was asked to reach (default ``iteration``);
+    ``checkpoint_every``: its chunking. Both are stored for :func:`plan_run`."""
     state = {
         "format": CHECKPOINT_FORMAT,
         "model": unwrap(model).state_dict(),
         "optimizer": optimizer.state_dict(),
         "iteration": int(iteration),
+        "target": int(iteration if target is None else target),
+        "checkpoint_every": None if checkpoint_every is None else int(checkpoint_every),
         "history": history,
         "config": config,
         "hash": h,
         "done": bool(done),
         "rng": rng_state(),
     }
-    with atomic_path(path, suffix=".tmp") as tmp:
-        torch.save(state, tmp)
-    with atomic_path(path.parent / "history.json", suffix=".tmp") as tmp:
-        tmp.write_text(json.dumps(history))
+    save_state(path, state)
+    save_json(path.parent / HISTORY_FILE, history)
 
 
-def load_checkpoint(path: Path, config: dict | None = None, h: str | None = None, rank: int = 0):
-    """The stored dict, ``None`` if absent or unreadable (moved aside with a warning).
+def read_state(path: Path, required=STATE_KEYS, rank: int = 0, what: str = "checkpoint") -> dict | None:
+    """The dict stored at ``path``, loaded with ``torch.load(..., weights_only=True)``; ``None`` if
+    absent or unreadable.
 
-    Raises :class:`CheckpointMismatchError` if its config/hash differs from ``config``/``h``.
+    A file that holds more than tensors and plain data (it would run code when unpickled) raises
+    :class:`CheckpointMismatchError` before any of it runs. An unreadable one (truncated, not a
+    torch file, or missing one of the ``required`` keys) is moved aside to ``<name>.corrupt`` (by
+    rank 0) with a ``RuntimeWarning``, and ``None`` is returned: the run trains from scratch.
     """
     path = Path(path)
     if not path.exists():
         return None
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-        missing = {"model", "optimizer", "iteration", "history", "config", "hash", "done"} - set(state)
+        if not isinstance(state, dict):
+            raise TypeError(f"holds a {type(state).__name__}, not a dict")
+        missing = set(required) - set(state)
         if missing:
             raise KeyError(f"missing keys {sorted(missing)}")
+    except pickle.UnpicklingError as e:
+        if zipfile.is_zipfile(path):  # a torch file whose pickle is not tensors and plain data
+            raise CheckpointMismatchError(
+                f"{what} {path} holds more than tensors and plain data; refusing to load it (loading it "
+                f"could run code). Delete it, pass retrain=True to overwrite it, or use another cache folder: "
+                f"{str(e).splitlines()[0][:200]}") from e
+        state = _unreadable(path, e, rank, what)
     except Exception as e:  # truncated / corrupted / not ours
-        bad = path.with_name(path.name + ".corrupt")
-        warnings.warn(f"checkpoint {path} is unreadable ({type(e).__name__}: {str(e)[:200]}); "
-                      f"training restarts from scratch (the file is moved to {bad.name})", RuntimeWarning,
-                      stacklevel=3)
-        if rank == 0:
-            try:
-                os.replace(path, bad)
-            except OSError:
-                pass
-        return None
-    if config is not None and (state["hash"] != h or _normalize(state["config"]) != _normalize(config)):
-        diff = _diff(state["config"], config)
+        state = _unreadable(path, e, rank, what)
+    return state
+
+
+def _unreadable(path: Path, e: Exception, rank: int, what: str) -> None:
+    bad = path.with_name(path.name + ".corrupt")
+    warnings.warn(f"{what} {path} is unreadable ({type(e).__name__}: {str(e)[:200]}); "
+                  f"training restarts from scratch (the file is moved to {bad.name})", RuntimeWarning,
+                  stacklevel=4)
+    if rank == 0:
+        try:
+            os.replace(path, bad)
+        except OSError:
+            pass
+    return None
+
+
+def check_identity(state: dict, path: Path, config: dict, h: str, what: str = "checkpoint") -> None:
+    """Raise :class:`CheckpointMismatchError` if the stored ``config``/``hash`` of ``state`` differ
+    from the request's, naming the differences."""
+    if state.get("hash") != h or _normalize(state.get("config")) != _normalize(config):
+        diff = _diff(state.get("config"), config)
         raise CheckpointMismatchError(
-            f"checkpoint {path} was written for a different run (stored hash {state['hash']}, requested {h}); "
+            f"{what} {path} was written for a different run (stored hash {state.get('hash')}, requested {h}); "
             f"differences (stored vs requested): {diff or 'none in the config, only the hash'}. "
             f"Refusing to reuse it: pass retrain=True to overwrite it, or use another cache folder.")
+
+
+def load_checkpoint(path: Path, config: dict | None = None, h: str | None = None, rank: int = 0,
+                    required=STATE_KEYS, what: str = "checkpoint"):
+    """The stored dict (:func:`read_state`), ``None`` if absent or unreadable (moved aside with a
+    warning).
+
+    Raises :class:`CheckpointMismatchError` if it holds more than tensors and plain data, or if
+    ``config`` is given and its stored config/hash differs from ``config``/``h``.
+    """
+    state = read_state(path, required, rank, what)
+    if state is not None and config is not None:
+        check_identity(state, Path(path), config, h, what)
     return state
+
+
+def stored_length(state: dict) -> tuple[int, int | None, bool]:
+    """``(iteration, target, done)`` of a stored state. A checkpoint written before targets were
+    stored has none: a finished one's target is its iteration count, an interrupted one's is
+    unknown (``None``)."""
+    it, done = int(state["iteration"]), bool(state["done"])
+    target = state.get("target")
+    if target is None and done:
+        target = it
+    return it, None if target is None else int(target), done
+
+
+def plan_run(state: dict | None, target: int, extend: bool = False, path=None, unit: str = "iterations",
+             extend_option: str | None = "extend=True") -> tuple[str, int]:
+    """What a request for a run of length ``target`` does with the stored ``state``.
+
+    Returns ``("new", 0)`` (nothing stored: train from scratch), ``("reuse", n)`` (a finished run of
+    exactly ``target``) or ``("resume", n)`` (continue from the ``n`` stored ``unit``): an
+    interrupted run of the same target, an interrupted run that recorded no target (written before
+    targets were stored; it resumes to the length asked), or, with ``extend=True``, any stored run
+    shorter than ``target``, finished or not (continuing it is the caller's explicit act).
+
+    Raises :class:`RunLengthError` otherwise: a stored run longer than ``target``, or as long but
+    unfinished, and, without ``extend``, a finished shorter run or an interrupted one of another
+    target. The message says what is stored, what was asked and the ways on (``extend_option``:
+    how the caller extends a run; ``None`` where it cannot).
+    """
+    if state is None:
+        return "new", 0
+    it, stored, done = stored_length(state)
+    target = int(target)
+    if done and it == target:
+        return "reuse", it
+    if it < target and (extend or stored is None or (not done and stored == target)):
+        return "resume", it
+    what = (f"a finished run of {it} {unit}" if done else
+            f"an interrupted run at {it} of {stored if stored is not None else 'an unrecorded number of'} {unit}")
+    ways = []
+    if it < target and extend_option:
+        ways.append(f"pass {extend_option} to continue it to {target}")
+    if not done and stored is not None and stored > it:
+        ways.append(f"ask for its own {stored} {unit} to resume it")
+    ways += [f"pass retrain=True to train {target} {unit} from scratch over it", "or use another cache folder "
+             "($GARNET_CACHE)"]
+    raise RunLengthError(
+        f"{path or 'the stored run'} holds {what}, and {target} {unit} were asked for; a stored run is never "
+        f"continued, cut or reused for another length silently: {'; '.join(ways)}.")
 
 
 def load_init(paths) -> tuple[dict, list[str]]:
@@ -230,7 +383,7 @@ def load_init(paths) -> tuple[dict, list[str]]:
     for p in paths:
         p = Path(p)
         if p.is_dir():
-            p = p / "checkpoint.pt"
+            p = p / CHECKPOINT_FILE
         state = load_checkpoint(p) if p.exists() else None
         if state is None or not state.get("done"):
             raise FileNotFoundError(f"init_from: {p} is not a finished checkpoint (train that run first)")

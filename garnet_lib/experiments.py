@@ -2,7 +2,7 @@
 
 Notebook 03 calls :func:`run_reconstruction` once per environment; it trains (or reuses the cached
 checkpoint of) every model, evaluates each on the same fixed test sequences, and returns results
-that :func:`garnet_lib.reports.table1_rows` turns into the paper's Table 1.
+that :func:`garnet_lib.tables.table1_rows` turns into the paper's Table 1.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import torch
 from .camera import Grid
 from .data import ViewSequenceDataset, collate, get_split
 from .evaluation import evaluate, evaluate_reference, reference_frame_probs, validation_loss, world_to_reference  # noqa: F401
-from .utils import atomic_path
+from .checkpoints import PLATEAU_FILE  # the held-out record's file name, named by the run store
 
 #: Test sequences: their own seed, so that every model sees the very same walks.
 TEST_WALK_SEED = 1000
@@ -41,7 +41,6 @@ def val_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = 2) -> V
 #: iterations; training stops at the first measurement that is not at least ``tolerance``
 #: (relative) below the best one before it, or at the cap ``max_iterations``.
 PLATEAU_RULE = {"chunk": 250, "tolerance": 0.01}
-PLATEAU_FILE = "plateau.json"
 
 #: How long each baseline of Table 1 may train under the rule, as fractions ``(numerator,
 #: denominator)`` of ours' fixed count (``profile.train.iterations``): ``cap``, the most iterations,
@@ -101,11 +100,12 @@ def plateau_stop(val_loss: dict, chunk: int, tolerance: float, max_iterations: i
 
 def plateau_path(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None) -> Path:
     """Where :func:`train_until_plateau` keeps this run's held-out record: ``plateau.json`` in the
-    run's checkpoint folder. ``overrides``: ``{train field: value}``, as given to it."""
-    from .checkpoints import checkpoint_dir, resolve_profile, run_config
+    run's checkpoint folder (:func:`garnet_lib.checkpoints.run_file`). ``overrides``: ``{train
+    field: value}``, as given to it."""
+    from .checkpoints import resolve_profile, run_config, run_file
 
     prof = resolve_profile(profile, {"train": dict(overrides)} if overrides else None)
-    return checkpoint_dir(run_config(name, prof, env, seed)) / PLATEAU_FILE
+    return run_file(run_config(name, prof, env, seed), PLATEAU_FILE)
 
 
 def plateau_record(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None) -> dict | None:
@@ -113,7 +113,8 @@ def plateau_record(name: str, profile, env: str, seed: int = 0, overrides: dict 
     checkpoint): ``{"val_loss": {iteration (int): loss}, "stopped_at": int | None, "reason": str,
     "rule": {...}}``; ``None`` when there is none or it cannot be read. ``overrides``: ``{train field:
     value}``, as given to :func:`train_until_plateau`. Other notebooks that reuse such a run (notebook
-    06's LSM) read where it stopped here, so they ask for the same iterations and never continue it."""
+    06's LSM) read where it stopped here and ask for exactly that length (the run store refuses any
+    other without ``extend=True``)."""
     path = plateau_path(name, profile, env, seed, overrides)
     if not path.exists():
         return None
@@ -131,15 +132,23 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
     """Train ``name`` until its held-out loss stops improving (:data:`PLATEAU_RULE`), at most
     ``max_iterations``.
 
-    The run is the ordinary cached run of :func:`garnet_lib.train.train_model` (iterations are not
-    part of its identity, so each chunk continues it exactly); after each chunk the loss on
-    ``val_set`` (:func:`val_dataset`) is written to ``plateau.json`` beside the checkpoint (temp file,
-    then rename), so a rerun reads where it stopped and an interrupted one resumes. The model
-    returned is the one at the stopping iteration (within ``tolerance`` of the best measured).
-    ``overrides``: ``{train field: value}``. Returns ``(model, history)``; ``history["meta"]
-    ["plateau"]`` holds ``val_loss`` ``{iteration: loss}``, ``stopped_at``, ``reason`` and the rule.
+    The run is the ordinary cached run of :func:`garnet_lib.train.train_model`, continued chunk by
+    chunk on purpose: each chunk asks for the next point of the rule's grid (:func:`plateau_grid`)
+    with ``extend=True``, which continues the stored shorter run exactly (the same bytes as one
+    straight run). After each chunk the loss on ``val_set`` (:func:`val_dataset`) is written to
+    ``plateau.json`` beside the checkpoint (atomically), with the rule (chunk, tolerance, cap), so a
+    rerun reads where it stopped and an interrupted one resumes. The model returned is the one at
+    the stopping iteration (within ``tolerance`` of the best measured).
+
+    A record or checkpoint written under another rule is continued while this rule's next point is
+    still ahead of the stored run; when the run is past a point this rule needs (another chunk, a
+    lower cap), the run store refuses to cut it: :class:`garnet_lib.checkpoints.RunLengthError`,
+    naming the rule, the record and the ways on (``retrain=True``, another ``$GARNET_CACHE``), and
+    nothing is written. ``overrides``: ``{train field: value}``. Returns ``(model, history)``;
+    ``history["meta"]["plateau"]`` holds ``val_loss`` ``{iteration: loss}``, ``stopped_at``,
+    ``reason`` and the rule.
     """
-    from .checkpoints import resolve_profile
+    from .checkpoints import RunLengthError, resolve_profile, save_json
     from .train import train_model
 
     chunk = int(chunk or PLATEAU_RULE["chunk"])
@@ -153,39 +162,28 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
     record_path = plateau_path(name, profile, env, seed, overrides)
     record = None if retrain else plateau_record(name, profile, env, seed, overrides)
     val_loss = dict(record["val_loss"]) if record else {}  # none, or unreadable: measured again
-    stop, reason = plateau_stop(val_loss, chunk, tolerance, max_iterations)
-    it = max(val_loss, default=0)  # the run has been trained (at least) this far
+    stop, _ = plateau_stop(val_loss, chunk, tolerance, max_iterations)
     first = True
     while True:
         target = stop or plateau_next(val_loss, chunk, max_iterations)
-        if stop is None and (target is None or target <= it):
-            raise ValueError(
-                f"{name}/{env}: its held-out record (measured at {sorted(val_loss)}) has no measurement at "
-                f"iteration {target}, which this rule (every {chunk} iterations, at most {max_iterations}) needs, "
-                f"and the run is past it, so it cannot be continued under this rule (another chunk or cap than "
-                f"the run that wrote {record_path.name} used). Pass retrain=True (a notebook's RETRAIN = True) or "
-                f"use another $GARNET_CACHE.")
-        model, history = train_model(name, profile, env=env, seed=seed, iterations=target,
-                                     retrain=retrain and first, progress=progress, overrides=over)
+        try:
+            model, history = train_model(name, profile, env=env, seed=seed, iterations=target, extend=True,
+                                         retrain=retrain and first, progress=progress, overrides=over)
+        except RunLengthError as e:
+            raise RunLengthError(
+                f"{name}/{env}: the held-out rule (every {chunk} iterations, at most {max_iterations}) needs the run "
+                f"at iteration {target}; its record {record_path.name} has measurements at {sorted(val_loss)}. "
+                f"{e}") from e
         first = False
-        done = len(history["iteration"]) and history["iteration"][-1]
-        if done != target:
-            why = (f" (a cached run trained further, under another rule than this one: every {chunk}, at most "
-                   f"{max_iterations})" if done > target else "")
-            raise RuntimeError(f"{name}/{env}: the checkpoint holds {done} iterations, not the {target} the held-out "
-                               f"rule asks for{why}; rerun with retrain=True, or delete {record_path.parent}")
         if target not in val_loss:
             val_loss[target] = validation_loss(model, val_set, prof.train.pos_weight, prof.train.batch_size)
         stop, reason = plateau_stop(val_loss, chunk, tolerance, max_iterations)
         record = {"val_loss": {str(k): v for k, v in sorted(val_loss.items())}, "stopped_at": stop, "reason": reason,
                   "rule": {"chunk": chunk, "tolerance": tolerance, "max_iterations": max_iterations}}
-        record_path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(record_path, suffix=".json") as tmp:
-            Path(tmp).write_text(json.dumps(record, indent=1))
+        save_json(record_path, record, indent=1)
         if stop is not None and stop == target:
             history.setdefault("meta", {})["plateau"] = record
             return model, history
-        it = target
 
 
 #: What the 3D part of ours + learnt depth starts from (``learnt_depth_init`` of :func:`run_reconstruction`).

@@ -6,17 +6,24 @@ the ground truth of the model's ``output_frame``) plus the model's auxiliary los
 
 Checkpoints
 -----------
-Run identity and checkpoint files are :mod:`garnet_lib.checkpoints` (the folder of a run is
-``<cache_root()>/checkpoints/<profile>-<env>-<model>-<hash>/``). The loop writes them every
-``checkpoint_every`` iterations and at the end, by rank 0 only.
+Run identity, paths and checkpoint files are the run store, :mod:`garnet_lib.checkpoints` (the
+folder of a run is ``<cache_root()>/checkpoints/<profile>-<env>-<model>-<hash>/``). The loop
+writes them every ``checkpoint_every`` iterations and at the end, by rank 0 only, each with the
+run's target length (``iterations``) and that chunking. What a request for ``iterations`` does with
+a stored run is :func:`garnet_lib.checkpoints.plan_run`'s rule:
 
-- A rerun with a finished checkpoint of at least the requested iterations reuses it (no data is
-  even loaded) unless ``retrain=True``.
-- A checkpoint with fewer iterations (interrupted, or a longer run asked for) is resumed: model,
-  optimizer, RNG states and the data stream continue where they stopped, so 4 + 4 iterations equal
-  8 uninterrupted ones (fp32).
-- A checkpoint whose stored config or hash differs from the request raises
-  :class:`CheckpointMismatchError` (never a silent reuse).
+- a finished checkpoint of exactly ``iterations`` is reused (no data is even loaded) unless
+  ``retrain=True``;
+- an interrupted checkpoint of the same target is resumed: model, optimizer, RNG states and the
+  data stream continue where they stopped, so a run stopped at 4 of 8 and resumed equals 8
+  uninterrupted iterations (fp32);
+- a finished shorter run is continued to ``iterations`` only with ``extend=True`` (then 4 + 4
+  iterations equal 8 uninterrupted ones too); any other length (a longer run, a shorter one
+  without ``extend``, an interrupted run of another target) raises :class:`RunLengthError`,
+  saying what is stored and what was asked, and leaves the checkpoint untouched;
+- a checkpoint whose stored config or hash differs from the request raises
+  :class:`CheckpointMismatchError` (never a silent reuse), as does one that holds more than
+  tensors and plain data (it is never unpickled);
 - ``init_from=[...]`` starts a run from the weights of finished checkpoints (e.g. ``grnn_learnt_depth``
   from a trained ``grnn`` and a pretrained ``depthnet``); their hashes and iterations are part of
   the run's identity, and an unfinished or unfitting source raises instead of training.
@@ -56,9 +63,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .checkpoints import (DATA_SEED, DEFAULT_WALKS_PER_SCENE, CheckpointMismatchError, apply_init,  # noqa: F401
-                          checkpoint_dir, data_id_of, load_checkpoint, load_init, parameter_digest,
-                          resolve_profile, run_config, run_hash, save_checkpoint, set_rng_state, unwrap)
+from .checkpoints import (CHECKPOINT_FILE, DATA_SEED, DEFAULT_WALKS_PER_SCENE, CheckpointMismatchError,  # noqa: F401
+                          RunLengthError, apply_init, checkpoint_dir, data_id_of, load_checkpoint, load_init,
+                          parameter_digest, plan_run, resolve_profile, run_config, run_hash, save_checkpoint,
+                          set_rng_state, unwrap)
 from .config import ALL_ENVIRONMENTS, Profile
 from .data import ViewSequenceDataset, collate, get_split
 from .models import MODEL_NAMES, PRETRAIN_NAMES, SEGMENTATION_NAMES, target_for
@@ -291,8 +299,8 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
                 overrides: dict | None = None, arrays: dict | None = None, model_fn: Callable | None = None,
                 walks_per_scene: int = DEFAULT_WALKS_PER_SCENE, checkpoint_every: int | None = None,
                 ckpt_dir: str | os.PathLike | None = None, callback: Callable | None = None,
-                init_from=None, pose_noise: dict | None = None):
-    """Train (or resume, or reuse) model ``name`` on ``env``'s training split.
+                init_from=None, pose_noise: dict | None = None, extend: bool = False):
+    """Train (or resume, or reuse, or extend) model ``name`` on ``env``'s training split.
 
     This is also the way to *get* a trained model: with a finished checkpoint of the same run
     (same arguments), it loads it and returns at once, without loading any data.
@@ -302,8 +310,12 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
             ``lstm``, ``lsm``, ``lsm_depth``, ``depthnet``) or any label when ``model_fn`` is given.
         profile: a :class:`Profile` or its name (``None``: ``$GARNET_PROFILE``, default ``cpu``).
         iterations: total optimizer steps, ``>= 0`` (default ``profile.train.iterations``; 0 with
-            ``init_from`` gives the initialized model, untrained).
+            ``init_from`` gives the initialized model, untrained): the run's target length. A stored
+            run of another length raises :class:`RunLengthError` (see ``extend``).
         retrain: ignore (and overwrite) any checkpoint.
+        extend: continue a stored shorter run (finished, or interrupted with another target) to
+            ``iterations``, the same bytes as a straight run of ``iterations``. Without it, such a
+            run raises :class:`RunLengthError`: lengthening a run is always the caller's explicit act.
         device: default :func:`default_device` (``cuda:LOCAL_RANK`` under torchrun on CUDA).
         overrides: config overrides ``{section: {field: value}}`` of the profile's ``data``,
             ``model`` and ``train`` sections, e.g. ``{"train": {"lr": 1e-4, "amp": "off"}}``.
@@ -311,7 +323,8 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
             Their digest enters the hash.
         model_fn: ``model_fn(name, profile) -> nn.Module`` instead of ``build_model``.
         walks_per_scene: seeded walks per scene in the training dataset (``>= 1``).
-        checkpoint_every: iterations between checkpoints (default ``max(50, 2 * log_every)``).
+        checkpoint_every: iterations between checkpoints (default ``max(50, 2 * log_every)``);
+            stored with the checkpoint, it never changes what is trained.
         ckpt_dir: the checkpoint folder (default :func:`garnet_lib.checkpoints.checkpoint_dir`).
         callback: ``callback(iteration, history)`` after each step (raise to stop).
         init_from: finished checkpoints (files or folders) whose weights initialize the model
@@ -326,9 +339,12 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
     Returns ``(model, history)``: the unwrapped model in eval mode, and a dict of per-iteration
     lists ``iteration``, ``loss`` (total), ``occupancy_loss``, ``aux`` ``{term: [...]}``,
     ``seconds``, ``items`` (the dataset indices of rank 0), plus ``meta``.
-    Raises ``ValueError`` (saying what is allowed) for a bad argument.
+    Raises ``ValueError`` (saying what is allowed) for a bad argument, :class:`RunLengthError` for a
+    stored run of another length, :class:`CheckpointMismatchError` for one of another identity.
     """
     check_train_args(name, env, seed, iterations, walks_per_scene, checkpoint_every, model_fn, init_from)
+    if not isinstance(extend, bool):
+        raise ValueError(f"extend must be True or False, got {extend!r}")
     pose_noise = normalize_pose_noise(pose_noise)
     prof = resolve_profile(profile, overrides)
     tcfg = prof.train
@@ -346,7 +362,7 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
     try:
         return _train(name, prof, env, seed, iterations, retrain, device, progress and rank == 0, arrays,
                       model_fn, walks_per_scene, checkpoint_every, ckpt_dir, callback, ws, rank, init_from,
-                      pose_noise)
+                      pose_noise, extend)
     finally:
         if created_group:
             import torch.distributed as dist
@@ -355,7 +371,7 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
 
 
 def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays, model_fn, walks_per_scene,
-           checkpoint_every, ckpt_dir, callback, ws, rank, init_from=None, pose_noise=None):
+           checkpoint_every, ckpt_dir, callback, ws, rank, init_from=None, pose_noise=None, extend=False):
     import torch.distributed as dist
 
     tcfg = prof.train
@@ -364,12 +380,13 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
     cfg = run_config(name, prof, env, seed, walks_per_scene, ws, data_id_of(arrays), init_id, pose_noise)
     h = run_hash(cfg)
     folder = Path(ckpt_dir) if ckpt_dir is not None else checkpoint_dir(cfg)
-    ckpt_path = folder / "checkpoint.pt"
+    ckpt_path = folder / CHECKPOINT_FILE
     checkpoint_every = int(checkpoint_every or max(50, 2 * tcfg.log_every))
 
     state = None if retrain else load_checkpoint(ckpt_path, cfg, h, rank)
     if distributed:
         dist.barrier()  # everyone has read the checkpoint before rank 0 may overwrite it
+    action, start = plan_run(state, iterations, extend, ckpt_path)  # raises before anything is written
 
     seed_everything(seed)
     if model_fn is None:
@@ -386,15 +403,10 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
     freeze_modules(net, tcfg.freeze)
     optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=tcfg.lr)
     history = _new_history()
-    start = 0
     if state is not None:
         net.load_state_dict(state["model"])
         history = state["history"]
-        start = int(state["iteration"])
-        if start >= iterations:
-            if start > iterations:
-                warnings.warn(f"checkpoint {ckpt_path} has {start} iterations, more than the {iterations} asked "
-                              f"for; reusing it (retrain=True trains exactly {iterations})", stacklevel=3)
+        if action == "reuse":
             history.setdefault("meta", {}).update(reused=True, checkpoint=str(ckpt_path))
             return net.eval(), history
         optimizer.load_state_dict(state["optimizer"])
@@ -402,6 +414,8 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
             set_rng_state(state["rng"])
     history["meta"] = {"name": name, "profile": prof.name, "env": env, "seed": int(seed), "hash": h,
                        "checkpoint": str(ckpt_path), "resumed_from": start, "target_iterations": iterations,
+                       "extended": bool(state is not None and (state["done"] or
+                                                               state.get("target") not in (None, iterations))),
                        "world_size": ws, "device": str(device), "reused": False,
                        "amp": tcfg.amp, "channels_last": bool(tcfg.channels_last), "init": init_id,
                        "pose_noise": pose_noise}
@@ -455,7 +469,8 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
             if it % max(1, tcfg.log_every) == 0 or it == iterations:
                 bar.set_postfix(loss=f"{np.mean(history['loss'][-tcfg.log_every:]):.4f}")
             if rank == 0 and (it % checkpoint_every == 0 or it == iterations):
-                save_checkpoint(ckpt_path, net, optimizer, it, history, cfg, h, done=it >= iterations)
+                save_checkpoint(ckpt_path, net, optimizer, it, history, cfg, h, done=it >= iterations,
+                                target=iterations, checkpoint_every=checkpoint_every)
             if callback is not None:
                 callback(it, history)
     finally:
@@ -522,6 +537,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--batch-size", type=_positive_int, default=None)
     ap.add_argument("--amp", choices=["auto", "off", "bf16"], default=None)
     ap.add_argument("--retrain", action="store_true")
+    ap.add_argument("--extend", action="store_true",
+                    help="continue a stored shorter run of the same identity to --iterations")
     ap.add_argument("--device", default=None, help="e.g. cpu, cuda, cuda:1 (default: cuda if available)")
     ap.add_argument("--walks-per-scene", type=_positive_int, default=DEFAULT_WALKS_PER_SCENE)
     ap.add_argument("--checkpoint-every", type=_positive_int, default=None)
@@ -549,7 +566,8 @@ def main(argv=None) -> int:
     ws, rank, _ = dist_env()
     try:
         net, hist = train_model(args.model, args.profile, args.env, seed=args.seed, iterations=args.iterations,
-                                retrain=args.retrain, device=args.device, progress=not args.no_progress,
+                                retrain=args.retrain, extend=args.extend, device=args.device,
+                                progress=not args.no_progress,
                                 walks_per_scene=args.walks_per_scene, checkpoint_every=args.checkpoint_every,
                                 overrides={"train": train_over} if train_over else None,
                                 pose_noise=None if args.pose_noise is None else

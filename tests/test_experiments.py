@@ -105,13 +105,14 @@ def test_plateau_next_is_the_first_unmeasured_point_of_the_grid():
 
 
 def test_train_until_plateau_continues_a_compatible_record_and_refuses_another(tmp_path, monkeypatch):
-    """A record written under another chunk or cap is continued when this rule's grid can still be
-    measured, and refused with a clear error when the run is past a point it needs (it used to loop
-    forever: the README's short run of notebook 03 after `make test`'s smoke runs hung so)."""
+    """A record written under another chunk or cap is continued (``extend=True``) when this rule's
+    grid can still be measured, and refused by the run store when the run is past a point it needs:
+    a stored run is never cut to a shorter request (:class:`RunLengthError`, nothing written)."""
     import itertools
     import json
 
     from garnet_lib import experiments
+    from garnet_lib.checkpoints import RunLengthError
     from garnet_lib.config import get_profile
     from garnet_lib.experiments import train_until_plateau, val_dataset
 
@@ -127,11 +128,13 @@ def test_train_until_plateau_continues_a_compatible_record_and_refuses_another(t
     _, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=4, chunk=2, **kw)
     assert len(hist["loss"]) == 4 and sorted(map(int, hist["meta"]["plateau"]["val_loss"])) == [1, 2, 4]
     path = next(tmp_path.glob("checkpoints/smoke-single-lstm-*/plateau.json"))
-    before = path.read_text()
+    before, ckpt = path.read_text(), (path.parent / "checkpoint.pt").read_bytes()
     # every 3: iteration 3 was never measured and the run is at 4; refused, nothing written
-    with pytest.raises(ValueError, match=r"no measurement at iteration 3(.|\n)*retrain=True"):
+    with pytest.raises(RunLengthError, match=r"every 3 iterations, at most 9\) needs the run at iteration 3; "
+                                             r"its record plateau.json has measurements at \[1, 2, 4\]"
+                                             r"(.|\n)*finished run of 4 iterations(.|\n)*retrain=True"):
         train_until_plateau("lstm", prof, "single", val, max_iterations=9, chunk=3, **kw)
-    assert path.read_text() == before
+    assert path.read_text() == before and (path.parent / "checkpoint.pt").read_bytes() == ckpt
     # retrain starts the run over under the new rule
     _, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=6, chunk=3, retrain=True, **kw)
     assert sorted(map(int, json.loads(path.read_text())["val_loss"])) == [3, 6] and len(hist["loss"]) == 6
@@ -139,12 +142,13 @@ def test_train_until_plateau_continues_a_compatible_record_and_refuses_another(t
 
 def test_a_run_stopped_by_the_rule_is_reused_at_its_stop_by_notebook_06(tmp_path, monkeypatch):
     """Notebook 06 reuses notebook 03's LSM. When the held-out rule stopped that run before its cap,
-    :func:`noise_study.train_models` must ask for the stop, not the cap: asking for the cap continued
-    the checkpoint in place (iterations are not part of a run's identity), and notebook 03's next
-    cached execution then found more iterations than its record and failed."""
+    :func:`noise_study.train_models` asks for the stop, not the cap; a request for another length
+    (here 4 of a run stopped at 3) is refused by the run store and leaves the checkpoint as it was, so
+    notebook 03's next cached execution finds its run as its record says."""
     from garnet_lib import experiments, noise_study, train
+    from garnet_lib.checkpoints import RunLengthError
     from garnet_lib.config import get_profile
-    from garnet_lib.experiments import plateau_record, train_until_plateau, val_dataset
+    from garnet_lib.experiments import plateau_path, plateau_record, train_until_plateau, val_dataset
 
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
     losses = iter([1.0, 0.5, 0.6])  # improves, then rises: the rule stops at the third measurement
@@ -174,9 +178,12 @@ def test_a_run_stopped_by_the_rule_is_reused_at_its_stop_by_notebook_06(tmp_path
     out = noise_study.train_models(prof, "single", iterations=1, progress=False,
                                    lsm={"overrides": {"pos_weight": 7.0}, "iterations": None, "cap": 2})
     assert asked["lsm"] == 2 and len(out["lsm"][1]["loss"]) == 2  # no record for this setting: its cap
-    noise_study.train_models(prof, "single", iterations=1, progress=False,
-                             lsm={"overrides": over, "iterations": 4, "cap": 5})
-    assert asked["lsm"] == 4  # given explicitly: as given
+    ckpt = plateau_path("lstm", prof, "single", overrides=over).parent / "checkpoint.pt"
+    before = ckpt.read_bytes()
+    with pytest.raises(RunLengthError, match="finished run of 3 iterations, and 4 iterations were asked for"):
+        noise_study.train_models(prof, "single", iterations=1, progress=False,
+                                 lsm={"overrides": over, "iterations": 4, "cap": 5})
+    assert asked["lsm"] == 4 and ckpt.read_bytes() == before  # given explicitly: as given, and refused
     noise_study.train_models(prof, "single", iterations=1, progress=False,
                              lsm={"overrides": {"pos_weight": 9.0}, "iterations": None})
     assert asked["lsm"] == experiments.baseline_budget(prof.train.iterations)[0]["lsm"]  # no cap given: notebook 03's
@@ -185,6 +192,7 @@ def test_a_run_stopped_by_the_rule_is_reused_at_its_stop_by_notebook_06(tmp_path
 def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
     import json
 
+    from garnet_lib.checkpoints import RunLengthError
     from garnet_lib.config import get_profile
     from garnet_lib.experiments import train_until_plateau, val_dataset
 
@@ -203,8 +211,8 @@ def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
 
     # a lower cap than the one the cached run was trained under: a clear error that names the folder
     n = rec["stopped_at"]  # 2 or 3: the rule needs a measurement before the one it stops at
-    with pytest.raises(RuntimeError, match=rf"holds {n} iterations, not the {n - 1} .*another rule.*at most {n - 1}"
-                                           r".*delete .*smoke-single-lstm-"), pytest.warns(UserWarning, match="more than"):
+    with pytest.raises(RunLengthError, match=rf"at most {n - 1}\) needs the run at iteration {n - 1}.*"
+                                             rf"smoke-single-lstm-.*finished run of {n} iterations"):
         train_until_plateau("lstm", prof, "single", val, max_iterations=n - 1, chunk=1, progress=False)
 
 

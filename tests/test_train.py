@@ -1,4 +1,6 @@
-"""The training loop: learning, determinism, checkpoint resume / reuse / mismatch / corruption, DDP."""
+"""The training loop: learning, determinism, checkpoint resume / extend / reuse / mismatch / corruption, DDP.
+
+The run store's length rules (a stored run of another length is refused) are tests/test_runstore.py."""
 from __future__ import annotations
 
 import json
@@ -10,40 +12,24 @@ import warnings
 import numpy as np
 import pytest
 import torch
-import torch.nn as nn
 
 from garnet_lib.config import get_profile
 from garnet_lib.utils import arrays_digest
-from garnet_lib.checkpoints import (CheckpointMismatchError, checkpoint_dir, parameter_digest, resolve_profile,
-                                    run_config)
+from garnet_lib.checkpoints import (CheckpointMismatchError, RunLengthError, checkpoint_dir, parameter_digest,
+                                    resolve_profile, run_config)
 from garnet_lib.train import ShardedStream, main, train_model
 from garnet_lib.viz import plot_history
-from garnet_lib.testing import synthetic_arrays as _synthetic_arrays
+from garnet_lib.testing import TinyReconstruction, synthetic_arrays as _synthetic_arrays
 
 PROFILE = get_profile("smoke")
 FP32 = {"amp": "off"}
 
 
-class Tiny(nn.Module):
-    """Stand-in model: a learned per-voxel prior mixed with a per-view image statistic by a 3^3 conv."""
-
-    output_frame = "reference"
+class Tiny(TinyReconstruction):
+    """:class:`garnet_lib.testing.TinyReconstruction` on the smoke profile."""
 
     def __init__(self, name=None, profile=PROFILE):
-        super().__init__()
-        S = profile.data.grid_size
-        self.S = S
-        self.prior = nn.Parameter(torch.zeros(1, 1, S, S, S))
-        self.conv = nn.Conv3d(2, 1, 3, padding=1)
-        self.calls = 0
-
-    def forward(self, batch):
-        self.calls += 1
-        B, T = batch["depth"].shape[:2]
-        S = self.S
-        stat = (batch["depth"] * batch["mask"]).mean(dim=(2, 3, 4)).reshape(B * T, 1, 1, 1, 1)
-        x = torch.cat([self.prior.expand(B * T, 1, S, S, S), stat.expand(B * T, 1, S, S, S)], 1)
-        return {"occupancy_logits": self.conv(x).reshape(B, T, 1, S, S, S)}
+        super().__init__(name, profile)
 
 
 class TinyAux(Tiny):
@@ -139,13 +125,14 @@ def test_same_seed_same_history(arrays):
 
 
 def test_resume_equals_uninterrupted(arrays, tmp_path, monkeypatch):
+    """A finished run of 4 extended (``extend=True``) to 8 equals 8 uninterrupted iterations."""
     m4, h4 = run(arrays, 4, checkpoint_every=2)
     assert len(h4["loss"]) == 4
-    m8, h8 = run(arrays, 8, checkpoint_every=2)
-    assert h8["meta"]["resumed_from"] == 4 and h8["iteration"] == list(range(1, 9))
+    m8, h8 = run(arrays, 8, checkpoint_every=2, extend=True)
+    assert h8["meta"]["resumed_from"] == 4 and h8["meta"]["extended"] and h8["iteration"] == list(range(1, 9))
     assert h8["loss"][:4] == h4["loss"]
     state = torch.load(h8["meta"]["checkpoint"], weights_only=True)
-    assert state["iteration"] == 8 and state["done"]
+    assert state["iteration"] == 8 and state["done"] and state["target"] == 8 and state["checkpoint_every"] == 2
 
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "other"))
     m8u, h8u = run(arrays, 8, checkpoint_every=100)
@@ -178,9 +165,9 @@ def test_rerun_reuses_finished_checkpoint(arrays):
     assert os.stat(path).st_mtime_ns == mtime
     assert h2["loss"] == h1["loss"]
     assert_same_params(params(m1), params(m2))
-    with pytest.warns(UserWarning, match="more than the 2 asked"):
-        _, h3 = run(arrays, 2)
-    assert h3["meta"]["reused"]
+    with pytest.raises(RunLengthError, match="finished run of 4 iterations, and 2 iterations were asked for"):
+        run(arrays, 2)  # a longer run is never reused for a shorter request
+    assert os.stat(path).st_mtime_ns == mtime
     _, h4 = run(arrays, 4, retrain=True)
     assert not h4["meta"]["reused"] and h4["loss"] == h1["loss"]
 
