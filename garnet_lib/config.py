@@ -249,6 +249,68 @@ def room_config(profile_name: str) -> RoomConfig:
     return ROOM_CONFIGS[profile_name]
 
 
+@dataclass(frozen=True)
+class NotebookBudget:
+    """How much of each study a notebook runs on a profile: counts and ratios that size a study but
+    name no cached data set or checkpoint.
+
+    Kept out of :class:`Profile` for the reason :class:`RoomConfig` is: a profile's fields enter
+    every run's identity. The training lengths derived here (:meth:`pretrain_depth`,
+    :meth:`tuning_iterations`, ...) do enter the identity of the runs they size, as any run's length.
+    Ratios are of ours' iterations (``profile.train.iterations``).
+    """
+
+    visibility_scenes: int = 24  # notebook 01: scenes per environment of the visibility study
+    data_workers: int = 2  # notebook 01: processes generating the data sets (1: in the kernel)
+    depthnet_pretrain: int = 16  # notebook 03: depthnet pretraining iterations, times ours'
+    tuning: tuple = (("lstm", 3, 2), ("lsm", 6, 1), ("lsm_depth", 6, 1))  # notebook 03: (model, d, least):
+    #                                                 each tuning run trains max(least, ours' // d) iterations
+    segmentation: tuple = (2, 3)  # notebook 04: the segmentation fine-tune trains ours' * 2 // 3 (at least 1)
+    noise: int = 3  # notebook 06: the noise fine-tune trains ours' // 3 (at least 1)
+    policy_episodes: int = 640  # notebook 05: training episodes per policy
+    policy_test_scenes: int = 12  # notebook 05: test scenes per environment
+    policy_first_views: int = 3  # notebook 05: first views per test scene
+    policy_val_scenes: int = 8  # notebook 05: val scenes per environment (the oneway direction)
+    policy_val_first_views: int = 2  # notebook 05: first views per val scene
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, int) and (isinstance(v, bool) or v < 1):
+                raise ValueError(f"budget.{f.name} must be an integer >= 1, got {v!r}")
+
+    def pretrain_depth(self, iterations: int) -> int:
+        """Depthnet pretraining iterations for ours' ``iterations``."""
+        return self.depthnet_pretrain * int(iterations)
+
+    def tuning_iterations(self, iterations: int) -> dict:
+        """``{model: iterations}`` of the baselines' tuning runs for ours' ``iterations``."""
+        return {m: max(least, int(iterations) // d) for m, d, least in self.tuning}
+
+    def segmentation_iterations(self, iterations: int) -> int:
+        """The segmentation fine-tune's iterations for ours' ``iterations``."""
+        num, den = self.segmentation
+        return max(1, num * int(iterations) // den)
+
+    def noise_iterations(self, iterations: int) -> int:
+        """The noise fine-tune's iterations for ours' ``iterations``."""
+        return max(1, int(iterations) // self.noise)
+
+
+BUDGETS = {"smoke": NotebookBudget(visibility_scenes=3, data_workers=1, policy_episodes=16, policy_test_scenes=2,
+                                   policy_first_views=2, policy_val_scenes=2, policy_val_first_views=1),
+           "cpu": NotebookBudget(),
+           "paper": NotebookBudget(policy_episodes=40000, policy_test_scenes=100, policy_first_views=5,
+                                   policy_val_scenes=40, policy_val_first_views=3)}
+
+
+def budget(profile_name: str) -> NotebookBudget:
+    """The :class:`NotebookBudget` of a profile (by name)."""
+    if profile_name not in BUDGETS:
+        raise ValueError(f"unknown profile {profile_name!r}; allowed profiles: {', '.join(PROFILES)}")
+    return BUDGETS[profile_name]
+
+
 def get_profile(name: str | None = None) -> Profile:
     """Return a profile by name; ``None`` reads ``GARNET_PROFILE`` (default ``cpu``)."""
     if name is None:

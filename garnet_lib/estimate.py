@@ -39,7 +39,8 @@ import torch
 from .config import ENVIRONMENTS, ROOMS, get_profile, room_config
 from .data import SplitCache, ViewSequenceDataset, collate
 from .models import build_model
-from .reports import METHOD_LABELS, host_cpu_ticks, host_speed_tflops, read_run_costs, steal_percent
+from .runcost import host_cpu_ticks, host_speed_tflops, read_run_costs, steal_percent
+from .tables import METHOD_LABELS
 from .train import to_channels_last, training_step
 from .utils import bf16_supported, cpu_kind, figures_dir, seed_everything
 

@@ -226,6 +226,17 @@ def depth_quality(depthnet, dataset, batch_size: int = 8, max_items: int | None 
 LEARNT_INPUT_VARIANTS = ("predicted", "true mask", "true depth", "true both")
 
 
+def first_view_depth(depthnet, batch: dict) -> dict:
+    """The depthnet on the first view of each sequence of ``batch`` (CPU, no gradients, fp32):
+    ``{"rgb": (B, H, W, 3) float, "depth": (B, H, W) depth in world units (1 / the predicted inverse
+    depth), "mask": (B, H, W) foreground probability}``."""
+    with torch.no_grad():
+        rgb = batch["rgb"][:, 0].float()
+        pred = depthnet(rgb)
+    return {"rgb": rgb.permute(0, 2, 3, 1).numpy(), "depth": (1.0 / pred["inv_depth"][:, 0]).numpy(),
+            "mask": torch.sigmoid(pred["mask_logits"][:, 0]).numpy()}
+
+
 @contextmanager
 def true_inputs(model, depth: bool, mask: bool):
     """Within the block, ``model`` (a GRNN with a depthnet, ``grnn_learnt_depth``) unprojects the

@@ -16,7 +16,7 @@ Conventions
   do not count as independent evidence.
 
 Evaluation over data sets is :mod:`garnet_lib.evaluation`; tables and files are
-:mod:`garnet_lib.reports`.
+:mod:`garnet_lib.tables`.
 """
 from __future__ import annotations
 

@@ -21,8 +21,8 @@ with (independent) noise. Here:
 Functions: :func:`train_models` (the clean model of notebook 03, the noise-trained model fine-tuned
 from it, and notebook 03's LSM), :func:`category_subset`, :func:`noise_sweep` (every model under
 every sigma and kind), :func:`table5_results`, :func:`table5_claims`, :func:`degradation_rows`,
-:func:`reconstructions_under_noise`. Tables are :mod:`garnet_lib.reports` (``# Table 5``), figures
-:mod:`garnet_lib.viz` (``# Notebook 06``).
+:func:`reconstructions_under_noise`, and the tables: :func:`table5_rows`, :func:`table5_claims`,
+:func:`noise_curve_table`. Figures are :mod:`garnet_lib.viz`'s (``# Notebook 06``).
 """
 from __future__ import annotations
 
@@ -36,9 +36,12 @@ from .camera import Grid
 from .config import CATEGORIES
 from .data import collate
 from .evaluation import evaluate_reference, reference_frame_probs
-from .metrics import bootstrap_ci, verdict
+from .claims import Series, claims_table
+from .metrics import bootstrap_ci
 from .progress import progress_bar
+from .tables import BOOTSTRAP_NOTE, load_paper_tables, markdown_table, with_intervals, write_table
 from .unproject import NOISE_MODES, check_noise, noise_angles
+from .utils import atomic_path
 
 #: Seed of the fixed test noise (one stream per test item).
 TEST_NOISE_SEED = 6000
@@ -224,51 +227,33 @@ def _paired(a: dict, b: dict, view: int) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(a["iou"])[:, view] - np.asarray(b["iou"])[:, view], np.asarray(a["scene"])
 
 
-def table5_claims(table5: dict, paper: dict | None = None) -> list[dict]:
-    """The paper's two claims about Table 5, checked on ours after the last view.
-
-    ``table5``: :func:`table5_results` (keys ``grnn`` and ``grnn_noise``); ``paper``: ``{column:
-    {row label: IoU}}`` of the paper (:func:`garnet_lib.reports.paper_table5`), for its differences.
-    Each comparison is a paired IoU difference over the same sequences with its 95% bootstrap
-    interval over test scenes (:func:`garnet_lib.metrics.bootstrap_ci`): *holds* when the interval
-    is above 0, *reversed* below, *not resolved* otherwise.
-
-    1. "noise degrades IoU gracefully" (trained without noise): *degrades*: exact minus noisy > 0;
-       *gracefully*: with noisy poses the later views still add: IoU after the last noisy view minus
-       IoU after the first view (which no noise touches) > 0. ``retained``: noisy / exact mean IoU.
-    2. "training with noise makes it more resistant": trained with minus trained without, under
-       each noise > 0; ``recovered``: that gain over the loss the noise caused the clean model.
-    Returns rows ``{claim, test, comparison, here, lo, hi, paper, verdict, retained|recovered}``.
-    """
+def table5_claims(table5: dict, out_dir=None, paper_csv=None) -> str:
+    """Table 5's claims (:data:`garnet_lib.claims.CLAIMS`, table ``table5``) on ours after the last
+    view: ``table5`` :func:`table5_results` (keys ``grnn`` and ``grnn_noise``). Each comparison is a
+    paired IoU difference over the same sequences (:func:`garnet_lib.claims.decide`). Notes: the
+    share of the exact-egomotion IoU a noisy test retains (trained without noise), and the share of
+    that loss training with noise recovers. Returns the Markdown (files if ``out_dir``)."""
     if "grnn" not in table5 or "grnn_noise" not in table5:
         raise ValueError("table5_claims needs results of 'grnn' and 'grnn_noise'")
-    clean, noisy = table5["grnn"], table5["grnn_noise"]
-    gt = TABLE5_CONDITIONS[0][0]
-    last = np.asarray(clean[gt]["iou"]).shape[1] - 1
-    pp = paper or {}
-    pc, pn = pp.get(PAPER_COLUMNS["grnn"], {}), pp.get(PAPER_COLUMNS["grnn_noise"], {})
-    rows = []
+    conditions = [c for c, _ in TABLE5_CONDITIONS]
+    series = {c: {k: Series.of(table5[k][c]) for k in table5 if c in table5[k]} for c in conditions}
+    paper = paper_table5(paper_csv)
+    last = series[conditions[0]]["grnn"].values.shape[1]
+    p = {c: {k: {last: paper[col][c]} for k, col in PAPER_COLUMNS.items() if c in paper.get(col, {})}
+         for c in conditions}
+    mean = {c: {k: float(s.values[:, -1].mean()) for k, s in by.items()} for c, by in series.items()}
+    exact = mean[conditions[0]]["grnn"]
 
-    def row(claim, test, comparison, diff, scene, paper_diff, **extra):
-        ci = bootstrap_ci(diff, scene)
-        rows.append({"claim": claim, "test": test, "comparison": comparison, "here": ci["mean"], "lo": ci["lo"],
-                     "hi": ci["hi"], "paper": paper_diff, "verdict": verdict(ci["lo"], ci["hi"]), **extra})
+    def note(claim, c):
+        if claim.key == "noise_degrades":
+            return f"retains {mean[c.setting]['grnn'] / exact:.0%} of the exact-egomotion IoU" if exact else ""
+        if claim.key == "noise_training":
+            loss = exact - mean[c.setting]["grnn"]
+            gain = mean[c.setting]["grnn_noise"] - mean[c.setting]["grnn"]
+            return f"recovers {gain / loss:.0%} of the loss" if loss > 0 else ""
+        return ""
 
-    for label, mode in TABLE5_CONDITIONS[1:]:
-        d, sc = _paired(clean[gt], clean[label], last)
-        mean_gt, mean_noisy = float(np.mean(clean[gt]["iou"][:, last])), float(np.mean(clean[label]["iou"][:, last]))
-        row("noise degrades IoU (trained without noise)", label, "exact − noisy egomotion", d, sc,
-            pc.get(gt, math.nan) - pc.get(label, math.nan), retained=mean_noisy / mean_gt if mean_gt else math.nan)
-        iou = np.asarray(clean[label]["iou"])
-        row("... gracefully: the noisy later views still add (trained without noise)", label,
-            f"view {last + 1} − view 1", iou[:, last] - iou[:, 0], np.asarray(clean[label]["scene"]), math.nan)
-    for label, mode in TABLE5_CONDITIONS[1:]:
-        d, sc = _paired(noisy[label], clean[label], last)
-        loss = float(np.mean(clean[gt]["iou"][:, last]) - np.mean(clean[label]["iou"][:, last]))
-        row("training with noise makes it more resistant", label, "trained with − without noise", d, sc,
-            pn.get(label, math.nan) - pc.get(label, math.nan),
-            recovered=float(np.mean(d)) / loss if loss > 0 else math.nan)
-    return rows
+    return claims_table("table5", series, out_dir, NOISE_MODEL_LABELS, p, note, digits=3)
 
 
 def degradation_rows(sweep: dict, view: int | None = None, reference: str | None = "grnn") -> list[dict]:
@@ -333,7 +318,7 @@ def reconstructions_under_noise(model, dataset, item: int, sigmas, modes=NOISE_M
 
 
 def paper_curve_points(paper: dict, sigma: float = TABLE5_SIGMA) -> dict:
-    """The paper's Table 5 (``{column: {row label: IoU}}``, :func:`garnet_lib.reports.paper_table5`)
+    """The paper's Table 5 (``{column: {row label: IoU}}``, :func:`paper_table5`)
     as points of the sigma curves: ``{model key: {mode: [(0, exact IoU), (sigma, noisy IoU)]}}``."""
     out = {}
     for key, column in PAPER_COLUMNS.items():
@@ -342,3 +327,105 @@ def paper_curve_points(paper: dict, sigma: float = TABLE5_SIGMA) -> dict:
         out[key] = {mode: [(0.0, gt), (float(sigma), col[label])] for label, mode in TABLE5_CONDITIONS[1:]
                     if gt is not None and label in col}
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables
+# ---------------------------------------------------------------------------------------------
+
+#: Model keys of notebook 06 -> row / column labels.
+NOISE_MODEL_LABELS = {"grnn": "trained without noise", "grnn_noise": "trained with noise", "lsm": "LSM"}
+
+
+def paper_table5(path=None) -> dict:
+    """``{column: {row: IoU}}`` of the paper's Table 5 (``T5_egomotion_noise``, chair): columns
+    ``trained without noise`` / ``trained with noise``, rows ``groundtruth egomotion``,
+    ``independent egomotion noise``, ``accumulating egomotion noise``."""
+    out: dict = {}
+    for r in load_paper_tables(path):
+        if r["table"] == "T5_egomotion_noise":
+            column, row = (s.strip() for s in r["method"].split("/", 1))
+            out.setdefault(column, {})[row] = r["value"]
+    return out
+
+
+def table5_rows(table5: dict, out_dir=None, name: str = "table5", paper_csv=None) -> list[dict]:
+    """The paper's Table 5 with our numbers beside the paper's.
+
+    ``table5``: ``{model key: {row label: evaluate-results}}``
+    (:func:`garnet_lib.noise_study.table5_results`; keys of :data:`NOISE_MODEL_LABELS`). One row per
+    test condition, in the paper's order; columns per model: ours after the last view (``<key>``,
+    with the 95% interval over test scenes ``<key>_lo``/``<key>_hi``, :func:`bootstrap_ci`), the
+    mean over views (``<key>_auc``), and the paper's number (``<key>_paper``, NaN where the paper
+    has none). Writes ``<name>.csv`` (full precision) and ``<name>.md`` if ``out_dir``.
+    """
+    paper = paper_table5(paper_csv)
+    keys = list(table5)
+    conditions = list(dict.fromkeys(c for k in keys for c in table5[k]))
+    rows, n = [], None
+    for cond in conditions:
+        row = {"test": cond}
+        for k in keys:
+            res = table5[k].get(cond)
+            if res is None:
+                continue
+            iou = np.asarray(res["iou"], dtype=np.float64)
+            n = len(iou)
+            ci = bootstrap_ci(iou[:, -1], res["scene"])
+            row.update({k: ci["mean"], f"{k}_lo": ci["lo"], f"{k}_hi": ci["hi"], f"{k}_auc": float(iou.mean()),
+                        f"{k}_paper": paper.get(NOISE_MODEL_LABELS.get(k, k), {}).get(cond, math.nan)})
+        rows.append(row)
+    if out_dir is not None:
+        write_table5(rows, keys, out_dir, name, n)
+    return rows
+
+
+def table5_markdown(rows: list[dict], keys, n_sequences: int | None = None) -> str:
+    """Table-5 rows (:func:`table5_rows`) as Markdown: per model, ours ``0.62 [0.60, 0.65]`` after
+    the last view, then the paper's number where it has one."""
+    cols, heads = ["test"], ["test egomotion"]
+    for k in keys:
+        cols.append(k)
+        heads.append(f"{NOISE_MODEL_LABELS.get(k, k)}: ours")
+        if any(not math.isnan(r.get(f"{k}_paper", math.nan)) for r in rows):
+            cols.append(f"{k}_paper")
+            heads.append(f"{NOISE_MODEL_LABELS.get(k, k)}: paper")
+    shown = [with_intervals(r, keys) for r in rows]
+    note = ("IoU after the last view, chair test sequences" + (f" ({n_sequences})" if n_sequences else "")
+            + f"; in brackets, 95% bootstrap intervals over test scenes ({BOOTSTRAP_NOTE}). The noise is "
+            "normal, zero mean, on elevation and azimuth, zero at the first view.")
+    return markdown_table(shown, cols, heads) + "\n" + note + "\n"
+
+
+def write_table5(rows: list[dict], keys, out_dir, name: str = "table5", n_sequences: int | None = None):
+    """``<name>.csv`` (every column of :func:`table5_rows`) and ``<name>.md`` (:func:`table5_markdown`)."""
+    cols = ["test"] + [f"{k}{s}" for k in keys for s in ("", "_lo", "_hi", "_auc", "_paper")]
+    csv_path, md_path = write_table(rows, cols, out_dir, name)
+    with atomic_path(md_path, suffix=".md") as tmp:
+        tmp.write_text(table5_markdown(rows, keys, n_sequences))
+    return csv_path, md_path
+
+
+def noise_curve_table(rows: list[dict], out_dir=None, name: str = "06_sigma_curves") -> str:
+    """:func:`garnet_lib.noise_study.degradation_rows` as Markdown (and files if ``out_dir``): IoU
+    with its interval, the paired drop from sigma 0, the fraction retained and, for models other
+    than the reference, how much more they drop than it (> 0: they degrade more)."""
+    shown = []
+    for r in rows:
+        d = {"model": NOISE_MODEL_LABELS.get(r["model"], r["model"]), "mode": r["mode"], "sigma": r["sigma"],
+             "iou": f"{r['iou']:.3f} [{r['iou_lo']:.3f}, {r['iou_hi']:.3f}]",
+             "drop": f"{r['drop']:+.3f} [{r['drop_lo']:+.3f}, {r['drop_hi']:+.3f}]",
+             "retained": "-" if math.isnan(r["retained"]) else f"{r['retained']:.0%}",
+             "vs": (f"{r['vs_reference']:+.3f} [{r['vs_reference_lo']:+.3f}, {r['vs_reference_hi']:+.3f}]"
+                    if "vs_reference" in r else "-")}
+        shown.append(d)
+    cols = ["model", "mode", "sigma", "iou", "drop", "retained", "vs"]
+    heads = ["model", "noise", "sigma (deg)", "IoU, last view [95%]", "drop from sigma 0 [95%]", "retained",
+             "drop minus ours' (trained without noise) [95%]"]
+    if out_dir is not None:
+        full = ["model", "mode", "sigma", "view", "iou", "iou_lo", "iou_hi", "drop", "drop_lo", "drop_hi", "retained",
+                "vs_reference", "vs_reference_lo", "vs_reference_hi"]
+        _, md = write_table(rows, full, out_dir, name)
+        with atomic_path(md, suffix=".md") as tmp:
+            tmp.write_text(markdown_table(shown, cols, heads, digits={"sigma": 1}))
+    return markdown_table(shown, cols, heads, digits={"sigma": 1})

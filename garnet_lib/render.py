@@ -187,3 +187,24 @@ def surface_visibility(scene, sphere: ViewSphere, n_points: int = 2000, seed: in
             if which is rs:
                 per_point.append(seen)
     return {"visible": vis, "visible_alone": alone, "points_visible": per_point}
+
+
+def shape_gallery(categories, n_per: int, seed: int, image_size: int = 96,
+                  view: tuple = (30.0, 35.0)) -> tuple[list, list]:
+    """Render ``n_per`` random shapes of each category alone (no table) from one view ``(elevation,
+    azimuth)`` in degrees: ``(images, titles)``, the ``(image_size, image_size, 3)`` uint8 images
+    category by category, and each category's name on its first image."""
+    from .scenes import Scene, SceneObject
+    from .shapes import make_shape
+
+    sphere = ViewSphere(elevations=(view[0],), azimuth_step=view[1] if 360 % view[1] == 0 else 30.0,
+                        radius=2.2, fov_deg=30.0)
+    imgs, titles = [], []
+    for ci, cat in enumerate(categories):
+        rng = np.random.default_rng([seed, ci])
+        for k in range(n_per):
+            shape = make_shape(cat, rng)
+            out = render_views(Scene("single", [SceneObject(shape, cat, 1)]), sphere, image_size, views=[1])
+            imgs.append(out["rgb"][0])
+            titles.append(cat if k == 0 else "")
+    return imgs, titles

@@ -66,23 +66,9 @@ def image_grid(images, titles=None, ncols: int = 6, size: float = 1.6, cmap=None
     return fig
 
 
-def shape_gallery(categories, n_per: int, seed: int, image_size: int = 96, view: tuple = (30.0, 35.0)):
-    """Render ``n_per`` random shapes of each category alone (no table), one row per category."""
-    from .render import render_views
-    from .scenes import Scene, SceneObject
-    from .shapes import make_shape
-
-    sphere = ViewSphere(elevations=(view[0],), azimuth_step=view[1] if 360 % view[1] == 0 else 30.0,
-                        radius=2.2, fov_deg=30.0)
-    imgs, titles = [], []
-    for ci, cat in enumerate(categories):
-        rng = np.random.default_rng([seed, ci])
-        for k in range(n_per):
-            shape = make_shape(cat, rng)
-            out = render_views(Scene("single", [SceneObject(shape, cat, 1)]), sphere, image_size, views=[1])
-            imgs.append(out["rgb"][0])
-            titles.append(cat if k == 0 else "")
-    return image_grid(imgs, titles, ncols=n_per, size=1.5)
+def shape_gallery(images, titles, n_per: int):
+    """The shapes :func:`garnet_lib.render.shape_gallery` rendered, ``n_per`` per row (one row per category)."""
+    return image_grid(images, titles, ncols=n_per, size=1.5)
 
 
 def contact_sheet(rgb: np.ndarray, sphere: ViewSphere, size: float = 0.9):
@@ -352,16 +338,13 @@ def dataset_figure(arrays: dict, n_images: int = 8):
     return fig
 
 
-def ground_truth_frames(scene, frames: dict, grid_size: int, extent: float):
-    """The scene's ground-truth voxels in several frames, ``frames = {title: world-to-frame R (3, 3)}``."""
-    from .voxels import PartOccupancy, voxelize
-
+def ground_truth_frames(labels: dict):
+    """Ground-truth voxels in several frames, ``labels = {title: (S, S, S) instance labels}``
+    (:func:`garnet_lib.voxels.voxelize_frames`)."""
     plt = _plt()
-    occ = PartOccupancy(scene)
-    fig = plt.figure(figsize=(4 * len(frames), 4))
-    for k, (title, R) in enumerate(frames.items()):
-        lab = voxelize(scene, R, grid_size, extent, occupancy=occ)
-        voxel_image(lab, ax=fig.add_subplot(1, len(frames), k + 1, projection="3d"),
+    fig = plt.figure(figsize=(4 * len(labels), 4))
+    for k, (title, lab) in enumerate(labels.items()):
+        voxel_image(lab, ax=fig.add_subplot(1, len(labels), k + 1, projection="3d"),
                     title=f"{title}: {int((lab > 0).sum())} voxels")
     return fig
 
@@ -407,23 +390,18 @@ def occlusion_figure(study: dict, sphere: ViewSphere, threshold: float = 20.0):
 # Learnt depth (notebook 03)
 # ---------------------------------------------------------------------------------------------
 
-def learnt_depth_figure(depthnet, batch: dict, rows=(0, 1)):
+def learnt_depth_figure(batch: dict, pred: dict, rows=(0, 1)):
     """For the first view of sequences ``rows`` of ``batch``: RGB, true and learnt depth (same
-    colour scale), the learnt mask and the depth error on the true foreground."""
-    import torch
-
+    colour scale), the learnt mask and the depth error on the true foreground. ``pred``:
+    :func:`garnet_lib.evaluation.first_view_depth` of the depthnet on ``batch``."""
     plt = _plt()
-    with torch.no_grad():
-        rgb = batch["rgb"][:, 0].float()
-        pred = depthnet(rgb)
     fig, axes = plt.subplots(len(rows), 5, figsize=(10, 2.1 * len(rows)), squeeze=False)
     for r, b in enumerate(rows):
         gt_d = batch["depth"][b, 0, 0].numpy()
         fg = batch["mask"][b, 0, 0].numpy() > 0.5
-        pd = (1.0 / pred["inv_depth"][b, 0]).numpy()
-        pm = torch.sigmoid(pred["mask_logits"][b, 0]).numpy()
+        pd, pm = pred["depth"][b], pred["mask"][b]
         lo, hi = (gt_d[fg].min(), gt_d[fg].max()) if fg.any() else (None, None)
-        panels = [(rgb[b].permute(1, 2, 0).numpy(), None, "RGB"), (np.where(fg, gt_d, np.nan), "viridis", "true depth"),
+        panels = [(pred["rgb"][b], None, "RGB"), (np.where(fg, gt_d, np.nan), "viridis", "true depth"),
                   (np.where(pm >= 0.5, pd, np.nan), "viridis", "learnt depth"), (pm, "gray", "learnt mask"),
                   (np.where(fg, np.abs(pd - gt_d), np.nan), "magma", "|depth error|")]
         for ax, (img, cmap, title) in zip(axes[r], panels):
@@ -569,7 +547,7 @@ def oversegmentation_figure(segs: list[dict], items, threshold: float, size: flo
 
 def table4_figure(results: dict, paper: dict, rows: dict):
     """Our Table 4 rows against the number of views (with 95% intervals), the paper's dashed.
-    ``rows``: ``{result key: (label, paper key or None)}`` (:data:`garnet_lib.reports.TABLE4_ROWS`)."""
+    ``rows``: ``{result key: (label, paper key or None)}`` (:data:`garnet_lib.tables.TABLE4_ROWS`)."""
     from .metrics import bootstrap_ci
 
     plt = _plt()

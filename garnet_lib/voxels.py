@@ -76,3 +76,10 @@ def voxelize(scene, rotation: np.ndarray, grid_size: int, extent: float = 1.0,
     """``(S, S, S)`` uint8 instance labels, indexed ``[k, j, i]`` = (z, y, x) of the grid frame."""
     occ = occupancy or PartOccupancy(scene)
     return occ.labels_in_frames(rotation, grid_size, extent)[0]
+
+
+def voxelize_frames(scene, frames: dict, grid_size: int, extent: float = 1.0) -> dict:
+    """``{title: (S, S, S) uint8 instance labels}`` of ``scene`` in each frame of ``frames`` ``{title:
+    world-to-frame rotation (3, 3)}`` (:func:`voxelize`, the inside tests built once)."""
+    occ = PartOccupancy(scene)
+    return {title: voxelize(scene, R, grid_size, extent, occupancy=occ) for title, R in frames.items()}

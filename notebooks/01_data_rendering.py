@@ -39,9 +39,9 @@ import numpy as np
 import torch
 import trimesh
 
-from garnet_lib import data, render, reports, viz
+from garnet_lib import data, render, runcost, voxels, viz
 from garnet_lib.camera import ViewSphere
-from garnet_lib.config import CATEGORIES, ENVIRONMENTS, get_profile
+from garnet_lib.config import CATEGORIES, ENVIRONMENTS, budget, get_profile
 from garnet_lib.utils import cache_root, import_open3d, seed_everything
 
 open3d = import_open3d()  # quietly: no WebVisualizer banner in the notebook
@@ -52,17 +52,17 @@ print("python", platform.python_version(), "| torch", torch.__version__, "| open
 PROFILE = os.environ.get("GARNET_PROFILE", "cpu")  # smoke | cpu | paper
 SEED = 0
 GALLERY_PER_CATEGORY = 6
-VISIBILITY_SCENES = None  # scenes per environment for the visibility study (None: 3 on smoke, else 24)
-WORKERS = None  # data-generation processes (None: 1 on smoke, in the kernel; else 2)
+VISIBILITY_SCENES = None  # scenes per environment for the visibility study (None: the profile's budget)
+WORKERS = None  # data-generation processes (None: the profile's budget; 1 runs in the kernel)
 
 # %% tags=[]
-cost = reports.RunCost("01_data_rendering", PROFILE)
+cost = runcost.RunCost("01_data_rendering", PROFILE)
 profile = get_profile(PROFILE)
 seed_everything(SEED)
 cfg = profile.data
 sphere = ViewSphere.from_config(cfg)
-n_visibility = VISIBILITY_SCENES or (3 if profile.name == "smoke" else 24)
-workers = WORKERS or (1 if profile.name == "smoke" else 2)
+n_visibility = VISIBILITY_SCENES or budget(profile.name).visibility_scenes
+workers = WORKERS or budget(profile.name).data_workers
 print(f"{profile.name}: images {cfg.image_size}^2, grid {cfg.grid_size}^3, {sphere.n_views} views, "
       f"scenes train {cfg.n_train}, test {cfg.n_test}; seed {SEED}")
 
@@ -74,7 +74,8 @@ print(f"{profile.name}: images {cfg.image_size}^2, grid {cfg.grid_size}^3, {sphe
 # is a watertight mesh with its own color, so voxel inside-tests are exact.
 
 # %% tags=[]
-viz.save(viz.shape_gallery(CATEGORIES, GALLERY_PER_CATEGORY, SEED), "01_gallery.png")
+images, titles = render.shape_gallery(CATEGORIES, GALLERY_PER_CATEGORY, SEED)
+viz.save(viz.shape_gallery(images, titles, GALLERY_PER_CATEGORY), "01_gallery.png")
 
 # %% [markdown] tags=[]
 # ## One two-object scene from all 54 views
@@ -102,7 +103,7 @@ viz.save(viz.view_panels(out, view=sphere.view_index(0, 4)), "01_view_channels.p
 frames = {"first view = (20°, 0°)": sphere.rotation(0),
           "first view = (60°, 180°)": sphere.rotation(sphere.view_index(2, 9)),
           "world-aligned": np.eye(3)}
-viz.save(viz.ground_truth_frames(scene, frames, cfg.grid_size, cfg.grid_extent), "01_gt_voxels.png")
+viz.save(viz.ground_truth_frames(voxels.voxelize_frames(scene, frames, cfg.grid_size, cfg.grid_extent)), "01_gt_voxels.png")
 
 # %% [markdown] tags=[]
 # ## How much of each object does a view see?
@@ -143,5 +144,5 @@ print("cache folder (under the cache root):", caches["single", "train"].path.par
 viz.save(viz.dataset_figure(summaries), "01_dataset_stats.png")
 
 # %% tags=[]
-cost.finish(details=f"{len(generated)} of {len(caches)} splits generated", caches=reports.cache_state(len(generated), len(caches)))
+cost.finish(details=f"{len(generated)} of {len(caches)} splits generated", caches=runcost.cache_state(len(generated), len(caches)))
 print(cost)

@@ -42,7 +42,7 @@ import matplotlib
 import numpy as np
 import torch
 
-from garnet_lib import metrics, render, reports, scenes, voxels, unproject as U, viz, viz_unproject as VU
+from garnet_lib import metrics, render, runcost, scenes, voxels, unproject as U, viz, viz_unproject as VU
 from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.config import get_profile
 from garnet_lib.testing import time_call
@@ -57,7 +57,7 @@ KIND = "multi"  # scene kind: "single" or "multi" (two objects, one may hide the
 VIEWS = None  # view indices of the sequence; None: 6 views around the sphere (azimuth step 60 deg)
 
 # %% tags=[]
-cost = reports.RunCost("02_unprojection_walkthrough", PROFILE)
+cost = runcost.RunCost("02_unprojection_walkthrough", PROFILE)
 profile = get_profile(PROFILE)
 cfg = profile.data
 torch.manual_seed(SEED)
@@ -166,7 +166,8 @@ print(f"without egomotion, views 1..: shells occupied in GT {100 * np.nanmean(ws
 # reference frame (two interpolations: bilinear in the image, trilinear in the volume). Composing
 # the rotation with the projection instead fills the reference grid with one bilinear sampling of
 # the images. The two agree up to the second interpolation, which blurs the two-step tensor (soft
-# silhouettes, a thicker but fainter shell); the fused one is also faster (no intermediate volume).
+# silhouettes, a thicker but fainter shell); the fused one also skips the intermediate volume (the
+# timings below compare the two).
 
 # %% tags=[]
 t = len(walk) - 1

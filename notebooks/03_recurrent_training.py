@@ -54,10 +54,10 @@ import platform
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import evalcache, evaluation, experiments, metrics, reports, viz
+from garnet_lib import claims, evaluation, experiments, metrics, runcost, tables, viz
 from garnet_lib.camera import Grid
 from garnet_lib.carving import SpaceCarving
-from garnet_lib.config import ENVIRONMENTS, get_profile
+from garnet_lib.config import ENVIRONMENTS, budget, get_profile
 from garnet_lib.utils import bf16_supported, figures_dir, seed_everything
 
 print("python", platform.python_version(), "| torch", torch.__version__, "| threads", torch.get_num_threads(),
@@ -71,28 +71,28 @@ MULTI_ONLY = ["grnn_learnt_depth"]  # the paper reports learnt depth on two-obje
 ITERATIONS = None  # iterations of ours (None: the profile's train.iterations)
 BASELINE_MAX_ITERATIONS = None  # {model: cap}: baselines train until their held-out loss stops improving, at most
                                 # this (None: experiments.BASELINE_BUDGET, at least ours' wall-clock time each)
-PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: 16 x ITERATIONS; 0: none)
+PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: the profile's budget; 0: none)
 FREEZE_DEPTHNET = True  # ours + learnt depth: keep the pretrained depthnet fixed while the 3D part adapts
 LEARNT_DEPTH_INIT = "ours"  # ours + learnt depth's 3D part starts from "ours" (trained on true depth, then
                             # ITERATIONS on predicted depth) or "depthnet" (2 x ITERATIONS on predicted depth)
 TUNE = True  # search the baselines' settings on held-out training scenes first
 TUNE_ENV = "multi"  # the environment tuned on; the chosen settings apply to both
-TUNING_ITERATIONS = None  # {model: iterations} of the tuning runs (None: 1/3 x ITERATIONS for the LSTM, 1/6 for LSM)
+TUNING_ITERATIONS = None  # {model: iterations} of the tuning runs (None: the profile's budget)
 EVAL_WALKS = 2  # random test sequences per test scene
 RETRAIN = False  # True: ignore cached checkpoints
 
 # %% [markdown] tags=[]
 # The parameters above are literals, so `papermill -p NAME VALUE` sets any of them; what follows
-# from them is computed here. Each baseline's cap (`garnet_lib.experiments.BASELINE_BUDGET`) gives it
-# at least ours' wall-clock time: an iteration of the 1D-LSTM costs 0.43-0.46 of ours', data loading
-# included, so it may train 8/3 of ours' iterations; LSM's and LSM+depth's cost 1.27-1.57 times ours',
-# so they may train as many as ours (the training table below gives each run's recorded time over
-# ours'; `tests/benchmarks/bench_models.py` prints the same ratios for the model step alone). The depthnet's step (2D, 64x64, batches of 8) is about 5x
-# cheaper than ours', so its 16x the iterations cost about three of ours' trainings (`03_training.md`:
-# 643 s against 192 s).
+# from them is computed here. Each baseline's cap (`garnet_lib.experiments.BASELINE_BUDGET`) is meant
+# to give it at least ours' wall-clock time: the 1D-LSTM, whose iteration is cheaper than ours', may
+# train 8/3 of ours' iterations; LSM and LSM+depth, whose iterations cost more, as many as ours. The
+# training table below gives each run's recorded time over ours', and the cell after it each model's
+# cost per iteration over ours', data loading included (`tests/benchmarks/bench_models.py` prints the
+# same ratios for the model step alone). The depthnet's step is 2D (64x64 images, batches of 8), so
+# its many pretraining iterations (`PRETRAIN_DEPTH`) cost far less than as many of ours'.
 
 # %% tags=[]
-cost = reports.RunCost("03_recurrent_training", PROFILE)
+cost = runcost.RunCost("03_recurrent_training", PROFILE)
 profile = get_profile(PROFILE)
 seed_everything(SEED)
 THRESHOLD = profile.train.iou_threshold
@@ -100,10 +100,10 @@ it = ITERATIONS or profile.train.iterations
 iterations = {name: ITERATIONS for name in MODELS + MULTI_ONLY if ITERATIONS}
 caps, chunks = experiments.baseline_budget(it)  # at most, and how often the held-out loss is checked
 caps = BASELINE_MAX_ITERATIONS or caps
-pretrain_depth = 16 * it if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
+pretrain_depth = budget(profile.name).pretrain_depth(it) if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
 if LEARNT_DEPTH_INIT == "depthnet":  # as many 3D iterations as ours' two stages
     iterations["grnn_learnt_depth"] = 2 * it
-tuning_iterations = TUNING_ITERATIONS or {"lstm": max(2, it // 3), "lsm": max(1, it // 6), "lsm_depth": max(1, it // 6)}
+tuning_iterations = TUNING_ITERATIONS or budget(profile.name).tuning_iterations(it)
 grid = Grid.from_config(profile.data)
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
       f"batch {profile.train.batch_size}, lr {profile.train.lr}, amp {profile.train.amp}, IoU threshold p >= {THRESHOLD}")
@@ -128,7 +128,7 @@ train_overrides = dict(tuning["best"]) if TUNE else {}
 if FREEZE_DEPTHNET:
     train_overrides["grnn_learnt_depth"] = {"freeze": ["depthnet"]}
 if TUNE:
-    display(Markdown(reports.tuning_table(tuning, out_dir=figures_dir())))
+    display(Markdown(tables.tuning_table(tuning, out_dir=figures_dir())))
     print(f"tuning: training time {sum(r['train_seconds'] for r in tuning['rows']):.0f} s as recorded in its checkpoints")
 print("settings used:", train_overrides)
 
@@ -179,7 +179,14 @@ for env, run in runs.items():  # training time as recorded step by step in each 
           + ", ".join(f"{k} {sum(h['seconds']):.0f}" for k, h in run["histories"].items()))
 
 # %% tags=[]
-display(Markdown(reports.training_table({env: run["histories"] for env, run in runs.items()}, out_dir=figures_dir())))
+display(Markdown(tables.training_table({env: run["histories"] for env, run in runs.items()}, out_dir=figures_dir())))
+
+# %% tags=[]
+for env, run in runs.items():  # recorded seconds per iteration over ours' (what the baselines' caps rest on)
+    per_it = {k: sum(h["seconds"]) / len(h["seconds"]) for k, h in run["histories"].items() if len(h["seconds"])}
+    if per_it.get("grnn"):
+        print(f"{env}: cost of an iteration over ours': "
+              + ", ".join(f"{tables.label(k)} {s / per_it['grnn']:.2f}" for k, s in per_it.items() if k != "grnn"))
 
 # %% tags=[]
 viz.save(viz.loss_curves({env: run["histories"] for env, run in runs.items()}), "03_loss_curves.png")
@@ -193,11 +200,11 @@ viz.save(viz.loss_curves({env: run["histories"] for env, run in runs.items()}), 
 
 # %% tags=[]
 results = {env: runs[env]["results"] for env in ENVIRONMENTS}
-rows = reports.table1_rows(results, out_dir=figures_dir(), name="table1")
+rows = tables.table1_rows(results, out_dir=figures_dir(), name="table1")
 display(Markdown((figures_dir() / "table1.md").read_text()))
 
 # %% tags=[]
-viz.save(viz.iou_per_view_figure({env: {reports.label(k): metrics.mean_per_view(r) for k, r in results[env].items()}
+viz.save(viz.iou_per_view_figure({env: {tables.label(k): metrics.mean_per_view(r) for k, r in results[env].items()}
                                   for env in ENVIRONMENTS}, THRESHOLD), "03_iou_per_view.png")
 for env in ENVIRONMENTS:
     pv = {k: metrics.mean_per_view(v) for k, v in results[env].items()}
@@ -213,33 +220,38 @@ for env in ENVIRONMENTS:
 # *not resolved*: it contains 0 (the test set cannot tell). The paper's own differences stand beside.
 
 # %% tags=[]
-display(Markdown(reports.table1_claims(results, out_dir=figures_dir())))
+display(Markdown(claims.table1_claims(results, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
-# **What the claims table says, in the committed cpu run.** Four of the paper's five claims hold
-# here, with intervals well clear of 0. Ours outperforms every baseline after views 2-4 in both
-# environments. Ours with learnt depth outperforms LSM on two-object scenes. True depth beats learnt
-# depth at every view. Depth input helps LSM at every view. The fifth claim, "LSM outperforms ours on
-# the first view", is **reversed** here: on single objects LSM is 0.32 IoU *below* ours after view 1
-# (the paper has it 0.08 above). How long LSM trained (the training table above): on two-object
-# scenes it reached its cap, as many iterations as ours (750), with its held-out loss still falling,
-# after 1.48 times ours' wall-clock time. On single objects the rule stopped it at the same 750 (284 s,
-# 1.27 times ours), where its held-out loss rose 1.7% above the check before. The rule stops at the
-# first check that does not improve, so it is sensitive to such a bump: an earlier run of the same
-# recipe (before the GRU's fusion changed its rounding, and under the earlier cap of 1000) went on to
-# 1000 iterations, to a held-out loss of 0.132 (this run: 0.178 at 750), and to 0.39 at view 1
-# instead of 0.34. That is still 0.28 below ours: the claim is reversed either way. The earlier caps
-# (1000 iterations for LSM and LSM+depth, 3000 for the 1D-LSTM, 1.4-2.1 times ours' time) scored
-# the baselines 0.00-0.05 higher (LSM+depth on single objects: 0.53-0.60 against 0.48-0.56 here), and
-# every claim came out the same; they cost this notebook 71 minutes from empty, over its budget of
-# 65. The gaps are all larger than the paper's: at this scale the baselines are further behind, and ours gains less from views 2-4 than in the paper (+0.06 and +0.08 from view 1 to 4
-# here, +0.18 and +0.17 there). Our first view is already much better than the paper's.
+# **Reading the claims.** A claim that does not hold here may say as much about the budget as about
+# the models, so read it beside the training table: a baseline stopped at its cap was still
+# improving, and the held-out rule stops at the first check that does not improve, so a bump in a
+# baseline's held-out loss can stop it early. The scale matters too: where ours starts higher after
+# view 1 than the paper's, or gains less from the later views, every "after more views" gap moves
+# with it. The cell below prints each claim's verdict, how LSM's training ended
+# in each environment (the first claim is about LSM), and ours' IoU after view 1 and its gain from
+# view 1 to 4 beside the paper's.
+
+# %% tags=[]
+for r in claims.summary_rows(claims.read_claims(figures_dir()), claims.claims_of("table1")):
+    print(f"{r['verdict']}: {r['claim']}")
+paper1 = tables.paper_table1()
+for env in ENVIRONMENTS:
+    lsm_h = runs[env]["histories"].get("lsm", {})
+    if lsm_h.get("meta", {}).get("plateau"):
+        print(f"{env}: LSM trained {len(lsm_h['seconds'])} iterations; {lsm_h['meta']['plateau']['reason']}")
+    ours, paper = results[env].get("grnn"), paper1.get(env, {}).get(tables.label("grnn"))
+    if ours is not None and paper is not None:
+        pv = metrics.mean_per_view(ours)
+        print(f"{env}: ours+gt depth after view 1 {pv[0]:.2f} (paper {paper[0]:.2f}), "
+              f"from view 1 to 4 {pv[-1] - pv[0]:+.2f} (paper {paper[-1] - paper[0]:+.2f})")
 
 # %% [markdown] tags=[]
-# ### Why the 1D-LSTM's curve is flat
-# Its IoU barely moves from view 1 to view 4. A measurement on test sequences: how much its prediction
-# changes after each later view, and how different its final prediction is from the one it makes when
-# shown view 1 four times (images and pose), against the same numbers for ours and LSM + depth.
+# ### How much the later views change the 1D-LSTM's prediction
+# In Table 1, compare the 1D-LSTM's IoU across the four views with ours'. A measurement on test
+# sequences: how much its prediction changes after each later view, and how different its final
+# prediction is from the one it makes when shown view 1 four times (images and pose), against the
+# same numbers for ours and LSM + depth.
 
 # %% tags=[]
 sens = {}
@@ -248,26 +260,37 @@ for env in ENVIRONMENTS:
     for name in ("lstm", "grnn", "lsm_depth"):
         if name in runs[env]["models"]:
             sens[env, name] = evaluation.view_sensitivity(runs[env]["models"][name], batch, THRESHOLD, grid=grid)
-display(Markdown(reports.view_sensitivity_table(sens, out_dir=figures_dir())))
+display(Markdown(tables.view_sensitivity_table(sens, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
-# **The flat curve is not a defect of its inputs.** Its pose input does carry the view relative to the
-# first (sin/cos of elevation, of the first elevation and of the relative azimuth), and its prediction
-# does change from view to view. It changes about as much as ours does (last column: what views 2-4
-# add at view 4). So the LSTM's memory does integrate the later views, but the change barely moves its
-# IoU. A likely reason, not measured here, is what a single pooled vector can encode: the 1D-LSTM
-# predicts a blurred, roughly category-shaped volume, and the small changes to that blur rarely cross
-# the threshold where it would matter. The paper's 1D-LSTM gains +0.03 on single objects, and its single-object curve is
-# nearly flat too. Its held-out loss was still falling at its cap of 2000 iterations (1.16-1.23
-# times ours' wall-clock time), so it is under-trained on this budget as well. Under the earlier cap
-# of 3000 its IoU was within 0.01 of this run's.
+# **How to read it.** The 1D-LSTM's pose input carries the view relative to the first (sin/cos of
+# elevation, of the first elevation and of the relative azimuth), so a flat IoU curve is not a
+# missing input. If its prediction changes from view to view about as much as ours does (last
+# column: what views 2-4 add at view 4) while its IoU barely moves, its memory does integrate the
+# later views but the change rarely matters. A likely reason, not measured here, is what a single
+# pooled vector can encode: a blurred, roughly category-shaped volume, whose small changes rarely
+# cross the threshold. The paper's own single-object 1D-LSTM curve is nearly flat too. The cell
+# below prints the 1D-LSTM's gain from view 1 to 4 beside ours' and the paper's, the last column for
+# both, and how its training ended (a cap reached means it was still improving).
+
+# %% tags=[]
+for env in ENVIRONMENTS:
+    gains = {k: metrics.mean_per_view(results[env][k]) for k in ("lstm", "grnn") if k in results[env]}
+    paper = paper1.get(env, {}).get(tables.label("lstm"))
+    lstm_h = runs[env]["histories"].get("lstm", {})
+    print(f"{env}: from view 1 to 4: " + ", ".join(f"{tables.label(k)} {v[-1] - v[0]:+.3f}" for k, v in gains.items())
+          + (f", the paper's 1D-LSTM {paper[-1] - paper[0]:+.2f}" if paper is not None else "")
+          + "; what views 2-4 add at view 4: "
+          + ", ".join(f"{tables.label(k)} {sens[env, k]['later_views']:.4f}" for k in ("lstm", "grnn") if (env, k) in sens)
+          + (f"; 1D-LSTM: {len(lstm_h['seconds'])} iterations, {lstm_h['meta']['plateau']['reason']}"
+             if lstm_h.get("meta", {}).get("plateau") else ""))
 
 # %% [markdown] tags=[]
 # ### Per category
 
 # %% tags=[]
 for env in ENVIRONMENTS:
-    display(Markdown(reports.per_category_table(results[env], env, out_dir=figures_dir())))
+    display(Markdown(tables.per_category_table(results[env], env, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
 # ### How good is the learnt depth?
@@ -282,45 +305,15 @@ for env in ENVIRONMENTS:
 # beside ours trained on true depth.
 
 # %% [markdown] tags=[]
-# **What was tried for the learnt depth.** The aims: a depth error of at most one voxel (1/32 =
-# 0.031 units), and ours + learnt depth at least 0.50 at view 4. Depth errors are on the two-object
-# test views. The first two rows are earlier versions of this notebook (the first with the old walks,
-# git commit `356b06d`); the last three are levers measured against this version and not adopted.
-#
-# | recipe | depthnet pretraining | then the 3D part | depth error (units) | mask IoU | IoU view 4 |
-# |---|---|---|---|---|---|
-# | `356b06d` | 3750 iterations | from ours, 750 iterations end to end | 0.055 | 0.905, 0.883 after | 0.37 |
-# | next version | 6000, then fixed | from ours, 750 iterations | 0.045 | - | 0.44 |
-# | **this version** | 12000, then fixed | from ours, 750 iterations | 0.040 | 0.954 | 0.454 |
-# | twice the pretraining (`PRETRAIN_DEPTH = 24000`) | 24000, then fixed | from ours, 750 iterations | 0.037 | 0.967 | 0.474 |
-# | mirrored images (`DepthNetPretrain(flip=True)`) | 6000 | - | 0.0445 | - | - |
-# | 3D part on predicted depth from the start (`LEARNT_DEPTH_INIT = "depthnet"`) | 12000, then fixed | from scratch, 1500 iterations | 0.040 | 0.954 | 0.464 |
-#
-# - Pretraining longer helps, mostly at the first view (0.37 → 0.40 from 6000 to 12000). The
-#   depthnet's loss was still falling at 12000 (0.039 at 8000, 0.026 at 12000, averaged over the last 25).
-#   Doubling it again to 24000 (its training loss 0.013) cuts the depth error by less each time:
-#   0.045, 0.040, 0.037 at 6000, 12000, 24000. At that rate one voxel (0.031) is about two more
-#   doublings away. It lifts view 4 to 0.474, still short of 0.50, for 12000 more iterations, about
-#   9 minutes of this notebook on a quiet host (0.045 s each), which the budget does not have (61.0
-#   of its 65 minutes are spent). (It
-#   was run in a separate `GARNET_CACHE`: more iterations continue the cached 12000-iteration run in
-#   place, and this notebook would then warn and reuse the longer one.)
-# - Mirroring half the training images (with their depth and mask) did not help. Its training loss
-#   was the plain run's at the same iterations (0.080 against 0.080 at 3000, 0.049 against 0.046 at
-#   6000), and so was its test error. Likely because the test scenes hold unseen object instances,
-#   which mirrored training objects do not stand in for. Its docstring says how to repeat it.
-# - Training the 3D part on predicted depth from the start, for as many iterations as the two
-#   stages, gives 0.404 / 0.433 / 0.452 / 0.464 over views 1-4. On the same test sequences that is
-#   0.010 [0.007, 0.013] above this recipe at view 4 (per-sequence differences, `metrics.bootstrap_ci`).
-#   A real gain, but far from 0.50, and it would cost this notebook 750 more iterations, about 3.5
-#   minutes (ours + learnt depth's 750 took 203 s): 64.5 of the 65, too close to the budget for a
-#   host that varies by 5% from run to run, so the default stays.
-#
-# **What holds it below 0.50 is the depth, not the mask** (the second table). Given the true mask,
-# the same network gains only 0.009 at view 4 (0.454 → 0.463). Given the true depth on the true
-# foreground, it gains 0.084 (0.538) and clears 0.50 from view 2 on. Given both, it reaches 0.548, still
-# below ours trained on true depth (0.614): fine-tuning on predicted depth cost the 3D part some of
-# what it did with exact input. So the IoU aim goes through the depth aim: a better depthnet is the lever.
+# **The aims, and the levers.** A depth error of at most one voxel, and ours + learnt depth at an IoU
+# of at least 0.50 after view 4 (`AIMS` in the cell after the tables, which prints where this run
+# stands). In the second table, the step from *predicted* to *true mask* is what the mask errors
+# cost, the step to *true depth* what the depth errors cost, and the gap between *true both* and ours
+# trained on true depth what fine-tuning on predicted depth cost the 3D part. The levers this notebook
+# exposes: a longer depthnet pretraining (`PRETRAIN_DEPTH`; more iterations continue the cached run
+# in place, so try it under a separate `GARNET_CACHE`), training the 3D part on predicted depth from
+# the start (`LEARNT_DEPTH_INIT = "depthnet"`, for as many iterations as the two stages), and mirrored
+# training images for the depthnet (`DepthNetPretrain(flip=True)`, whose docstring says how to run it).
 
 # %% tags=[]
 models_multi, test_multi = runs["multi"]["models"], runs["multi"].pop("test")  # its last use: released below
@@ -330,21 +323,32 @@ if "grnn_learnt_depth" in models_multi:
         quality["pretrained alone"] = evaluation.depth_quality(models_multi["depthnet"].depthnet, test_multi)
     tuned = "after fine-tuning" + (" (depthnet fixed)" if FREEZE_DEPTHNET else " (end to end)")
     quality[tuned] = evaluation.depth_quality(models_multi["grnn_learnt_depth"].depthnet, test_multi)
-    display(Markdown(reports.depth_quality_table(quality, out_dir=figures_dir())))
+    display(Markdown(tables.depth_quality_table(quality, out_dir=figures_dir())))
     # what its depth and mask errors cost: the same network fed the true mask, the true depth, both
     # (its own depth and mask: Table 1's score, already at hand)
     ablation = {"predicted": runs["multi"]["results"]["grnn_learnt_depth"],
                 **evaluation.learnt_input_ablation(models_multi["grnn_learnt_depth"], test_multi, THRESHOLD, grid,
                                                    variants=evaluation.LEARNT_INPUT_VARIANTS[1:],
                                                    batch_size=profile.train.batch_size)}
-    display(Markdown(reports.learnt_input_table(ablation, reference=runs["multi"]["results"]["grnn"],
+    display(Markdown(tables.learnt_input_table(ablation, reference=runs["multi"]["results"]["grnn"],
                                                 out_dir=figures_dir())))
-    viz.save(viz.learnt_depth_figure(models_multi["grnn_learnt_depth"].depthnet,
-                                     experiments.example_batch(test_multi, [0, len(test_multi) // 2])),
-             "03_learnt_depth.png", dpi=90)
+    batch = experiments.example_batch(test_multi, [0, len(test_multi) // 2])
+    depth = evaluation.first_view_depth(models_multi["grnn_learnt_depth"].depthnet, batch)
+    viz.save(viz.learnt_depth_figure(batch, depth), "03_learnt_depth.png", dpi=90)
 else:
     print("ours + learnt depth was not trained in this run")
 del test_multi
+
+# %% tags=[]
+AIMS = {"depth error (voxels)": 1.0, "IoU after view 4": 0.50}  # the aims stated above
+if "grnn_learnt_depth" in models_multi:
+    for stage, q in quality.items():
+        print(f"depthnet, {stage}: depth error {q['depth_abs_error']:.3f} units = {q['depth_abs_error'] / grid.voxel:.2f} "
+              f"voxels (aim: at most {AIMS['depth error (voxels)']:g}), mask IoU {q['mask_iou']:.3f}")
+    last = {v: float(metrics.mean_per_view(r)[-1]) for v, r in ablation.items()}
+    print(f"ours + learnt depth after view 4: {last['predicted']:.3f} (aim: at least {AIMS['IoU after view 4']:.2f}); "
+          + ", ".join(f"{v}: {x - last['predicted']:+.3f}" for v, x in last.items() if v != "predicted")
+          + f"; ours + gt depth: {float(metrics.mean_per_view(runs['multi']['results']['grnn'])[-1]):.3f}")
 
 # %% [markdown] tags=[]
 # ## Reconstructions
@@ -375,27 +379,16 @@ else:
     print("the example reconstruction has no voxel above the threshold: nothing to export")
 
 # %% [markdown] tags=[]
-# **How the committed run was made.** This execution trained every model from empty checkpoints
-# (14 December, 04:47-05:48 UTC, the line below and `run_costs.csv`): an empty `$GARNET_CACHE`
-# with notebook 01's cached data linked in, on a quiet host (0.2% steal, the gauge at 2.18 TFLOP/s).
-# It took 3663 s, 61.0 minutes, of which 3296 s of training, the tuning included: under the
-# notebook's budget of 65 minutes. It peaked at 3.2 GB resident. Models are scored in bf16 as they
-# were trained, and LSM once per test batch for both of its scores.
-#
-# **Against the previous committed run** (the fresh-clone `make reproduce` of the same morning, under
-# the earlier caps: 71.0 minutes): the 13 trainings whose recipe did not change came out bit for bit
-# the same (same seed, same bytes; compared parameter by parameter): ours in both environments, ours
-# + learnt depth and its depthnet, LSM on single objects (the rule stopped it at 750 both times) and
-# the 8 tuning runs. So did every number they score. The other five are the baselines whose cap is
-# now lower: the 1D-LSTM (2000 iterations instead of 3000), LSM on two-object scenes and LSM+depth in
-# both environments (750 instead of 1000). Each took the earlier run's path and stopped sooner: its
-# held-out losses at the checks both runs made are the same to every printed digit. That saved 534 s
-# of training and 7 of the 27 held-out checks.
+# **What this run cost.** The cell below records this execution in `figures/run_costs.csv`, where
+# notebook 08 gathers every notebook's: its wall time, the state of its caches (*empty* when every
+# model was trained here), how many of its trainings ran and their recorded seconds (the tuning
+# included) while the others reused cached checkpoints, the host's steal time and speed gauge over
+# the run, and its peak memory. Models are scored in bf16 as they were trained, and LSM once per test
+# batch for both of its scores.
 
 # %% tags=[]
-trained = [sum(h["seconds"]) for run in runs.values() for h in run["histories"].values() if not h.get("meta", {}).get("reused")]
+trained = runcost.ran_seconds(h for run in runs.values() for h in run["histories"].values())
 trained += [r["seconds"] for r in (tuning["rows"] if TUNE else []) if r["seconds"] > 0]
 n_runs = sum(len(run["histories"]) for run in runs.values()) + (len(tuning["rows"]) if TUNE else 0)
-cost.finish(details=f"{len(trained)} of {n_runs} trainings ran ({sum(trained):.0f} s), the others reused cached checkpoints; "
-                    + evalcache.summary(), caches=reports.cache_state(len(trained), n_runs, evalcache.stats()))
+cost.finish_runs(trained, n_runs, details="the others reused cached checkpoints")
 print(cost)

@@ -62,9 +62,9 @@ import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import evalcache, experiments, reports, segmentation, viz
+from garnet_lib import claims, experiments, runcost, segmentation, tables, viz
 from garnet_lib.camera import Grid, ViewSphere
-from garnet_lib.config import MULTI_CATEGORIES, get_profile
+from garnet_lib.config import MULTI_CATEGORIES, budget, get_profile
 from garnet_lib.utils import figures_dir, seed_everything
 
 print("python", platform.python_version(), "| torch", torch.__version__, "| threads", torch.get_num_threads())
@@ -72,7 +72,7 @@ print("python", platform.python_version(), "| torch", torch.__version__, "| thre
 # %% tags=["parameters"]
 PROFILE = os.environ.get("GARNET_PROFILE", "cpu")  # smoke | cpu | paper
 SEED = 0
-ITERATIONS = None  # fine-tuning iterations of the segmentation model (None: 2/3 of the profile's train.iterations)
+ITERATIONS = None  # fine-tuning iterations of the segmentation model (None: the profile's budget)
 MERGE_THRESHOLD = None  # merge clusters while the largest adjacency ratio R is at least this (the paper: 1.5);
                         # None: the threshold with the best segmentation IoU on the held-out val scenes
 EVAL_WALKS = 2  # random test sequences per test scene (the same walks as notebook 03)
@@ -86,10 +86,10 @@ RETRAIN = False  # True: ignore the cached checkpoint
 # computed here.
 
 # %% tags=[]
-cost = reports.RunCost("04_segmentation_clustering", PROFILE)
+cost = runcost.RunCost("04_segmentation_clustering", PROFILE)
 profile = get_profile(PROFILE)
 seed_everything(SEED)
-iterations = ITERATIONS or max(1, 2 * profile.train.iterations // 3)
+iterations = ITERATIONS or budget(profile.name).segmentation_iterations(profile.train.iterations)
 sphere, grid = ViewSphere.from_config(profile.data), Grid.from_config(profile.data)
 print(f"{profile.name}: grid {grid.size}^3 (embeddings {grid.size // 2}^3, {profile.model.embed_dim}-d), "
       f"images {profile.data.image_size}^2, T = {profile.data.seq_len} views; fine-tuning {iterations} iterations; "
@@ -102,12 +102,12 @@ print(f"{profile.name}: grid {grid.size}^3 (embeddings {grid.size // 2}^3, {prof
 # it is trained here first if notebook 03 has not run). It then fine-tunes `grnn_seg` from it with the
 # three losses, on the same random nearby-view sequences, and scores it on notebook 03's test
 # sequences. The embedding and classification terms are weighted 0.1 against the occupancy loss
-# (`GRNNSeg.LOSS`). Weighted 1, they start 20-35 times larger than the occupancy term of the trained
-# model, and fine-tuning pulled the shared decoder away from occupancy: test occupancy IoU after 4
-# views fell from 0.61 to 0.52 and segmentation IoU reached only 0.50 (measured on 80 test sequences;
-# the docstring of `GRNNSeg` has the numbers). The contrastive loss samples 256 voxels per region at
-# 32³ (the authors: 1024 at 64³): an object has only a few hundred voxels at half resolution, and 1024
-# samples made a step 2.5 times slower.
+# (`GRNNSeg.LOSS`): weighted 1, they start far larger than the occupancy term of the trained model
+# and pull the shared decoder away from occupancy (the docstring of `GRNNSeg` records that
+# measurement; the cell after the training prints the size of each term here). The contrastive loss
+# samples at most a sixteenth of the half-resolution grid per region (256 voxels at 32³; the
+# authors: 1024 at 64³): an object has only a few hundred voxels at half resolution, and the
+# pairwise terms cost the square of the sample count.
 
 # %% tags=[]
 run = experiments.run_segmentation(profile, seed=SEED, iterations=iterations, retrain=RETRAIN, eval_walks=EVAL_WALKS,
@@ -133,10 +133,10 @@ print("loss terms, first 25 and last 50 iterations:",
 # floor always guesses the commonest category of the training objects.
 
 # %% tags=[]
-display(Markdown(reports.table4_rows(results, run["majority"], out_dir=figures_dir())))
+display(Markdown(tables.table4_rows(results, run["majority"], out_dir=figures_dir())))
 
 # %% tags=[]
-viz.save(viz.table4_figure(results, reports.paper_table4(), reports.TABLE4_ROWS), "04_table4.png")
+viz.save(viz.table4_figure(results, tables.paper_table4(), tables.TABLE4_ROWS), "04_table4.png")
 
 # %% [markdown] tags=[]
 # ### The paper's claims
@@ -145,23 +145,42 @@ viz.save(viz.table4_figure(results, reports.paper_table4(), reports.TABLE4_ROWS)
 # checked below on paired per-sequence differences, with a 95% bootstrap interval over scenes.
 
 # %% tags=[]
-display(Markdown(reports.table4_claims(results, run["majority"], out_dir=figures_dir())))
+display(Markdown(claims.table4_claims(results, run["majority"], out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
-# **What Table 4 says, in the committed cpu run.** All four claims hold, with intervals clear of 0.
-# - **Occupancy.** The fine-tuned model's occupancy IoU, 0.56 after one view and 0.63 after four, is
-#   close to the paper's (0.54 and 0.65). It is also slightly above notebook 03's model it started from
-#   (0.54 and 0.61): it has seen 500 more iterations.
-# - **Segmentation.** With k known, segmentation IoU rises from 0.51 to 0.59, 0.04-0.05 below occupancy
-#   at every view, so the clusters cost little beyond the occupancy itself. The paper's segmentation IoU
-#   (0.60 to 0.71) is *above* its occupancy IoU, which a per-object IoU of a segmentation of the same
-#   voxels can exceed only when the objects differ in size. We do not know how the paper's numbers were
-#   computed, so only the trend is compared.
-# - **Classification** is far easier here than in the paper: 0.92 after one view, 0.94 after four. The
-#   procedural categories of notebook 01 differ in shape more than ShapeNet's helmets, mugs, bowls and
-#   cameras do, so the gain from more views is small (+0.02, its interval just clear of 0; the paper: +0.27).
-# - **The majority-class floor.** It is 0.18, not the paper's 0.32. The commonest training class (mug, 172
-#   of the 640 training objects) is the rarest in the test split (44 of 240).
+# **How to read Table 4.**
+# - **Occupancy.** The segmentation model is notebook 03's two-object model fine-tuned further, so its
+#   occupancy IoU is that of a second model: compare it with the paper's row and with Table 1's
+#   *ours + gt depth* on two-object scenes, the model it started from.
+# - **Segmentation.** The gap between segmentation IoU (k known) and occupancy IoU is what the
+#   clusters cost beyond the occupancy itself. The paper's segmentation IoU is *above* its occupancy
+#   IoU, which a per-object IoU of a segmentation of the same voxels can exceed only when the objects
+#   differ in size. We do not know how the paper's numbers were computed, so only the trend is compared.
+# - **Classification** depends on how much the categories differ in shape: notebook 01's procedural
+#   categories are not ShapeNet's helmets, mugs, bowls and cameras, so neither its level nor its gain
+#   from more views need match the paper's.
+# - **The majority-class floor** depends on the splits: the commonest *training* class need not be
+#   common among the test objects.
+#
+# The cell below prints each row after the first and the last view beside the paper's, the model it
+# started from, each claim's verdict and the floor's test count.
+
+# %% tags=[]
+paper4 = tables.paper_table4()
+for key, (lab, paper_key) in tables.TABLE4_ROWS.items():
+    m, p = results[key].mean(axis=0), paper4.get(paper_key)
+    print(f"{lab}: view 1 {m[0]:.2f}, view {len(m)} {m[-1]:.2f} ({m[-1] - m[0]:+.2f})"
+          + (f"; paper {p[0]:.2f}, {p[min(len(m), len(p)) - 1]:.2f}" if p is not None else ""))
+t1 = tables.read_table(figures_dir(), "table1")  # notebook 03's
+print("notebook 03's ours + gt depth, two-object scenes: view 1 "
+      + tables.cite(t1, {"method": tables.label("grnn"), "source": "ours"}, "multi_view_1")
+      + ", view 4 " + tables.cite(t1, {"method": tables.label("grnn"), "source": "ours"}, "multi_view_4"))
+for r in claims.summary_rows(claims.read_claims(figures_dir()), claims.claims_of("table4")):
+    print(f"{r['verdict']}: {r['claim']}")
+test_classes = results["object_classes"][results["object_classes"] >= 0]
+print(f"majority-class floor {run['majority']['accuracy']:.2f} (paper {paper4.get('majority-class accuracy', float('nan')):.2f}): "
+      f"always {MULTI_CATEGORIES[run['majority']['class']]}, {int((test_classes == run['majority']['class']).sum())} "
+      f"of the {len(test_classes)} test objects scored")
 
 # %% [markdown] tags=[]
 # ## Segmented voxels
@@ -190,21 +209,28 @@ viz.save(viz.oversegmentation_figure(segs, range(len(FIGURE_ITEMS)), merge_thres
 # threshold, so the whole sweep replays one merge sequence per scene.
 
 # %% tags=[]
-display(Markdown(reports.merge_threshold_table(results, out_dir=figures_dir(), val_results=run["val_results"])))
+display(Markdown(tables.merge_threshold_table(results, out_dir=figures_dir(), val_results=run["val_results"])))
 viz.save(viz.merge_threshold_figure(results, merge_threshold, run["val_results"]), "04_merge_threshold.png")
 
 # %% [markdown] tags=[]
-# **The paper's threshold, 1.5, is too high for this rule at this scale.** At 1.5 the merging stops
-# after two or three merges and leaves about 6 segments per two-object scene. The held-out scenes
-# choose 0.5, which gives 0.55 after four views on the test sequences, against 0.59 with k known. Even
-# there the merging rarely ends at exactly two segments (3% of the sequences): it leaves about 4. The
-# reason is the normalization by the *larger* cluster. Once a few pieces of an object have merged
-# into one large segment, the remaining pieces share a border that is small next to that segment's
-# volume, and their R falls below the threshold. The leftover pieces are small, so the per-object IoU
-# after matching suffers less than the count suggests. At threshold 0, every adjacent pair merges:
-# the two objects, which often touch in the prediction, then become one segment (1.6 found on
-# average), and the IoU drops to 0.48. A rule normalized by the smaller cluster, or a learned merge,
-# would likely do better. The paper's rule is kept, as it is stated.
+# **How to read the sweep.** Compare the paper's threshold, 1.5, with the one the held-out scenes
+# choose, and the segments found with the true number of objects (two). The rule normalizes by the
+# *larger* cluster: once a few pieces of an object have merged into one large segment, the remaining
+# pieces share a border that is small next to that segment's volume, their R falls below the
+# threshold, and they stay apart. Such leftover pieces are small, so the per-object IoU after
+# matching suffers less than the count of segments suggests. At threshold 0 every adjacent pair
+# merges, and two objects that touch in the prediction become one segment. A rule normalized by the
+# smaller cluster, or a learned merge, might do better; the paper's rule is kept, as it is stated.
+# The cell below prints the sweep at threshold 0, at the paper's and at the chosen one, beside k known.
+
+# %% tags=[]
+sweep = tables.read_table(figures_dir(), "04_merge_threshold")
+for what, th in (("every adjacent pair", 0.0), ("the paper's", segmentation.MERGE_THRESHOLD),
+                 ("chosen on val", merge_threshold)):
+    print(f"R >= {th:g} ({what}): segmentation IoU after the last view {tables.cite(sweep, {'threshold': th}, 'seg_iou_mean')}, "
+          f"segments found {tables.cite(sweep, {'threshold': th}, 'found', 1)}, share with the true number "
+          f"{tables.cite(sweep, {'threshold': th}, 'exact')}")
+print(f"k known: segmentation IoU after the last view {results['seg_iou_known'][:, -1].mean():.2f}")
 
 # %% [markdown] tags=[]
 # ## Amodal boxes and masks from the 3D segments
@@ -221,7 +247,7 @@ am = run["amodal"]
 subsets = {"all input views": np.ones(len(am["item"]), bool),
            "each object's most occluded view": segmentation.most_occluded(am),
            "more than half hidden": am["occlusion"] > 0.5}
-display(Markdown(reports.amodal_table(am, subsets, out_dir=figures_dir())))
+display(Markdown(tables.amodal_table(am, subsets, out_dir=figures_dir())))
 
 # %% tags=[]
 examples = segmentation.amodal_examples(batch, segs, sphere, grid, range(len(FIGURE_ITEMS)))
@@ -231,19 +257,20 @@ viz.save(viz.amodal_figure(examples), "04_amodal.png", dpi=100)
 # Red: the predicted amodal mask and its box; yellow: the true amodal outline and its box (dashed).
 # The view shown is, for each sequence, the one where an object is most hidden.
 #
-# **What the amodal table says, in the committed cpu run.** Over all input views, the amodal masks
-# cast from the 3D segments reach a mask IoU of 0.84 and a box IoU of 0.78 against the ground-truth
-# voxels cast the same way. On each object's most occluded view they stay at 0.84 and 0.79. The
-# visible masks, scored against the renderer's instance masks, reach 0.80 (0.79 on the most occluded
-# views). On the few views where more than half of an object is hidden, the amodal mask stays at 0.83
-# while the visible one falls to 0.56. The amodal prediction does not depend on what this view shows,
-# but the visible part is a thin sliver that a one-voxel error at 32³ can miss. **Caveat:** occlusion
-# is mild along these walks. An object is 8% hidden on average, and only 9 of the 1920 object-views
-# are more than half hidden, so the "heavily occluded" row rests on few cases.
+# **How to read the amodal table.** The amodal mask comes from the 3D segment alone, so it need not
+# suffer when a view shows little of the object; the visible mask is the part met first along each
+# ray, which on a heavily occluded view is a thin sliver that a one-voxel error at 32³ can miss.
+# So compare the amodal and the visible columns as occlusion grows, and mind the *object-views*
+# column: a row that rests on few cases has a wide interval. The cell below prints each row's count,
+# mean occlusion and mask IoUs (rows with no object-view are left out of the table).
 
 # %% tags=[]
-cost.finish(details=f"fine-tuning {'reused' if history.get('meta', {}).get('reused') else 'ran'} "
-                    f"({sum(history['seconds']):.0f} s recorded), evaluation {run['seconds']['evaluate']:.0f} s; "
-                    + evalcache.summary(),
-            caches=reports.cache_state(0 if history.get("meta", {}).get("reused") else 1, 1, evalcache.stats()))
+for r in tables.read_table(figures_dir(), "04_amodal"):
+    print(f"{r['subset']}: {r['n']:.0f} of {len(am['item'])} object-views, mean occlusion {100 * r['occlusion']:.0f}%; "
+          f"mask IoU amodal {r['amodal_mask_iou_mean']:.2f}, visible {r['visible_mask_iou_mean']:.2f}; "
+          f"box IoU amodal {r['amodal_box_iou_mean']:.2f}, visible {r['visible_box_iou_mean']:.2f}")
+
+# %% tags=[]
+cost.finish_runs(runcost.ran_seconds([history]), 1, what="fine-tunings",
+                 details=f"evaluation {run['seconds']['evaluate']:.0f} s")
 print(cost)

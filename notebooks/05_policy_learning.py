@@ -67,7 +67,8 @@ import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import data, evalcache, policy, reports, viz
+from garnet_lib import claims, data, policy, runcost, tables, viz
+from garnet_lib import config
 from garnet_lib.config import get_profile
 from garnet_lib.utils import figures_dir, seed_everything
 
@@ -79,11 +80,6 @@ SEED = 0  # the seed of the test episodes' first views and of the random walks
 POLICY_SEEDS = [0, 1, 2]  # the paper trains with three seeds
 ENVS = ["single", "multi"]
 N_VIEWS = 4  # the first view and 3 moves
-# per profile: training episodes per policy, test scenes and first views per scene, val scenes and
-# first views (to choose the oneway direction); sized for the 20-minute budget of the cpu profile
-BUDGET = {"smoke": {"episodes": 16, "test_scenes": 2, "first_views": 2, "val_scenes": 2, "val_first_views": 1},
-          "cpu": {"episodes": 640, "test_scenes": 12, "first_views": 3, "val_scenes": 8, "val_first_views": 2},
-          "paper": {"episodes": 40000, "test_scenes": 100, "first_views": 5, "val_scenes": 40, "val_first_views": 3}}
 BATCH_EPISODES = 8  # episodes per REINFORCE update
 LR = 1e-3  # Adam
 ENTROPY_WEIGHT = 0.01
@@ -93,16 +89,16 @@ N_ORACLE_SAMPLES = 100  # the paper's sampled oracle
 TRAJECTORY_EPISODES = 3  # test episodes (two-object scenes) whose trajectories are drawn
 
 # %% tags=[]
-cost = reports.RunCost("05_policy_learning", PROFILE)
+cost = runcost.RunCost("05_policy_learning", PROFILE)
 profile = get_profile(PROFILE)
 seed_everything(SEED)
-budget = BUDGET[profile.name]
-cfg = policy.PolicyConfig(episodes=budget["episodes"], batch_episodes=BATCH_EPISODES, lr=LR,
+budget = config.budget(profile.name)  # episodes, test and val scenes and first views
+cfg = policy.PolicyConfig(episodes=budget.policy_episodes, batch_episodes=BATCH_EPISODES, lr=LR,
                           entropy_weight=ENTROPY_WEIGHT, grad_clip=GRAD_CLIP, n_views=N_VIEWS)
 print(f"{profile.name}: grid {profile.data.grid_size}^3, images {profile.data.image_size}^2, IoU threshold "
       f"p >= {profile.train.iou_threshold}; policy fc {profile.model.policy_fc}; {cfg}")
-print(f"test: {budget['test_scenes']} scenes x {budget['first_views']} first views per environment; "
-      f"val (oneway): {budget['val_scenes']} scenes x {budget['val_first_views']} first views")
+print(f"test: {budget.policy_test_scenes} scenes x {budget.policy_first_views} first views per environment; "
+      f"val (oneway): {budget.policy_val_scenes} scenes x {budget.policy_val_first_views} first views")
 
 # %% [markdown] tags=[]
 # ## The frozen reconstruction and the three splits
@@ -155,9 +151,9 @@ viz.save(viz.reward_curves({env: {s: h for s, (_, h) in policies[env].items()} f
 # of the 8 directions. A direction with an elevation part bounces off the top or bottom ring.
 
 # %% tags=[]
-oneway = {env: policy.val_oneway(envs[env]["val"], budget["val_scenes"], budget["val_first_views"], N_VIEWS, SEED)
+oneway = {env: policy.val_oneway(envs[env]["val"], budget.policy_val_scenes, budget.policy_val_first_views, N_VIEWS, SEED)
           for env in ENVS}
-display(Markdown(reports.oneway_table(oneway, out_dir=figures_dir(), name="05_oneway_val")))
+display(Markdown(policy.oneway_table(oneway, out_dir=figures_dir(), name="05_oneway_val")))
 
 # %% [markdown] tags=[]
 # ## Every policy on the same test episodes
@@ -166,11 +162,11 @@ display(Markdown(reports.oneway_table(oneway, out_dir=figures_dir(), name="05_on
 # rollout of each trained policy.
 
 # %% tags=[]
-results = {env: policy.evaluate_test(envs[env]["test"], budget["test_scenes"], budget["first_views"], policies[env],
+results = {env: policy.evaluate_test(envs[env]["test"], budget.policy_test_scenes, budget.policy_first_views, policies[env],
                                      oneway[env]["best"], N_VIEWS, N_RANDOM, N_ORACLE_SAMPLES, SEED)
            for env in ENVS}
 for env, res in results.items():
-    print(f"{env}: {len(res['scene'])} episodes ({len(set(res['scene']))} scenes x {budget['first_views']} first "
+    print(f"{env}: {len(res['scene'])} episodes ({len(set(res['scene']))} scenes x {budget.policy_first_views} first "
           f"views), evaluated in {res['seconds']:.0f} s when computed; exhaustive search {res['gru_steps'].mean():.0f} GRU steps per episode "
           f"(at most 8 + 64 + 512 + 1)")
 
@@ -182,8 +178,8 @@ for env, res in results.items():
 # its supplementary material (not available here), and has no exhaustive oracle.
 
 # %% tags=[]
-table3 = reports.table3_rows(results, out_dir=figures_dir(), name="table3")
-display(Markdown(reports.table3_markdown(figures_dir(), "table3")))
+table3 = policy.table3_rows(results, out_dir=figures_dir(), name="table3")
+display(Markdown(policy.table3_markdown(figures_dir(), "table3")))
 
 # %% [markdown] tags=[]
 # ### The paper's claims, checked
@@ -195,42 +191,40 @@ display(Markdown(reports.table3_markdown(figures_dir(), "table3")))
 # column *seeds agreeing* counts the seeds whose own mean difference has the claimed sign.
 
 # %% tags=[]
-display(Markdown(reports.table3_claims(results, out_dir=figures_dir(), name="table3_claims")))
+display(Markdown(policy.table3_claims(results, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
-# **What Table 3 says, in the committed cpu run.** Our gains are a quarter to a half of the paper's for
-# every method. Most of the gap comes from the frozen reconstruction, not the policies: notebook 03's `grnn`
-# already reaches IoU 0.65 (single objects) and 0.54 (two objects) from the first view at 32³. So even the
-# exhaustive oracle adds only 14.9% and 20.8% by view 4; the paper's 100-walk oracle adds 38.1% and
-# 44.7%. Our 100-walk oracle comes within 0.3 and 0.9 points of the exhaustive one at view 4
-# (14.6% and 19.9%). For these 4-view episodes, then, sampling 100 walks is a good stand-in for the
-# full search.
+# **How to read Table 3.** The percentages are relative to the frozen reconstruction's single-view
+# IoU, which every method shares: the higher it starts, the less any policy can add, the exhaustive
+# oracle included. So read each method against the oracle as well as against the paper. The 100-walk
+# oracle (the paper's) beside the exhaustive one says whether sampling 100 walks is a good stand-in
+# for the full search on these 4-view episodes. In the claims table, *seeds agreeing* says whether a
+# verdict rests on every seed or only on their mean. A val-chosen oneway that moves diagonally sweeps
+# both azimuth and elevation, which can make it a strong baseline on this sphere; greedy sees the
+# ground truth, so a policy trained for the cumulative reward overtakes it only if it plans better
+# than one step ahead.
 #
-# The claims, on 12 test scenes × 3 first views per environment:
-#
-# - **active > random** holds in both settings: +0.008 IoU after view 4 on single objects (interval
-#   [+0.004, +0.012], all 3 seeds above random; 10.4% against 9.1%), +0.010 on two-object scenes
-#   ([+0.008, +0.013], 2 of 3 seeds; 13.3% against 11.3%).
-# - **active > oneway** is not resolved in either setting. On single objects the sign is reversed:
-#   −0.002, interval [−0.007, +0.006], 1 seed of 3 above it (10.4% against 10.6%). On two-object
-#   scenes active is slightly ahead, +0.002 [−0.009, +0.012], 2 seeds of 3 (13.3% against 12.9%). The val-chosen oneway (up-left for single
-#   objects, down-right for two) is a strong baseline on this sphere: a constant diagonal sweeps both
-#   azimuth and elevation.
-# - **active < oracle** holds against both oracles: the exhaustive one is 0.029 and 0.041 above.
-# - **active below 1-step greedy at view 2** holds (greedy is 0.016 and 0.014 ahead).
-# - **active above greedy by view 4** is **reversed**: greedy stays ahead, by 0.019 (single) and 0.032
-#   (two objects), with every seed below it. Here greedy does almost as well as the oracle (13.3%
-#   against 14.9%, 19.1% against 20.8%). The paper's reading, that a policy trained for the
-#   cumulative reward overtakes the myopic one, needs a policy that plans better than ours does.
-#
-# Why ours falls short: each policy had only 640 training episodes (80 updates; the paper used about
-# 10k iterations). Its entropy fell from about 1.6 to 0.25-0.43 nats within those updates (history
-# `entropy`, the first and the last 3 updates). Five of the six policies learned to stop revisiting
-# views (revisits fell from 7-13% of moves to 3-6%, the training log above); the sixth, two-object seed
-# 0, revisits more at the end (12% to 28%). The return rose in every run (0.051-0.085 to 0.059-0.100
-# per episode). A policy settles into a nearly fixed sweep, which is why it ends near oneway. The
-# seeds agree on single objects (std 0.5 points at view 4); on two-object scenes the revisiting seed
-# makes the std 1.9 points. What limits the policy is the training budget.
+# What limits the policy shows in its training: its budget (`cfg.episodes` episodes per policy; the
+# paper trained for about 10k iterations), how far its entropy fell, whether it learned to stop
+# revisiting views and whether its return still rose (the training log above). The cell below prints
+# the shared first-view IoU, both oracles at the last view, each claim's verdict, and each policy's
+# entropy over its first and last updates.
+
+# %% tags=[]
+for env, res in results.items():
+    pct = {r["method"]: r for r in table3 if r["setting"] == tables.ENV_SETTINGS[env]}
+    T = next(iter(res["iou"].values())).shape[1]
+    o, o100 = (pct.get(policy.TABLE3_LABELS[k], {}).get(f"view{T}") for k in ("oracle", "oracle-100"))
+    print(f"{env}: IoU after the first view {next(iter(res['iou'].values()))[:, 0].mean():.2f}"
+          + (f"; at view {T}: exhaustive oracle {o:+.1f}%, 100-walk oracle {o100:+.1f}% ({o100 - o:+.1f} points)"
+             if o is not None and o100 is not None else ""))
+for r in claims.summary_rows(claims.read_claims(figures_dir()), claims.claims_of("table3")):
+    print(f"{r['verdict']}: {r['claim']}")
+for env in ENVS:
+    for s, (_, h) in policies[env].items():
+        k = min(3, len(h["entropy"]))
+        print(f"{env} seed {s}: entropy {np.mean(h['entropy'][:k]):.2f} -> {np.mean(h['entropy'][-k:]):.2f} nats "
+              f"(first and last {k} of {len(h['entropy'])} updates)")
 
 # %% [markdown] tags=[]
 # ## IoU after each view, per policy
@@ -247,15 +241,25 @@ viz.save(viz.policy_iou_curves(results), "05_iou_curves.png")
 # a policy ends lowest.
 
 # %% tags=[]
-display(Markdown(reports.worst_first_view_table(results, out_dir=figures_dir(), name="05_worst_first_view")))
+display(Markdown(policy.worst_first_view_table(results, out_dir=figures_dir(), name="05_worst_first_view")))
 
 # %% [markdown] tags=[]
-# **The worst first view** ranks the methods about as the mean does, except that on two-object scenes
-# oneway falls below random from each scene's worst first view (0.562 against 0.567). Starting from
-# each scene's worst first view costs every policy 0.016-0.048 IoU after view 4. It costs the active
-# policy (0.698 and 0.573) about as much as random and oneway. No policy here makes a bad start good,
-# and the exhaustive oracle loses 0.020 (single) and 0.032 (two objects) too. Three first views per scene
-# is what fit the budget: each costs one exhaustive search, about 5 s at the cpu profile.
+# **How to read it.** The gap between a method's two columns is what a bad start costs it; a method
+# that ranks differently in the two columns depends more on where it starts. A policy that makes a
+# bad start good would close its gap, and the exhaustive oracle's gap is the part no choice of moves
+# can recover. The number of first views per scene (`budget.policy_first_views`) is what fits the
+# budget: each costs one exhaustive search (the evaluation time is printed above). The cell below
+# prints each method's gap after the last view.
+
+# %% tags=[]
+for env, res in results.items():
+    gap = {}
+    for key in policy.TABLE3_METHODS:
+        keys = res["active"] if key == "active" else [key]
+        gap[policy.TABLE3_LABELS[key]] = np.mean([res["iou"][k][:, -1].mean() - policy.worst_first_view(res["iou"][k], res["scene"])[-1]
+                                                  for k in keys])
+    print(f"{env}: mean over first views minus each scene's worst, after the last view: "
+          + ", ".join(f"{lab} {g:.3f}" for lab, g in gap.items()))
 
 # %% [markdown] tags=[]
 # ## Trajectories on the view sphere
@@ -269,17 +273,22 @@ viz.save(viz.trajectories_figure(results["multi"], envs["multi"]["test"].dataset
          "05_trajectories.png", dpi=90)
 
 # %% [markdown] tags=[]
-# In these three two-object episodes (the first test scene from three first views), oneway's val
-# direction is down-right: it bounces between the rings while it sweeps azimuth. Active (seed 0)
-# stays between the middle and the top ring (60°). From the two middle-ring starts it ends below
-# oneway (0.67 against 0.71, and 0.61 against 0.65). From the top ring it ends at 0.68 against
-# oneway's 0.64.
+# In these two-object episodes (the first test scene from its first views), oneway repeats its val
+# direction, bouncing off the top and bottom rings while it sweeps azimuth; the active policy's path
+# shows what it learned, and where it starts matters. The cell below prints each path, as (elevation,
+# azimuth) per view, and its IoU after the last view.
 
 # %% tags=[]
-trained = [sum(h["seconds"]) for env in ENVS for _, h in policies[env].values() if not h["meta"]["reused"]]
-cost.finish(details=f"{len(trained)} policies trained ({sum(trained):.0f} s, {cfg.episodes} episodes each), "
-                    f"{sum(len(r['scene']) for r in results.values())} test episodes "
-                    f"({budget['test_scenes']} scenes x {budget['first_views']} first views x {len(ENVS)} envs); "
-                    + evalcache.summary(),
-            caches=reports.cache_state(len(trained), sum(len(policies[env]) for env in ENVS), evalcache.stats()))
+res_m, sphere_m = results["multi"], envs["multi"]["test"].dataset.sphere
+print(f"oneway's direction, chosen on val: {oneway['multi']['name']}")
+for i in range(min(TRAJECTORY_EPISODES, len(res_m["scene"]))):
+    print(f"episode {i}: " + "; ".join(
+        f"{name} " + " ".join(f"({e:.0f}°, {a:.0f}°)" for e, a in sphere_m.all_angles()[res_m["views"][name][i]])
+        + f", IoU {res_m['iou'][name][i, -1]:.2f}" for name in ("oneway", res_m["active"][0])))
+
+# %% tags=[]
+cost.finish_runs(runcost.ran_seconds(h for env in ENVS for _, h in policies[env].values()),
+                 sum(len(policies[env]) for env in ENVS), what="policies",
+                 details=f"{cfg.episodes} episodes each, {sum(len(r['scene']) for r in results.values())} test episodes "
+                         f"({budget.policy_test_scenes} scenes x {budget.policy_first_views} first views x {len(ENVS)} envs)")
 print(cost)

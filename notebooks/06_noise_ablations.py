@@ -46,9 +46,9 @@ import platform
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import evalcache, experiments, noise_study, reports, viz
+from garnet_lib import claims, experiments, noise_study, runcost, viz
 from garnet_lib.camera import Grid
-from garnet_lib.config import get_profile
+from garnet_lib.config import budget, get_profile
 from garnet_lib.utils import figures_dir, seed_everything
 
 print("python", platform.python_version(), "| torch", torch.__version__, "| threads", torch.get_num_threads())
@@ -59,7 +59,7 @@ SEED = 0
 CATEGORY = "chair"  # Table 5 is on chairs: the test sequences of the single-object scenes that show one
 SIGMA = 5.0  # Table 5's noise, degrees on elevation and azimuth, for testing and for training
 TRAIN_NOISE_MODE = "independent"  # the paper trains with independent noise
-NOISE_ITERATIONS = None  # fine-tuning steps with noise from notebook 03's model (None: 1/3 of the profile's)
+NOISE_ITERATIONS = None  # fine-tuning steps with noise from notebook 03's model (None: the profile's budget)
 SIGMAS = [0.0, 2.5, 5.0, 10.0, 15.0]  # the sigma curves, degrees
 EVAL_WALKS = 2  # random test sequences per test scene (notebook 03's test sequences)
 WITH_LSM = True  # draw LSM's curve too
@@ -69,12 +69,12 @@ EXAMPLE_ITEM = 0  # the test sequence reconstructed under growing noise
 RECON_SIGMAS = [0.0, 5.0, 10.0, 15.0]
 
 # %% tags=[]
-cost = reports.RunCost("06_noise_ablations", PROFILE)
+cost = runcost.RunCost("06_noise_ablations", PROFILE)
 profile = get_profile(PROFILE)
 seed_everything(SEED)
 THRESHOLD = profile.train.iou_threshold
 grid = Grid.from_config(profile.data)
-noise_iterations = NOISE_ITERATIONS or max(1, profile.train.iterations // 3)
+noise_iterations = NOISE_ITERATIONS or budget(profile.name).noise_iterations(profile.train.iterations)
 train_noise = {"sigma_deg": SIGMA, "mode": TRAIN_NOISE_MODE}
 lsm = {"overrides": {"pos_weight": LSM_POS_WEIGHT},
        "iterations": LSM_ITERATIONS} if WITH_LSM else None
@@ -88,10 +88,10 @@ print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, 
 # (`train_model("grnn", profile, "single", seed=0)` reuses its cached checkpoint). **Trained with
 # noise** is a design choice the paper does not spell out: here it is *fine-tuned from that
 # checkpoint* (`init_from`) for `NOISE_ITERATIONS` more steps, with fresh independent noise of sigma
-# 5° on every training sequence. Training it from scratch would cost another full training (about 6
-# minutes of CPU on this profile, against the 8-minute budget of this notebook). The noise of a
-# training sequence is a pure function of the run's seed and of the stream's (epoch, dataset index),
-# so an interrupted run resumes with the same noise. The noise setting is part of the run's identity:
+# 5° on every training sequence. Training it from scratch would cost another full training of
+# notebook 03's model (its time is in notebook 03's training table); the fine-tuning keeps this
+# notebook's budget small. The noise of a training sequence is a pure function of the run's seed and
+# of the stream's (epoch, dataset index), so an interrupted run resumes with the same noise. The noise setting is part of the run's identity:
 # a noisy run never reuses a clean checkpoint, and the clean runs keep their hashes. One caveat of the
 # fine-tuning: the noise-trained model has seen `NOISE_ITERATIONS` more steps than the clean one, so
 # the *exact-egomotion* row of Table 5 is where to see whether those steps alone changed it. LSM is
@@ -133,7 +133,7 @@ sweep = noise_study.noise_sweep({k: m for k, (m, _) in models.items()}, test, SI
 
 # %% tags=[]
 table5 = noise_study.table5_results(sweep, SIGMA)
-rows = reports.table5_rows(table5, out_dir=figures_dir(), name="table5")
+rows = noise_study.table5_rows(table5, out_dir=figures_dir(), name="table5")
 display(Markdown((figures_dir() / "table5.md").read_text()))
 
 # %% [markdown] tags=[]
@@ -149,24 +149,25 @@ display(Markdown((figures_dir() / "table5.md").read_text()))
 # gain from training with noise as a fraction of the loss the noise caused the clean model.
 
 # %% tags=[]
-claims = noise_study.table5_claims(table5, reports.paper_table5())
-display(Markdown(reports.table5_claims_table(claims, out_dir=figures_dir(), name="table5_claims")))
+display(Markdown(noise_study.table5_claims(table5, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
-# **What Table 5 says, in the committed cpu run.** Trained without noise, ours loses 0.06 IoU under
-# independent noise of 5° (0.66 to 0.60, 91% retained) and 0.10 under accumulating noise (to 0.56, 84%).
-# The paper loses 0.08 under both, from 0.64. *Degrades* holds for both kinds. *Gracefully* holds for
-# independent noise: the noisy later views still add 0.025 over the first view. It is **reversed** for
-# accumulating noise: after four views with drifting poses the clean model is 0.02 *below* its own
-# first view. The error at view 4 is the sum of three draws, a standard deviation of √3 × 5° ≈ 8.7°,
-# and views that far out of alignment hurt more than they add.
-#
-# Training with noise: under accumulating noise the noise-trained model is 0.04 better than the clean
-# one (it recovers 38% of the loss), so the claim holds. Under independent noise its gain, +0.006, is
-# not resolved. Part of the reason is visible in the first row: with exact poses the noise-trained
-# model is 0.03 below the clean one (0.63 against 0.66; the paper has 0.63 against 0.64). The
-# fine-tuning traded accuracy with exact poses for robustness, and at 5° independent noise the two
-# effects cancel. The sigma curves below show where the trade pays.
+# **How to read Table 5.** In one column, a noisy row against the exact one is what the noise costs;
+# in one noisy row, the two columns are what training with noise recovers; the paper's numbers stand
+# beside. Under accumulating noise the error at the last view is the sum of T − 1 draws, a standard
+# deviation of √(T − 1) × sigma, and views that far out of alignment can hurt more than they add:
+# *gracefully* asks whether they still add. The exact-egomotion row shows what the fine-tuning alone
+# did to the noise-trained model: below the clean one there, it traded accuracy with exact poses for
+# robustness, and the sigma curves below show where the trade pays. The cell below prints each
+# recorded comparison with its note, and that last view's standard deviation.
+
+# %% tags=[]
+for r in claims.read_claims(figures_dir()).get("table5", []):
+    print(f"{r['verdict']}: {r['claim']} | {r['setting']}: {r['comparison']} {r['mean']:+.3f} "
+          f"[{r['lo']:+.3f}, {r['hi']:+.3f}]" + (f"; {r['note']}" if r["note"] else ""))
+T_views = profile.data.seq_len
+print(f"accumulating noise: the error at view {T_views} is the sum of {T_views - 1} draws of sigma {SIGMA:g}°, "
+      f"a standard deviation of {(T_views - 1) ** 0.5 * SIGMA:.1f}°")
 
 # %% [markdown] tags=[]
 # ## IoU against the noise sigma
@@ -178,27 +179,35 @@ display(Markdown(reports.table5_claims_table(claims, out_dir=figures_dir(), name
 
 # %% tags=[]
 curves = noise_study.degradation_rows(sweep, reference="grnn")
-display(Markdown(reports.noise_curve_table(curves, out_dir=figures_dir(), name="06_sigma_curves")))
+display(Markdown(noise_study.noise_curve_table(curves, out_dir=figures_dir(), name="06_sigma_curves")))
 
 # %% tags=[]
-viz.save(viz.noise_curves_figure(curves, paper=noise_study.paper_curve_points(reports.paper_table5(), SIGMA)),
+viz.save(viz.noise_curves_figure(curves, paper=noise_study.paper_curve_points(noise_study.paper_table5(), SIGMA)),
          "06_sigma_curves.png")
 
 # %% [markdown] tags=[]
-# **What the curves say.** Ours trained without noise degrades smoothly, without a cliff. At 15° it
-# keeps 75% of its exact-egomotion IoU under independent noise (0.49) and 69% under accumulating noise
-# (0.46). Trained with 5° noise, its curves are much flatter: 90% and 88% retained at 15°. They cross
-# the clean model's between 2.5° and 5° for independent noise and by 2.5° for accumulating noise. Beyond the
-# crossing the noise-trained model is the better one; with exact or nearly exact poses the clean one
-# is.
-#
-# LSM degrades least in relative terms: 95% and 94% retained at 15°. Its drop is 0.15 and 0.19 smaller
-# than ours' there, with intervals clear of 0. But it starts much lower: 0.27 on chairs with exact
-# poses, below ours at 15° of accumulating noise (0.46). Its flat curve says as much about how little
-# LSM gains from views 2-4 at this scale (notebook 03: +0.04 on single objects) as about absolute
-# poses. A model that leans less on the later views has less to lose when they are misaligned. At
-# this scale, then, LSM degrades more gracefully, and ours stays far more accurate at every sigma
-# tested.
+# **How to read the curves.** A curve without a cliff degrades smoothly; a flatter curve keeps more
+# of its exact-egomotion IoU (*retained*); where the noise-trained curve crosses the clean one,
+# training with noise starts to pay, and below the crossing the clean model is the better one. LSM
+# unprojects with absolute poses, so its curve asks which architecture degrades more gracefully. Read
+# its level with its slope: a model that gains little from views 2-4 in the first place (notebook
+# 03's Table 1) has little to lose when they are misaligned. The cell below prints each curve at
+# sigma 0 and at the largest sigma (IoU, retained, and its drop minus ours' where paired), and the
+# sigmas at which the noise-trained model is above the clean one.
+
+# %% tags=[]
+label = noise_study.NOISE_MODEL_LABELS
+for r in curves:
+    if r["sigma"] in (0.0, max(SIGMAS)):
+        print(f"{label.get(r['model'], r['model'])}, {r['mode']} noise, sigma {r['sigma']:g}°: IoU {r['iou']:.2f}, "
+              f"retained {r['retained']:.0%}" + (f", drop minus ours' {r['vs_reference']:+.3f} "
+                                                 f"[{r['vs_reference_lo']:+.3f}, {r['vs_reference_hi']:+.3f}]"
+                                                 if r["sigma"] > 0 and "vs_reference" in r else ""))
+by = {(r["model"], r["mode"], r["sigma"]): r["iou"] for r in curves}
+for mode in dict.fromkeys(r["mode"] for r in curves):
+    above = [s for s in SIGMAS if ("grnn_noise", mode, s) in by and by["grnn_noise", mode, s] > by["grnn", mode, s]]
+    print(f"{mode} noise: {label['grnn_noise']} above {label['grnn']} at sigma "
+          + (", ".join(f"{s:g}°" for s in above) or "none tested"))
 
 # %% [markdown] tags=[]
 # ## One reconstruction under growing noise
@@ -210,10 +219,8 @@ recon = noise_study.reconstructions_under_noise(models["grnn"][0], test, EXAMPLE
 viz.save(viz.noise_reconstruction_figure(recon, THRESHOLD), "06_reconstruction_noise.png", dpi=80)
 
 # %% tags=[]
-trained = [sum(h["seconds"]) for _, h in models.values() if not h["meta"].get("reused")]
 # this notebook owns the noise fine-tuning; ours and LSM are notebook 03's, counted only if trained here
 owned = 1 + sum(not models[k][1]["meta"].get("reused") for k in ("grnn", "lsm") if k in models)
-cost.finish(details=f"{len(trained)} trainings ran ({sum(trained):.0f} s), {len(test)} test sequences, "
-                    f"{len(SIGMAS)} sigmas x 2 noise kinds x {len(models)} models; " + evalcache.summary(),
-            caches=reports.cache_state(len(trained), owned, evalcache.stats()))
+cost.finish_runs(runcost.ran_seconds(h for _, h in models.values()), owned,
+                 details=f"{len(test)} test sequences, {len(SIGMAS)} sigmas x 2 noise kinds x {len(models)} models")
 print(cost)

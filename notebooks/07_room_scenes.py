@@ -57,7 +57,7 @@ import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import data, evalcache, experiments, reports, rooms, viz
+from garnet_lib import claims, data, experiments, rooms, runcost, tables, viz
 from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.config import ROOMS, get_profile, room_config
 from garnet_lib.evaluation import reference_frame_probs
@@ -75,7 +75,7 @@ OCCLUSION_ROOMS = 24  # training rooms of the occlusion study
 FIGURE_ITEMS = [0, 1]  # test sequences drawn in the reconstruction figure
 
 # %% tags=[]
-cost = reports.RunCost("07_room_scenes", PROFILE)
+cost = runcost.RunCost("07_room_scenes", PROFILE)
 profile = get_profile(PROFILE)
 seed_everything(SEED)
 rcfg = room_config(profile.name)
@@ -140,11 +140,9 @@ print(f"{n_occ} rooms: one view sees {occ['visible']:.1f}% of the object's surfa
 viz.save(viz.occlusion_figure(study, sphere, occ["threshold"]), "07_occlusion.png", dpi=100)
 
 # %% [markdown] tags=[]
-# **What the occlusion study says, in the committed cpu run** (24 training rooms). One view sees 36% of
-# the object of interest's surface, against 42% if the object were alone. The clutter hides more than a
-# fifth of the object in 11% of the (room, view) pairs, and 83% of the rooms have at least one such view;
-# the worst view of a room hides 35% on average, at most 49%. The low cameras (20° elevation) are the
-# ones the clutter blocks. At 60° a camera looks down over the furniture.
+# **How to read the occlusion study.** The line above gives how much of the object one view sees with
+# the clutter and without it, and how often the clutter hides more than the threshold; the figure
+# splits it by view. Compare the low cameras with the high ones, which look down over the furniture.
 
 # %% [markdown] tags=[]
 # ## Train and evaluate
@@ -153,8 +151,9 @@ viz.save(viz.occlusion_figure(study, sphere, occ["threshold"]), "07_occlusion.pn
 # walks of distinct nearby views (the rule of `camera.py`), with the occupancy loss at every view
 # (`experiments.run_rooms`):
 # - **ours** (geometry-aware, ground-truth depth) for `ITERATIONS` iterations with its own recipe;
-# - **the 1D-LSTM** with notebook 03's tuned learning rate and positive weight, for 4x the iterations.
-#   Its step is about 4x cheaper, so it gets about ours' wall-clock time, the rule of notebook 03.
+# - **the 1D-LSTM** with notebook 03's tuned learning rate and positive weight, for 4x the iterations,
+#   meant to give it about ours' wall-clock time, the rule of notebook 03 (the training log below
+#   prints both times).
 #
 # Starting from the two-object models is what keeps this notebook within its budget of a few minutes,
 # and it gives both methods the same head start. Both are scored on the same fixed test sequences of
@@ -165,7 +164,7 @@ run = experiments.run_rooms(profile, seed=SEED, iterations=ITERATIONS, lstm_iter
                             eval_walks=EVAL_WALKS)
 print(f"{len(run['test'])} test sequences; 1D-LSTM recipe from notebook 03: {run['lstm_recipe']}")
 for name, h in run["histories"].items():
-    print(f"{reports.TABLE2_LABELS[name]}: {len(h['seconds'])} iterations, {sum(h['seconds']):.0f} s of training "
+    print(f"{tables.TABLE2_LABELS[name]}: {len(h['seconds'])} iterations, {sum(h['seconds']):.0f} s of training "
           f"as recorded{' (reused)' if h.get('meta', {}).get('reused') else ''}")
 
 # %% tags=[]
@@ -178,26 +177,31 @@ viz.save(viz.loss_curves({ROOMS: run["histories"]}, title="fine-tuning on the ro
 # together). The paper's rows are SUNCG. Ours are the procedural rooms.
 
 # %% tags=[]
-rows = reports.table2_rows(run["results"], out_dir=figures_dir())
+rows = tables.table2_rows(run["results"], out_dir=figures_dir())
 display(Markdown((figures_dir() / "table2.md").read_text()))
 
 # %% tags=[]
-display(Markdown(reports.table2_claims(run["results"], out_dir=figures_dir())))
+display(Markdown(claims.table2_claims(run["results"], out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
-# **What Table 2 says, in the committed cpu run** (100 test sequences, 2 per test room). Ours reaches
-# 0.48 IoU after one view and 0.56 after four; the 1D-LSTM stays at 0.17 after every view. The paper's
-# claim, ours above the 1D-LSTM, holds at every view, with paired gaps of +0.31 to +0.39 whose 95%
-# intervals are far from 0 (the paper: +0.12 to +0.15). Ours gains 0.08 from view 1 to view 4, as in the
-# paper (0.24 → 0.32). The 1D-LSTM's curve is flat, as on the two-object scenes of notebook 03. Both
-# methods score higher here than on SUNCG: these rooms are simpler than SUNCG's houses (seven procedural
-# categories, boxes and planks for furniture, no textures), and both models start from notebook 03's
-# two-object models. The absolute numbers are therefore not comparable with the paper's; the ordering
-# of the two methods is what this stand-in tests.
+# **How to read Table 2.** These rooms are simpler than SUNCG's houses (seven procedural categories,
+# boxes and planks for furniture, no textures), and both models start from notebook 03's two-object
+# models, so the absolute numbers are not comparable with the paper's: the ordering of the two
+# methods, and how much each gains from the later views, is what this stand-in tests. The cell below
+# prints each row's gain from view 1 to view 4 beside the paper's, and the claim's verdict with its
+# paired differences.
 
 # %% tags=[]
-curves = {f"{reports.TABLE2_LABELS[k]}, here (rooms)": np.asarray(v["iou"]).mean(0) for k, v in run["results"].items()}
-curves.update({f"{m}, paper (SUNCG)": v for m, v in reports.paper_table2().items()})
+for method in tables.TABLE2_LABELS.values():
+    gain = {r["source"]: r["view_4"] - r["view_1"] for r in rows if r["method"] == method}
+    print(f"{method}: from view 1 to 4 " + ", ".join(f"{g:+.2f} ({'rooms' if s == 'ours' else 'paper, SUNCG'})"
+                                                   for s, g in gain.items()))
+for r in claims.summary_rows(claims.read_claims(figures_dir()), claims.claims_of("table2")):
+    print(f"{r['verdict']}: {r['claim']} ({r['evidence']})")
+
+# %% tags=[]
+curves = {f"{tables.TABLE2_LABELS[k]}, here (rooms)": np.asarray(v["iou"]).mean(0) for k, v in run["results"].items()}
+curves.update({f"{m}, paper (SUNCG)": v for m, v in tables.paper_table2().items()})
 viz.save(viz.iou_per_view_figure({ROOMS: curves}, THRESHOLD), "07_iou_per_view.png")
 
 # %% [markdown] tags=[]
@@ -208,7 +212,7 @@ viz.save(viz.iou_per_view_figure({ROOMS: curves}, THRESHOLD), "07_iou_per_view.p
 
 # %% tags=[]
 batch = experiments.example_batch(run["test"], FIGURE_ITEMS)
-preds = {reports.TABLE2_LABELS[name]: reference_frame_probs(model, batch, grid) for name, model in run["models"].items()}
+preds = {tables.TABLE2_LABELS[name]: reference_frame_probs(model, batch, grid) for name, model in run["models"].items()}
 viz.save(viz.reconstruction_figure(batch, preds, items=list(range(len(FIGURE_ITEMS))), threshold=THRESHOLD),
          "07_reconstructions.png", dpi=80)
 
@@ -218,20 +222,18 @@ viz.save(viz.reconstruction_figure(batch, preds, items=list(range(len(FIGURE_ITE
 #   gives no sampling rule for its sub-scenes beyond "around an object of interest". The rules here are
 #   in `garnet_lib/rooms.py`, and the counts per profile are in `config.ROOM_CONFIGS` (cpu: 200
 #   training rooms, 50 test rooms).
-# - **Training.** Both models are fine-tuned from their two-object models of notebook 03 (ours 300
-#   iterations, the 1D-LSTM 1200, about the same wall-clock time), not trained from scratch on SUNCG.
-#   That keeps the notebook within its 10-minute budget, data included.
+# - **Training.** Both models are fine-tuned from their two-object models of notebook 03 (ours for
+#   `ITERATIONS`, the 1D-LSTM for 4x as many), not trained from scratch on SUNCG, which is what keeps
+#   this notebook's budget to minutes, data included.
 # - **Ground truth.** The floor and walls are not part of it, as the table is not in the other
 #   environments. The paper does not say what its SUNCG ground truth contains.
 #
-# **Cost.** From empty caches on this 2-core machine, the notebook took 9.4 minutes, 559 s as recorded
-# below: the rooms' data, the training of both models (133 s and 215 s) and the evaluation. Its kernel
-# peaked at 2.2 GB. With its checkpoints and data cached, it reruns in about a minute.
+# **Cost.** The cell below records this run in `figures/run_costs.csv` (notebook 08 lists every
+# notebook's): its wall time, which data sets and trainings ran and for how long, and its peak memory.
 
 # %% tags=[]
-cost.finish(details=f"rooms {rcfg.n_train}/{rcfg.n_test}; training "
-                    + ", ".join(f"{reports.TABLE2_LABELS[k]} {s:.0f} s" for k, s in run["seconds"].items())
-                    + "; " + evalcache.summary(),
-            caches=reports.cache_state(len(generated) + sum(s > 0 for s in run["seconds"].values()),
-                                       len(caches) + len(run["seconds"]), evalcache.stats()))
+cost.finish_runs([s for s in run["seconds"].values() if s > 0] + [0.0] * len(generated),
+                 len(caches) + len(run["seconds"]), what="data sets and trainings",
+                 details=f"rooms {rcfg.n_train}/{rcfg.n_test}; training "
+                         + ", ".join(f"{tables.TABLE2_LABELS[k]} {s:.0f} s" for k, s in run["seconds"].items()))
 print(cost)

@@ -19,23 +19,24 @@
 # # 08 · Results at a glance: every table, the paper's claims, what it cost
 #
 # This notebook trains nothing. It reads back the tables that notebooks 03-07 wrote under `figures/`,
-# each with our numbers, their 95% bootstrap intervals over test scenes and the paper's numbers. It
-# then checks the claims of the paper's text on them (`garnet_lib.results`) and lists what every
-# notebook's run cost. Every verdict is computed from the tables, so rerunning a notebook updates it.
+# each with our numbers, their 95% bootstrap intervals over test scenes and the paper's numbers, and
+# the claims each of those notebooks decided on its own results (`<table>_claims.csv`). Then it lists
+# what every notebook's run cost.
 #
-# The verdicts compare the 95% intervals of the rows involved. *holds* means every comparison goes the
-# claimed way with the intervals apart. *reversed* means every comparison goes the other way. *not
-# resolved* means the intervals overlap. *partly* means the comparisons disagree; the evidence column
-# says which is which. *not run* means the table does not exist yet. Comparing intervals is
-# conservative: the notebooks' own claims tables (`table1_claims.md`, `table4_claims.md`,
-# `table5_claims.md`) use paired differences over the same test sequences, which resolve smaller gaps.
+# Every claim of the paper's text is defined once (`garnet_lib.claims.CLAIMS`) and decided once, by
+# one rule, in the notebook that has its per-sequence results: the difference the claim makes is taken
+# per test sequence (both sides scored on the same sequences), and its mean gets a 95% bootstrap
+# interval over test scenes. *holds* means the interval lies above 0 (above the claim's margin, for
+# "by a wide margin"), *reversed* below 0, *not resolved* that it contains 0. This notebook only
+# gathers those verdicts: *partly* means a claim's comparisons disagree (the evidence column says
+# which is which), and *not run* that its notebook has not written its claims yet.
 
 # %% tags=[]
 import os
 
 from IPython.display import Markdown, display
 
-from garnet_lib import reports, results, viz
+from garnet_lib import claims, runcost, viz
 from garnet_lib.utils import figures_dir
 
 # %% tags=["parameters"]
@@ -48,35 +49,18 @@ NOTEBOOK_ORDER = ["01_data_rendering", "02_unprojection_walkthrough", "03_recurr
                   "08_results"]
 
 # %% tags=[]
-cost = reports.RunCost("08_results", PROFILE)
-tables = results.load_tables(figures_dir())
-print(f"tables found in {figures_dir().name}/: {', '.join(tables) or 'none'}")
+cost = runcost.RunCost("08_results", PROFILE)
+found = [name for name in TABLES if (figures_dir() / f"{name}.csv").exists()]
+print(f"tables found in {figures_dir().name}/: {', '.join(found) or 'none'}")
 for name in TABLES:
-    if name not in tables:
-        print(f"{name}: not written yet ({results.TABLE_SOURCES[name]})")
+    if name not in found:
+        print(f"{name}: not written yet ({claims.TABLE_SOURCES[name]})")
 
 # %% [markdown] tags=[]
 # ## The paper's claims
 
 # %% tags=[]
-display(Markdown(results.claims_table(tables, out_dir=figures_dir())))
-
-# %% [markdown] tags=[]
-# **What the claims table says, in the committed cpu run.**
-# - **Holds.** Ours beats the 1D-LSTM on two-object scenes by 0.32-0.40 at every view. Learnt depth stays
-#   below true depth and above LSM at every view. On the room sub-scenes (notebook 07's procedural
-#   stand-in for SUNCG), ours beats the 1D-LSTM by 0.31-0.39 at every view.
-# - **Reversed.** On the first view of single objects, LSM is 0.32 *below* ours, not above; from view 2 on,
-#   ours leads as the paper says. Our active policy never overtakes 1-step greedy by view 4 (greedy
-#   stays 0.02-0.03 IoU ahead). It does beat random in both environments and stays below the oracle,
-#   but its edge over oneway is not resolved.
-# - **Only partly resolved by non-overlapping intervals.** The growth of our IoU from view to view, the
-#   growth of classification accuracy, and the gain from training with noise go the claimed way in the
-#   means, but their intervals overlap. Paired tests resolve two of them. Notebook 04's puts the growth of
-#   classification accuracy at +0.02 [+0.00, +0.04], its lower end just above 0 (`table4_claims.md`).
-#   Notebook 06's puts the gain under accumulating noise at +0.039 [+0.026, +0.053]; under independent
-#   noise it stays unresolved
-#   (`table5_claims.md`). Table 1's view-to-view growth has no paired test yet.
+display(Markdown(claims.summary_table(figures_dir(), out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
 # ## The tables, ours beside the paper's
@@ -89,7 +73,7 @@ display(Markdown(results.claims_table(tables, out_dir=figures_dir())))
 for name in TABLES:
     path = figures_dir() / f"{name}.md"
     display(Markdown(f"### {name}\n\n" + (path.read_text() if path.exists() else
-                                          f"*not written yet ({results.TABLE_SOURCES[name]})*")))
+                                          f"*not written yet ({claims.TABLE_SOURCES[name]})*")))
 
 # %% [markdown] tags=[]
 # ## Key figures
@@ -104,30 +88,29 @@ print("not drawn yet:", ", ".join(missing) if missing else "none")
 # %% [markdown] tags=[]
 # ## What it cost
 # Each notebook records its wall time and its peak resident memory in `figures/run_costs.csv` when it
-# finishes (`garnet_lib.reports.RunCost`), with the state of the caches it owns (its data sets or
+# finishes (`garnet_lib.runcost.RunCost`), with the state of the caches it owns (its data sets or
 # checkpoints): *empty* when it computed every one, *cached* when it reused every one (and computed
 # its evaluations), *results* when it also read every evaluation back from the evaluation cache
-# (`garnet_lib.evalcache`: results keyed by the networks' weights, the test data, the code and the
-# library versions, so any change recomputes them), *partial* when it did some of each. The table
+# (`garnet_lib.evalcache`: results keyed by the networks' weights, the test data, `EVAL_VERSION` and
+# the library versions, so any change of these recomputes them), *partial* when it did some of each. The table
 # keeps each notebook's last run of each kind side by side; a notebook that owns no cache (02, 08)
 # fills every kind, and one that evaluates nothing (01) has its *cached* run as its *results* one. The *total* row adds up the
 # notebooks that have a row of that kind, so it is not one fresh-clone measurement, and a `-` marks a
 # kind not recorded with this column yet. The aims are the whole `cpu` profile under 120 minutes
 # from a fresh clone, under 10 with checkpoints cached, and every notebook under 4 GB. This machine is
 # a virtual machine on a shared host, and its speed drifts: when the host is oversubscribed, part of
-# its CPU time is *stolen* (given to other guests), and the same benchmark step ran 6 times slower at
-# 42% steal than at 0%. So each run also records the host's steal time over the run (`steal_pct`,
-# from `/proc/stat`; `-` for runs recorded before it was), and a time measured at more than 10%
-# steal says more about the host than about the notebook. The host can also slow this machine down
-# with no steal showing at all (on 14 December, 0% steal while the benchmark step took 2-4 times its
-# usual 0.23 s), so each run also records a *host speed gauge* (`host_tflops`,
-# `garnet_lib.reports.host_speed_tflops`): the TFLOP/s of one bf16 conv3d, the workbook's main kernel,
+# its CPU time is *stolen* (given to other guests), and the same work takes longer. So each run also
+# records the host's steal time over the run (`steal_pct`, from `/proc/stat`; `-` for runs recorded
+# before it was), and a time measured at more than 10% steal says more about the host than about the
+# notebook. The host can also slow this machine down with no steal showing at all, so each run also
+# records a *host speed gauge* (`host_tflops`,
+# `garnet_lib.runcost.host_speed_tflops`): the TFLOP/s of one bf16 conv3d, the workbook's main kernel,
 # measured at the start and the end of the run (a fraction of a second). Compare a row's gauge with
 # the others: half the gauge means about twice the time for the same work.
 
 # %% tags=[]
-display(Markdown(results.costs_table(reports.read_run_costs(), PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
-total = results.cost_rows([r for r in reports.read_run_costs() if r["profile"] == PROFILE], NOTEBOOK_ORDER)[-1]
+display(Markdown(runcost.costs_table(runcost.read_run_costs(), PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
+total = runcost.cost_rows([r for r in runcost.read_run_costs() if r["profile"] == PROFILE], NOTEBOOK_ORDER)[-1]
 n_nb = len(NOTEBOOK_ORDER)
 for kind, aim, what in (("empty", 120, "from empty caches"), ("cached", 10, "checkpoints cached, evaluations computed"),
                         ("results", 10, "checkpoints and evaluations cached")):
@@ -145,5 +128,5 @@ for kind, aim, what in (("empty", 120, "from empty caches"), ("cached", 10, "che
              if total.get(kind + "_tflops") is not None else ""))
 
 # %% tags=[]
-cost.finish(details=f"{len(tables)} tables read")
+cost.finish(details=f"{len(found)} tables read")
 print(cost)

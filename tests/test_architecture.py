@@ -54,8 +54,9 @@ def test_layers_import_downward_only():
     """config -> camera -> shapes/scenes -> render -> voxels -> data -> unproject -> models -> train
     -> metrics/evaluation -> reports and viz: a module never imports one of a later layer."""
     order = ["config", "utils", "evalcache", "progress", "camera", "shapes", "scenes", "render", "voxels", "rooms", "data",
-             "unproject", "carving", "models", "checkpoints", "train", "metrics", "evaluation", "segmentation",
-             "experiments", "policy", "noise_study", "reports", "results", "estimate", "viz_unproject", "viz", "testing"]
+             "unproject", "carving", "models", "checkpoints", "train", "metrics", "tables", "claims",
+             "runcost", "evaluation", "segmentation",
+             "experiments", "policy", "noise_study", "estimate", "readme", "viz_unproject", "viz", "testing"]
     rank = {f"garnet_lib.{m}": i for i, m in enumerate(order)}
 
     def layer(mod):
@@ -98,4 +99,29 @@ def test_no_module_imports_another_modules_private_names():
             if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").startswith("garnet_lib")):
                 bad += [f"{path.relative_to(PKG)} imports {node.module}.{a.name}" for a in node.names
                         if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not bad, bad
+
+
+def test_pictures_only_draw():
+    """viz draws what the library computed: it renders, voxelizes and runs no network itself."""
+    computing = {"garnet_lib.render", "garnet_lib.voxels", "garnet_lib.shapes", "garnet_lib.scenes",
+                 "garnet_lib.models", "garnet_lib.evaluation", "garnet_lib.train"}
+    for mod in ("garnet_lib.viz", "garnet_lib.viz_unproject"):
+        used = {d for d in _imports()[mod] if ".".join(d.split(".")[:2]) in computing}
+        assert not used, f"{mod} imports {sorted(used)}"
+
+
+def test_the_policy_package_imports_in_its_order():
+    """env -> reinforce -> search -> notebook -> tables: a submodule never imports a later one."""
+    order = ["env", "reinforce", "search", "notebook", "tables"]
+    graph = _imports()
+    subs = sorted(m for m in graph if m.startswith("garnet_lib.policy."))
+    assert [m.rsplit(".", 1)[1] for m in subs] == sorted(order), f"unlisted policy modules: {subs}"
+    bad = []
+    for m in subs:
+        mine = order.index(m.rsplit(".", 1)[1])
+        for d in graph[m]:
+            name = d.split(".")[2] if d.startswith("garnet_lib.policy.") else None
+            if name in order and order.index(name) > mine:
+                bad.append(f"{m} imports {d}")
     assert not bad, bad

@@ -6,7 +6,7 @@ import pytest
 
 from garnet_lib import estimate as E
 from garnet_lib.config import ENVIRONMENTS, ROOMS, get_profile
-from garnet_lib.reports import RUN_COST_COLUMNS
+from garnet_lib.runcost import RUN_COST_COLUMNS
 
 CPU = get_profile("cpu")
 

@@ -14,7 +14,7 @@ from garnet_lib.config import CATEGORIES, get_profile
 from garnet_lib.data import ViewSequenceDataset, collate
 from garnet_lib.evaluation import depth_quality, evaluate
 from garnet_lib.metrics import area_under_curve, iou, mean_per_view, per_category, per_view_iou
-from garnet_lib.reports import paper_table1, paper_tables_path, table1_rows
+from garnet_lib.tables import paper_table1, paper_tables_path, table1_rows
 
 # ---------------------------------------------------------------------------------------------
 # Analytic scenes: a sphere (optionally above a table plane), exact z-depth from camera.py
@@ -342,7 +342,7 @@ def test_table1_intervals_come_from_the_scene_bootstrap(tmp_path):
 
 
 def test_table1_claims_verdicts_follow_the_paired_intervals():
-    from garnet_lib.reports import table1_claims
+    from garnet_lib.claims import table1_claims
 
     rng = np.random.default_rng(0)
     n, scene = 60, np.repeat(np.arange(30), 2)

@@ -9,11 +9,11 @@ import pytest
 import torch
 import torch.nn as nn
 
-from garnet_lib import noise_study, reports
+from garnet_lib import claims, noise_study
 from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.checkpoints import run_config, run_hash
-from garnet_lib.config import CATEGORIES, get_profile
-from garnet_lib.data import ViewSequenceDataset, collate
+from garnet_lib.config import get_profile
+from garnet_lib.data import ViewSequenceDataset
 from garnet_lib.evaluation import evaluate
 from garnet_lib.models import build_model
 from garnet_lib.testing import synthetic_batch
@@ -201,7 +201,7 @@ def test_training_with_noise_is_seeded_and_reaches_the_model(arrays):
 
 def test_noisy_training_resumes_exactly(arrays, tmp_path, monkeypatch):
     _, h2 = _run(arrays, 2, pose_noise=NOISE, checkpoint_every=1)
-    m4, h4 = _run(arrays, 4, pose_noise=NOISE, checkpoint_every=1)
+    m4, h4 = _run(arrays, 4, pose_noise=NOISE, checkpoint_every=1, extend=True)
     assert h4["meta"]["resumed_from"] == 2 and h4["loss"][:2] == h2["loss"]
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "other"))
     m4u, h4u = _run(arrays, 4, pose_noise=NOISE)
@@ -291,23 +291,23 @@ def test_table5_claims_against_hand_computed_differences(tmp_path):
              acc: _fake(base - [0, .05, .10, .12], scenes)}
     noisy = {gt: _fake(base - 0.01, scenes), ind: _fake(base - [0, .02, .03, .04], scenes),
              acc: _fake(base + [0, .05, .05, .05], scenes)}
-    paper = reports.paper_table5()
-    rows = noise_study.table5_claims({"grnn": clean, "grnn_noise": noisy}, paper)
-    by = {(r["claim"][:12], r["test"]): r for r in rows}
-    r = by["noise degrad", ind]
-    assert r["here"] == pytest.approx(0.10) and r["verdict"] == "holds"
-    assert r["retained"] == pytest.approx(np.mean(base[:, 3] - 0.10) / np.mean(base[:, 3]))
+    md = noise_study.table5_claims({"grnn": clean, "grnn_noise": noisy}, out_dir=tmp_path)
+    rows = claims.read_claims(tmp_path)["table5"]
+    by = {(r["key"], r["setting"]): r for r in rows}
+    r = by["noise_degrades", ind]
+    assert r["mean"] == pytest.approx(0.10) and r["verdict"] == "holds"
+    retained = np.mean(base[:, 3] - 0.10) / np.mean(base[:, 3])
+    assert r["note"] == f"retains {retained:.0%} of the exact-egomotion IoU"
     assert r["paper"] == pytest.approx(0.64 - 0.56)
-    r = by["... graceful", acc]
-    assert r["here"] == pytest.approx(np.mean(base[:, 3] - 0.12 - base[:, 0]))
-    r = by["training wit", ind]
-    assert r["here"] == pytest.approx(0.06) and r["verdict"] == "holds"
-    assert r["recovered"] == pytest.approx(0.6) and r["paper"] == pytest.approx(0.59 - 0.56)
-    assert by["training wit", acc]["recovered"] == pytest.approx(0.17 / 0.12)
-    md = reports.table5_claims_table(rows, out_dir=tmp_path)
+    r = by["noise_graceful", acc]
+    assert r["mean"] == pytest.approx(np.mean(base[:, 3] - 0.12 - base[:, 0]))
+    r = by["noise_training", ind]
+    assert r["mean"] == pytest.approx(0.06) and r["verdict"] == "holds"
+    assert r["note"] == "recovers 60% of the loss" and r["paper"] == pytest.approx(0.59 - 0.56)
+    assert by["noise_training", acc]["note"] == f"recovers {0.17 / 0.12:.0%} of the loss"
     assert "holds" in md and (tmp_path / "table5_claims.csv").exists()
     # Table 5 itself: ours after the last view beside the paper's
-    t5 = reports.table5_rows({"grnn": clean, "grnn_noise": noisy}, out_dir=tmp_path)
+    t5 = noise_study.table5_rows({"grnn": clean, "grnn_noise": noisy}, out_dir=tmp_path)
     assert [r["test"] for r in t5] == [gt, ind, acc]
     assert t5[1]["grnn"] == pytest.approx(np.mean(base[:, 3] - 0.10))
     assert t5[1]["grnn_paper"] == 0.56 and t5[2]["grnn_noise_paper"] == 0.58
@@ -327,6 +327,6 @@ def test_degradation_rows_pair_the_drop(tmp_path):
     assert r["vs_reference"] == pytest.approx(-0.05)
     assert r["retained"] == pytest.approx(np.mean(base[:, 3] - 0.05) / np.mean(base[:, 3]))
     assert "vs_reference" not in next(r for r in rows if r["model"] == "grnn")
-    assert "lsm" not in reports.noise_curve_table(rows, out_dir=tmp_path)  # labelled, not keyed
+    assert "lsm" not in noise_study.noise_curve_table(rows, out_dir=tmp_path)  # labelled, not keyed
     assert (tmp_path / "06_sigma_curves.csv").exists()
     assert not math.isnan(r["iou_lo"])

@@ -3,7 +3,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from garnet_lib import data, reports, rooms
+from garnet_lib import claims, data, rooms, tables
 from garnet_lib.camera import ViewSphere, voxel_centers
 from garnet_lib.checkpoints import find_runs, run_config
 from garnet_lib.config import CATEGORIES, ROOMS, RoomConfig, get_profile, room_config
@@ -208,7 +208,7 @@ def _fake_results(means: dict, n_scenes=20, T=4, seed=0):
 
 def test_table2_rows_and_claims_from_hand_made_results(tmp_path):
     res = _fake_results({"grnn": [0.30, 0.34, 0.37, 0.40], "lstm": [0.10, 0.11, 0.12, 0.12]})
-    rows = reports.table2_rows(res, out_dir=tmp_path)
+    rows = tables.table2_rows(res, out_dir=tmp_path)
     by = {(r["method"], r["source"]): r for r in rows}
     assert by[("ours", "paper")]["view_1"] == pytest.approx(0.24)
     assert by[("1D-LSTM", "paper")]["view_4"] == pytest.approx(0.18)
@@ -216,14 +216,11 @@ def test_table2_rows_and_claims_from_hand_made_results(tmp_path):
     assert ours["view_4"] == pytest.approx(res["grnn"]["iou"][:, 3].mean())
     assert ours["view_4_lo"] < ours["view_4"] < ours["view_4_hi"]
     assert "SUNCG" in (tmp_path / "table2.md").read_text()
-    md = reports.table2_claims(res, out_dir=tmp_path)
+    md = claims.table2_claims(res, out_dir=tmp_path)
     assert "| holds |" in md
-    flipped = reports.table2_claims({"grnn": res["lstm"], "lstm": res["grnn"]})
+    flipped = claims.table2_claims({"grnn": res["lstm"], "lstm": res["grnn"]})
     assert "| reversed |" in flipped
-    from garnet_lib import results
-
-    tables = results.load_tables(tmp_path)
-    verdicts = {r["claim"]: r["verdict"] for r in results.check_claims(tables)}
+    verdicts = {r["claim"]: r["verdict"] for r in claims.summary_rows(claims.read_claims(tmp_path))}
     assert verdicts["ours beats the 1D-LSTM on the room sub-scenes"] == "holds"
 
 

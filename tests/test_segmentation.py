@@ -9,7 +9,7 @@ from scipy.spatial import ConvexHull
 from garnet_lib import segmentation as sg
 from garnet_lib.camera import Grid, ViewSphere, intrinsics, relative_rotation_torch
 from garnet_lib.config import get_profile, multi_class_index
-from garnet_lib.models import build_model, contrastive_embedding_loss, downsample_labels, object_class_loss
+from garnet_lib.models import build_model, contrastive_embedding_loss, object_class_loss
 
 S = 16
 
@@ -256,22 +256,22 @@ def _hand_made_results(grow: float, n: int = 40, T: int = 4, seed: int = 0):
 
 
 def test_table4_claims_verdicts_follow_the_numbers(tmp_path):
-    from garnet_lib import reports
+    from garnet_lib import claims
 
-    up = reports.table4_claims(_hand_made_results(0.05), {"accuracy": 0.2}, out_dir=tmp_path)
+    up = claims.table4_claims(_hand_made_results(0.05), {"accuracy": 0.2}, out_dir=tmp_path)
     assert up.count("| holds |") == 4
-    down = reports.table4_claims(_hand_made_results(-0.05), {"accuracy": 0.9})
+    down = claims.table4_claims(_hand_made_results(-0.05), {"accuracy": 0.9})
     assert down.count("| reversed |") == 4
-    flat = reports.table4_claims(_hand_made_results(0.0), {"accuracy": 0.2})
+    flat = claims.table4_claims(_hand_made_results(0.0), {"accuracy": 0.2})
     assert flat.count("| not resolved |") == 3 and flat.count("| holds |") == 1
     assert (tmp_path / "table4_claims.csv").exists()
 
 
 def test_table4_rows_and_merge_table(tmp_path):
-    from garnet_lib import reports
+    from garnet_lib import tables
 
     res = _hand_made_results(0.05)
-    md = reports.table4_rows(res, {"accuracy": 0.25, "class": 0}, out_dir=tmp_path)
+    md = tables.table4_rows(res, {"accuracy": 0.25, "class": 0}, out_dir=tmp_path)
     assert "3D segmentation IoU, k known" in md and "| paper |" in md
     import csv
 
@@ -281,7 +281,7 @@ def test_table4_rows_and_merge_table(tmp_path):
     assert float(ours["view_4_lo"]) < float(ours["view_4"]) < float(ours["view_4_hi"])
     paper = next(r for r in rows if r["source"] == "paper" and r["metric"].startswith("3D segmentation IoU, k known"))
     assert float(paper["view_1"]) == pytest.approx(0.60)
-    mt = reports.merge_threshold_table(res, out_dir=tmp_path)
+    mt = tables.merge_threshold_table(res, out_dir=tmp_path)
     assert mt.count("\n") == 2 + 3
     exact = list(csv.DictReader(open(tmp_path / "04_merge_threshold.csv")))
     assert [float(r["exact"]) for r in exact] == [0.0, 1.0, 0.0]

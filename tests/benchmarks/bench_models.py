@@ -27,7 +27,7 @@ the 3D convolutions of forward and backward, counted exactly by ``torch.utils.fl
 one iteration, over the median time) and its share of the CPU's nominal fp32 peak
 (:func:`nominal_fp32_peak`: cores x FLOP per cycle of two FMA pipes of the widest vector x the clock
 that ``/proc/cpuinfo`` reports). The ``gauge`` line is the host speed gauge of the run records
-(:func:`garnet_lib.reports.host_speed_tflops`: one conv3d in the workbook's precision).
+(:func:`garnet_lib.runcost.host_speed_tflops`: one conv3d in the workbook's precision).
 
 ``--gru-split`` adds the split-input ConvGRU, ``--reference`` the straightforward formulation the
 fused ConvGRU and folded unprojection replaced (:func:`use_reference`), timed alternately with the
@@ -56,7 +56,7 @@ from torch.utils.flop_counter import flop_registry
 from garnet_lib.config import get_profile
 from garnet_lib.experiments import baseline_budget
 from garnet_lib.models import GRNN, MODEL_NAMES, ConvGRU3d, build_model, occupancy_loss, target_for
-from garnet_lib.reports import host_speed_tflops
+from garnet_lib.runcost import host_speed_tflops
 from garnet_lib.testing import Timing, synthetic_batch, time_call
 from garnet_lib.unproject import unproject_sequence
 from garnet_lib.utils import bf16_supported, cpu_kind

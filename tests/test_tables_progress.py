@@ -12,12 +12,12 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 from tqdm.std import tqdm as std_tqdm  # noqa: E402
 
-from garnet_lib import progress, reports, viz  # noqa: E402
+from garnet_lib import progress, runcost, tables, viz  # noqa: E402
 
 
 def test_write_table_csv_full_precision_markdown_formatted(tmp_path):
     rows = [{"method": "ours", "iou": 0.123456, "n": 3}, {"method": "LSM", "iou": math.nan, "n": 4}]
-    csv_path, md_path = reports.write_table(rows, ["method", "iou", "n"], tmp_path, "t", title="**T**")
+    csv_path, md_path = tables.write_table(rows, ["method", "iou", "n"], tmp_path, "t", title="**T**")
     got = list(csv.DictReader(open(csv_path)))
     assert got == [{"method": "ours", "iou": "0.123456", "n": "3"}, {"method": "LSM", "iou": "", "n": "4"}]
     md = md_path.read_text().splitlines()
@@ -28,37 +28,37 @@ def test_write_table_csv_full_precision_markdown_formatted(tmp_path):
 
 def test_markdown_table_rejects_mismatched_headers():
     with pytest.raises(ValueError, match="2 headers for 1 columns"):
-        reports.markdown_table([{"a": 1}], ["a"], headers=["a", "b"])
+        tables.markdown_table([{"a": 1}], ["a"], headers=["a", "b"])
 
 
 def test_run_cost_rows_are_replaced_per_notebook_and_profile(tmp_path):
-    a = reports.RunCost("01_x", "smoke")
+    a = runcost.RunCost("01_x", "smoke")
     row = a.finish(details="first", out_dir=tmp_path)
     assert row["wall_s"] >= 0 and row["peak_rss_mb"] > 10  # this process is larger than 10 MB
-    reports.RunCost("01_x", "smoke").finish(details="second", out_dir=tmp_path)
-    reports.RunCost("01_x", "cpu").finish(out_dir=tmp_path)
-    rows = reports.read_run_costs(tmp_path / "run_costs.csv")
+    runcost.RunCost("01_x", "smoke").finish(details="second", out_dir=tmp_path)
+    runcost.RunCost("01_x", "cpu").finish(out_dir=tmp_path)
+    rows = runcost.read_run_costs(tmp_path / "run_costs.csv")
     assert [(r["notebook"], r["profile"], r["details"]) for r in rows] == [("01_x", "cpu", ""), ("01_x", "smoke", "second")]
     assert "recorded in run_costs.csv" in str(a) and "first" in str(a)
     from garnet_lib.utils import cpu_kind
 
     assert {r["cpu"] for r in rows} == {cpu_kind()} and cpu_kind().startswith(torch.backends.cpu.get_cpu_capability())
     with pytest.raises(ValueError, match="notebook must be a non-empty name"):
-        reports.RunCost("", "cpu")
+        runcost.RunCost("", "cpu")
 
 
 def test_run_costs_keep_the_last_run_of_each_cache_state(tmp_path):
     for caches, details in [("empty", "first"), ("cached", "second"), ("empty", "third"), ("partial", "fourth")]:
-        reports.RunCost("03_x", "cpu").finish(details=details, out_dir=tmp_path, caches=caches)
-    rows = reports.read_run_costs(tmp_path / "run_costs.csv")
+        runcost.RunCost("03_x", "cpu").finish(details=details, out_dir=tmp_path, caches=caches)
+    rows = runcost.read_run_costs(tmp_path / "run_costs.csv")
     assert sorted((r["caches"], r["details"]) for r in rows) == [("cached", "second"), ("empty", "third"),
                                                                ("partial", "fourth")]
     with pytest.raises(ValueError, match="caches must be one of empty, cached, results, partial, none"):
-        reports.RunCost("03_x", "cpu").finish(out_dir=tmp_path, caches="warm")
+        runcost.RunCost("03_x", "cpu").finish(out_dir=tmp_path, caches="warm")
     # a file written before the column existed still reads, its rows marked
     (tmp_path / "old.csv").write_text("notebook,profile,wall_s,peak_rss_mb,peak_child_rss_mb,cores,finished_utc,details\n"
                                       "01_x,cpu,1.0,2.0,3.0,2,t,\n")
-    assert reports.read_run_costs(tmp_path / "old.csv")[0]["caches"] == "unrecorded"
+    assert runcost.read_run_costs(tmp_path / "old.csv")[0]["caches"] == "unrecorded"
 
 
 def test_steal_percent_from_two_readings(tmp_path):
@@ -66,32 +66,32 @@ def test_steal_percent_from_two_readings(tmp_path):
     # counters are already inside user time and must not count twice
     before = [100, 0, 10, 50, 0, 0, 0, 20, 7, 0]
     after = [150, 0, 15, 65, 0, 0, 0, 50, 40, 0]
-    assert reports.steal_percent(before, after) == pytest.approx(30.0)
-    assert reports.steal_percent(before, before) is None and reports.steal_percent(None, after) is None
+    assert runcost.steal_percent(before, after) == pytest.approx(30.0)
+    assert runcost.steal_percent(before, before) is None and runcost.steal_percent(None, after) is None
     stat = tmp_path / "stat"
     stat.write_text("cpu  1 2 3 4 5 6 7 8 9 10\ncpu0 1 1 1 1 1 1 1 1 1 1\n")
-    assert reports.host_cpu_ticks(stat) == [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
+    assert runcost.host_cpu_ticks(stat) == [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
     stat.write_text("intr 5\n")
-    assert reports.host_cpu_ticks(stat) is None and reports.host_cpu_ticks(tmp_path / "absent") is None
+    assert runcost.host_cpu_ticks(stat) is None and runcost.host_cpu_ticks(tmp_path / "absent") is None
 
 
 def test_run_cost_records_cpu_time_and_steal(tmp_path):
-    cost = reports.RunCost("01_x", "cpu")
+    cost = runcost.RunCost("01_x", "cpu")
     t = time.process_time()
     while time.process_time() - t < 0.2:  # burn 0.2 s of CPU
         pass
     row = cost.finish(out_dir=tmp_path)
     assert row["cpu_s"] >= 0.15
-    if reports.host_cpu_ticks() is not None:  # Linux
+    if runcost.host_cpu_ticks() is not None:  # Linux
         assert 0.0 <= row["steal_pct"] <= 100.0 and "host steal" in str(cost)
-    back = reports.read_run_costs(tmp_path / "run_costs.csv")[0]
+    back = runcost.read_run_costs(tmp_path / "run_costs.csv")[0]
     assert float(back["cpu_s"]) == pytest.approx(row["cpu_s"])
     assert row["host_tflops"] > 0 and float(back["host_tflops"]) == row["host_tflops"]
     assert "host speed gauge" in str(cost)
     # a row from before the columns existed reads them as empty
     (tmp_path / "old.csv").write_text("notebook,profile,caches,wall_s,peak_rss_mb,peak_child_rss_mb,cores,finished_utc,"
                                       "details\n01_x,cpu,empty,1.0,2.0,3.0,2,t,\n")
-    old = reports.read_run_costs(tmp_path / "old.csv")[0]
+    old = runcost.read_run_costs(tmp_path / "old.csv")[0]
     assert old["steal_pct"] == "" and old["cpu_s"] == "" and old["host_tflops"] == "" and old["wall_s"] == "1.0"
 
 
@@ -99,27 +99,27 @@ def test_host_speed_gauge_counts_its_flops_as_torch_does():
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    conv, x, flops, bf16 = reports.gauge_workload()
+    conv, x, flops, bf16 = runcost.gauge_workload()
     counter = FlopCounterMode(display=False)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16), counter:
         conv(x)
     assert counter.get_total_flops() == flops
-    rate = reports.host_speed_tflops(repeats=3)
+    rate = runcost.host_speed_tflops(repeats=3)
     assert 0 < rate < 1e3 and rate == rate  # TFLOP/s, finite
 
 
 def test_cache_state():
-    assert [reports.cache_state(c, t) for c, t in [(0, 0), (3, 3), (0, 3), (1, 3)]] == ["none", "empty", "cached",
+    assert [runcost.cache_state(c, t) for c, t in [(0, 0), (3, 3), (0, 3), (1, 3)]] == ["none", "empty", "cached",
                                                                                        "partial"]
     # every checkpoint reused: "results" only when every evaluation was read back, none computed
     hits, miss, unc = {"hits": 5, "misses": 0, "uncached": 0}, {"hits": 5, "misses": 1, "uncached": 0}, \
         {"hits": 5, "misses": 0, "uncached": 1}
-    assert reports.cache_state(0, 3, hits) == "results"
-    assert [reports.cache_state(0, 3, e) for e in (miss, unc, {"hits": 0, "misses": 0, "uncached": 0})] == ["cached"] * 3
-    assert reports.cache_state(3, 3, hits) == "empty" and reports.cache_state(1, 3, hits) == "partial"
-    assert reports.cache_state(0, 0, hits) == "none"
+    assert runcost.cache_state(0, 3, hits) == "results"
+    assert [runcost.cache_state(0, 3, e) for e in (miss, unc, {"hits": 0, "misses": 0, "uncached": 0})] == ["cached"] * 3
+    assert runcost.cache_state(3, 3, hits) == "empty" and runcost.cache_state(1, 3, hits) == "partial"
+    assert runcost.cache_state(0, 0, hits) == "none"
     with pytest.raises(ValueError, match="0 <= computed <= total"):
-        reports.cache_state(4, 3)
+        runcost.cache_state(4, 3)
 
 
 def test_progress_bar_is_tqdm_in_a_terminal():
@@ -169,7 +169,7 @@ def test_viz_save_writes_the_file_and_shows_that_picture(tmp_path, monkeypatch):
 
 
 def test_training_table_states_the_rule_and_the_stop(tmp_path):
-    from garnet_lib.reports import training_table
+    from garnet_lib.tables import training_table
 
     plateau = {"val_loss": {"250": 0.08, "500": 0.0795}, "stopped_at": 500, "reason": "not 1% below",
                "rule": {"chunk": 250, "tolerance": 0.01, "max_iterations": 1250}}
@@ -184,7 +184,7 @@ def test_training_table_states_the_rule_and_the_stop(tmp_path):
 
 def test_learnt_input_table_means_per_view(tmp_path):
     ab = {"predicted": {"iou": [[0.1, 0.2], [0.3, 0.4]]}, "true mask": {"iou": [[0.5, 0.5], [0.5, 0.7]]}}
-    md = reports.learnt_input_table(ab, reference={"iou": [[1.0, 1.0], [0.0, 0.5]]}, out_dir=tmp_path)
+    md = tables.learnt_input_table(ab, reference={"iou": [[1.0, 1.0], [0.0, 0.5]]}, out_dir=tmp_path)
     lines = md.splitlines()
     assert lines[0] == "| what is unprojected | IoU view 1 | IoU view 2 | mean |"
     assert lines[2] == "| ours + learnt depth, predicted depth and mask | 0.200 | 0.300 | 0.250 |"
@@ -251,3 +251,21 @@ def test_voxel_image_draws_one_collection_of_the_exposed_faces():
     assert (np.ptp(ratios, axis=1) < 1e-6).sum() == 6
     assert np.all(faces[:, 3] == 1.0)
     plt.close(fig)
+
+
+def test_cite_prints_a_tables_number_from_rows_or_from_its_csv(tmp_path):
+    rows = [{"method": "ours", "source": "ours", "v1": 0.6789, "v1_lo": 0.61, "v1_hi": 0.70, "n": 3},
+            {"method": "ours", "source": "paper", "v1": 0.55, "v1_lo": math.nan, "v1_hi": math.nan, "n": 2},
+            {"method": "LSM", "source": "ours", "v1": -0.321, "v1_lo": -0.34, "v1_hi": -0.30, "n": 1.5}]
+    assert tables.cite(rows, {"method": "ours", "source": "ours"}, "v1") == "0.68"
+    assert tables.cite(rows, {"method": "ours", "source": "ours"}, "v1", interval=True) == "0.68 [0.61, 0.70]"
+    assert tables.cite(rows, {"source": "paper"}, "v1", interval=True) == "0.55"  # no interval: none shown
+    assert tables.cite(rows, {"method": "LSM"}, "v1", digits=3, signed=True, interval=True) == "-0.321 [-0.340, -0.300]"
+    assert tables.cite(rows, {"method": "ours"}, "v1", interval=("v1_hi", "v1_lo")) == "0.68 [0.70, 0.61]"
+    assert tables.cite(rows, {"method": "absent"}, "v1") == "-" and tables.cite(rows, {"method": "ours"}, "nope") == "-"
+    tables.write_table(rows, ["method", "source", "v1", "v1_lo", "v1_hi", "n"], tmp_path, "t")
+    back = tables.read_table(tmp_path, "t")
+    assert back[0]["v1"] == pytest.approx(0.6789) and back[0]["method"] == "ours" and math.isnan(back[1]["v1_lo"])
+    assert tables.cite(back, {"n": 1.5}, "v1", signed=True) == "-0.32"  # numbers match as numbers
+    assert tables.cite(back, {"method": "ours", "source": "ours"}, "v1", interval=True) == "0.68 [0.61, 0.70]"
+    assert tables.read_table(tmp_path, "never_written") == []
