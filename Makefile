@@ -54,6 +54,12 @@ reproduce: env sync
 		GARNET_PROFILE=$(PROFILE) GARNET_FIGURES=$$figs MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $$nb $$out; \
 		if [ "$$out" = "$$nb" ]; then $(VENV)/bin/jupytext --sync $$nb >/dev/null; fi; \
 	done
+	@if [ "$(PROFILE)" = cpu ]; then $(PY) -m garnet_lib.readme; fi
+
+# README.md's results section, rewritten from figures/*.csv (the cpu run's); --check fails when stale.
+.PHONY: readme
+readme: env
+	$(PY) -m garnet_lib.readme
 
 test: env unit nbtest lab-check
 

@@ -1,0 +1,159 @@
+"""The README's results section (``garnet_lib.readme``): generated from ``figures/``, never stale, no
+typed numbers, and ``--check`` exits 1 on a stale README."""
+import csv
+import re
+import shutil
+
+import pytest
+
+from garnet_lib import readme
+from garnet_lib.utils import REPO_ROOT
+
+FIGURES = REPO_ROOT / "figures"
+README = REPO_ROOT / "README.md"
+NUMBER = re.compile(r"\d+(?:\.\d+)?")
+
+
+def _csv_cells(paths) -> list[str]:
+    """Every header and cell of the CSV files ``paths``."""
+    cells = []
+    for path in paths:
+        with open(path, newline="") as f:
+            for row in csv.reader(f):
+                cells += row
+    return cells
+
+
+def _allowed_numbers(paths) -> set[str]:
+    """The numbers a section read from ``paths`` may show: every number written in a cell (or a header),
+    every numeric cell rounded to 0-3 decimals, and the counts ``0..n`` of rows (``n`` the longest file)."""
+    cells = _csv_cells(paths)
+    allowed = {tok for c in cells for tok in NUMBER.findall(c)}
+    for c in cells:
+        try:
+            v = float(c)
+        except ValueError:
+            continue
+        allowed |= {f"{abs(v):.{d}f}" for d in range(4)}
+    longest = max(sum(1 for _ in open(p)) for p in paths)
+    return allowed | {str(i) for i in range(longest + 1)}
+
+
+def _numbers_outside_code(text: str) -> list[str]:
+    """The numbers of ``text`` outside `code spans` (file names, commands, notebook names)."""
+    return NUMBER.findall(re.sub(r"`[^`]*`", " ", text))
+
+
+def test_committed_readme_section_is_what_the_committed_figures_give():
+    got = readme.section(README.read_text())
+    want = readme.render(FIGURES)
+    assert got == want, readme.STALE
+
+
+def test_rendering_is_deterministic():
+    assert readme.render(FIGURES) == readme.render(FIGURES)
+
+
+def test_every_number_in_the_section_comes_from_a_csv_it_read():
+    text, paths = readme.render_with_sources(FIGURES)
+    assert {p.name for p in paths} >= {"table1.csv", "results_claims.csv", "results_costs.csv", "run_costs.csv"}
+    allowed = _allowed_numbers(paths)
+    typed = sorted({n for n in _numbers_outside_code(text) if n not in allowed})
+    assert not typed, f"numbers in the generated section that no CSV it read holds: {typed}"
+
+
+def test_the_no_typed_numbers_check_catches_a_typed_number():
+    text, paths = readme.render_with_sources(FIGURES)
+    assert "123.457" not in _allowed_numbers(paths)
+    assert "123.457" in _numbers_outside_code(text + "\nSomeone typed 123.457 here.\n")
+
+
+def _copy_with(tmp_path, stem: str, match: dict, column: str, value: str):
+    """A copy of ``figures/`` in which ``column`` of the row of ``<stem>.csv`` matching ``match`` is ``value``."""
+    figs = tmp_path / "figures"
+    shutil.copytree(FIGURES, figs, ignore=shutil.ignore_patterns("*.png", "*.ply"))
+    path = figs / f"{stem}.csv"
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        fields, rows = reader.fieldnames, list(reader)
+    hits = [r for r in rows if all(r[k] == v for k, v in match.items())]
+    assert len(hits) == 1, (stem, match)
+    hits[0][column] = value
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    return figs
+
+
+@pytest.mark.parametrize("stem, match, column, value, shown", [
+    ("table1", {"method": "ours+gt depth", "source": "ours"}, "single_view_1", "0.9876", "0.99 / 0.70"),
+    ("results_costs", {"notebook": "03_recurrent_training"}, "empty_min", "123.456", "123.5 ("),
+    ("results_claims", {"table": "table2"}, "verdict", "reversed", "sub-scenes (`table2`): **reversed**"),
+    ("run_costs", {"notebook": "04_segmentation_clustering", "caches": "empty"}, "cpu", "AVX2",
+     "`AVX2`, `AVX512+bf16`"),
+])
+def test_a_changed_csv_value_changes_the_section(tmp_path, stem, match, column, value, shown):
+    before = readme.render(FIGURES)
+    assert shown not in before
+    after = readme.render(_copy_with(tmp_path, stem, match, column, value))
+    assert after != before
+    assert shown in after
+
+
+def test_the_avx2_pointer_goes_when_an_avx2_run_is_recorded(tmp_path):
+    if "No run on an `AVX2` CPU" not in readme.render(FIGURES):
+        pytest.skip("the committed run already records an AVX2 run")
+    figs = _copy_with(tmp_path, "run_costs", {"notebook": "01_data_rendering", "caches": "empty"}, "cpu", "AVX2")
+    assert "No run on an `AVX2` CPU" not in readme.render(figs)
+
+
+def test_a_missing_csv_names_the_notebook_that_writes_it(tmp_path):
+    figs = tmp_path / "figures"
+    shutil.copytree(FIGURES, figs, ignore=shutil.ignore_patterns("*.png", "*.ply"))
+    (figs / "table4.csv").unlink()
+    with pytest.raises(readme.MissingFigures, match="table4.csv is missing.*04_segmentation_clustering"):
+        readme.render(figs)
+
+
+def test_a_missing_column_is_named(tmp_path):
+    figs = tmp_path / "figures"
+    shutil.copytree(FIGURES, figs, ignore=shutil.ignore_patterns("*.png", "*.ply"))
+    path = figs / "results_claims.csv"
+    path.write_text(path.read_text().replace("verdict", "outcome", 1))
+    with pytest.raises(readme.MissingFigures, match="results_claims.csv has no column verdict.*08_results"):
+        readme.render(figs)
+
+
+def test_splice_replaces_only_the_section_and_needs_both_markers():
+    doc = f"# title\n\nprose 1.5\n\n{readme.BEGIN}\nold 0.1\n{readme.END}\n\nmore prose\n"
+    new = readme.splice(doc, "new\n")
+    assert new == f"# title\n\nprose 1.5\n\n{readme.BEGIN}\nnew\n{readme.END}\n\nmore prose\n"
+    assert readme.section(new) == "new\n"
+    assert readme.splice(new, "new\n") == new
+    with pytest.raises(ValueError, match="one line"):
+        readme.section("no markers here\n")
+    with pytest.raises(ValueError, match="one line"):
+        readme.section(f"{readme.END}\n{readme.BEGIN}\n")
+
+
+def test_check_exits_1_on_a_stale_readme_and_0_once_rewritten(tmp_path, capsys):
+    path = tmp_path / "README.md"
+    path.write_text(f"# t\n\n{readme.BEGIN}\nhand-typed 0.42\n{readme.END}\ntail\n")
+    assert readme.main(["--figures", str(FIGURES), "--readme", str(path), "--check"]) == 1
+    assert readme.STALE in capsys.readouterr().err
+    assert "hand-typed" in path.read_text()  # --check writes nothing
+
+    assert readme.main(["--figures", str(FIGURES), "--readme", str(path)]) == 0
+    text = path.read_text()
+    assert text.startswith(f"# t\n\n{readme.BEGIN}\n") and text.endswith(f"{readme.END}\ntail\n")
+    assert readme.section(text) == readme.render(FIGURES)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md"]  # no temporary file left
+    assert readme.main(["--figures", str(FIGURES), "--readme", str(path), "--check"]) == 0
+
+
+def test_check_exits_2_without_markers(tmp_path, capsys):
+    path = tmp_path / "README.md"
+    path.write_text("# no markers\n")
+    assert readme.main(["--figures", str(FIGURES), "--readme", str(path), "--check"]) == 2
+    assert "one line" in capsys.readouterr().err
