@@ -52,7 +52,7 @@ import torch
 import torch.nn as nn
 
 from .camera import WALK_RULE
-from .config import Profile, config_hash, get_profile
+from .config import LR_SCHEDULE_FIELDS, Profile, config_hash, get_profile
 from .data import data_identity
 from .models import model_version
 from .utils import arrays_digest, atomic_path, cache_root
@@ -112,6 +112,9 @@ def run_config(name: str, profile: Profile, env: str, seed: int = 0, walks_per_s
     """
     prof = profile.to_dict()
     prof["train"].pop("iterations", None)  # the length is the checkpoint's target, not the identity
+    if prof["train"].get("lr_schedule", "constant") == "constant":  # a constant rate: the identity it always had
+        for k in LR_SCHEDULE_FIELDS:
+            prof["train"].pop(k, None)
     cfg = {
         "format": CHECKPOINT_FORMAT,
         "profile": prof,

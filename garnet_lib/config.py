@@ -78,6 +78,13 @@ class ModelConfig:
     gru_norm: str = "none"  # ConvGRU pre-activation norm: none (the paper's equations) or layer
 
 
+#: The learning-rate schedules of :class:`TrainConfig` (``lr_schedule``).
+LR_SCHEDULES = ("constant", "cosine")
+#: The fields of :class:`TrainConfig` that shape the schedule; a constant-rate run's identity leaves
+#: them out (:func:`garnet_lib.checkpoints.run_config`), so it keeps the identity it always had.
+LR_SCHEDULE_FIELDS = ("lr_schedule", "lr_warmup", "lr_horizon", "lr_final")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimization; bf16 autocast and channels_last_3d where the CPU supports them."""
@@ -91,6 +98,14 @@ class TrainConfig:
     channels_last: bool = True
     log_every: int = 25
     freeze: tuple = ()  # submodules whose weights stay fixed, e.g. ("depthnet",) (names of named_modules)
+    # The learning rate over a run (garnet_lib.train.learning_rate): "constant" (lr throughout), or
+    # "cosine": a linear warm-up over lr_warmup iterations, then a cosine decay from lr to
+    # lr * lr_final at iteration lr_horizon (the run's cap, not a chunk of it, so that a chunked or
+    # resumed run follows one curve; 0: the run's own length), and lr * lr_final after it.
+    lr_schedule: str = "constant"
+    lr_warmup: int = 0
+    lr_horizon: int = 0
+    lr_final: float = 0.05
 
     def __post_init__(self):
         def positive_int(name, minimum=1):
@@ -113,6 +128,14 @@ class TrainConfig:
             raise ValueError(f"train.freeze must be a tuple of submodule names, got {self.freeze!r}")
         if self.amp not in ("auto", "off", "bf16"):
             raise ValueError(f"train.amp must be one of auto, off, bf16; got {self.amp!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"train.lr_schedule must be one of {', '.join(LR_SCHEDULES)}; got {self.lr_schedule!r}")
+        positive_int("lr_warmup", 0)
+        positive_int("lr_horizon", 0)
+        if self.lr_horizon and self.lr_warmup >= self.lr_horizon:
+            raise ValueError(f"train.lr_warmup ({self.lr_warmup}) must be below train.lr_horizon ({self.lr_horizon})")
+        if isinstance(self.lr_final, bool) or not isinstance(self.lr_final, (int, float)) or not 0 <= self.lr_final <= 1:
+            raise ValueError(f"train.lr_final must be a fraction in [0, 1], got {self.lr_final!r}")
 
 
 @dataclass(frozen=True)

@@ -136,6 +136,39 @@ def evaluate(model, dataset, threshold: float, batch_size: int = 4,
                   progress=progress, max_items=max_items)[frame]
 
 
+#: The occupancy thresholds a model's own threshold is chosen from on the val split (:func:`threshold_sweep`).
+THRESHOLD_GRID = tuple(round(0.1 * k, 1) for k in range(1, 10))
+
+
+def threshold_sweep(model, dataset, thresholds=THRESHOLD_GRID, batch_size: int = 4, device=None,
+                    amp: str = EVAL_AMP, max_items: int | None = None) -> dict:
+    """Per-sequence, per-view IoU of ``model`` over ``dataset`` at each of ``thresholds``, in one
+    pass (the ground truth of the model's frame, as :func:`evaluate`): ``{"iou": (K, N, T) float64
+    (threshold, sequence, view), "thresholds": (K,), "scene": (N,)}``."""
+    frame = _frame_of(model, None)
+    key = "occupancy" if frame == "reference" else "occupancy_world"
+    device = device_of(model, device)
+    n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
+    ious, scenes = [[] for _ in thresholds], []
+    with inference(model):
+        for _, batch in dataset_batches(dataset, n, batch_size, device):
+            with autocast(device, amp):
+                probs = predict_probs(model, batch).float()
+            for k, th in enumerate(thresholds):
+                ious[k].append(per_view_iou(probs, batch[key], float(th)).numpy())
+            scenes.append(batch["scene"].cpu().numpy())
+    return {"iou": np.stack([np.concatenate(x) for x in ious]).astype(np.float64),
+            "thresholds": np.asarray(thresholds, dtype=np.float64), "scene": np.concatenate(scenes)}
+
+
+def best_threshold(sweep: dict, view: int = -1) -> float:
+    """The threshold of :func:`threshold_sweep` with the highest mean IoU after ``view`` (1-based;
+    ``-1``: the last); the lower one on a tie."""
+    t = sweep["iou"].shape[2] - 1 if view == -1 else view - 1
+    means = sweep["iou"][:, :, t].mean(axis=1)
+    return float(sweep["thresholds"][int(np.argmax(means))])
+
+
 def validation_loss(model: torch.nn.Module, dataset, pos_weight: float, batch_size: int = 4,
                     device=None, max_items: int | None = None) -> float:
     """The training objective on held-out sequences: the mean occupancy cross-entropy (positive

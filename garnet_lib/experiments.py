@@ -159,6 +159,10 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
                          f"got chunk {chunk}, max_iterations {max_iterations}, tolerance {tolerance}")
     over = {"train": dict(overrides)} if overrides else None
     prof = resolve_profile(profile, over)
+    if prof.train.lr_schedule != "constant" and prof.train.lr_horizon == 0:  # the curve spans the cap, not a chunk
+        overrides = dict(overrides or {}, lr_horizon=max_iterations)
+        over = {"train": dict(overrides)}
+        prof = resolve_profile(profile, over)
     record_path = plateau_path(name, profile, env, seed, overrides)
     record = None if retrain else plateau_record(name, profile, env, seed, overrides)
     val_loss = dict(record["val_loss"]) if record else {}  # none, or unreadable: measured again

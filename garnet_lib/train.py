@@ -213,6 +213,25 @@ def freeze_modules(net: nn.Module, names) -> None:
         modules[n].requires_grad_(False)
 
 
+def learning_rate(tcfg, step: int) -> float:
+    """The learning rate of optimizer step ``step`` (0-based) under ``tcfg``'s schedule
+    (:class:`garnet_lib.config.TrainConfig`): ``lr`` when constant; with ``cosine``, ``lr * (step + 1)
+    / lr_warmup`` during the warm-up, then ``lr * (f + (1 - f) * (1 + cos(pi * p)) / 2)`` with ``p``
+    the fraction of the decay done (``(step - lr_warmup) / (lr_horizon - lr_warmup)``, at most 1) and
+    ``f = lr_final``. A function of the step alone, so a resumed or extended run follows the curve
+    of a straight one."""
+    if tcfg.lr_schedule == "constant":
+        return float(tcfg.lr)
+    if tcfg.lr_horizon < 1:
+        raise ValueError("a cosine schedule needs train.lr_horizon >= 1 (train_model sets it to the run's length)")
+    step = int(step)
+    if step < tcfg.lr_warmup:
+        return float(tcfg.lr) * (step + 1) / tcfg.lr_warmup
+    done = min(1.0, (step - tcfg.lr_warmup) / max(1, tcfg.lr_horizon - tcfg.lr_warmup))
+    f = float(tcfg.lr_final)
+    return float(tcfg.lr) * (f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * done)))
+
+
 def training_step(model_: nn.Module, net: nn.Module, batch: dict, optimizer, tcfg, device, where: str = ""):
     """One optimizer step of :func:`train_model`: forward under ``tcfg.amp``'s autocast, the
     occupancy loss (``tcfg.pos_weight``) plus :func:`auxiliary_losses`, backward, ``optimizer.step()``.
@@ -349,6 +368,9 @@ def train_model(name: str, profile=None, env: str = "single", seed: int = 0, ite
     prof = resolve_profile(profile, overrides)
     tcfg = prof.train
     iterations = int(tcfg.iterations if iterations is None else iterations)
+    if tcfg.lr_schedule != "constant" and tcfg.lr_horizon == 0:  # the schedule spans this run: part of its identity
+        prof = prof.with_overrides(train={"lr_horizon": max(iterations, tcfg.lr_warmup + 1)})
+        tcfg = prof.train
     ws, rank, local_rank = dist_env()
     distributed = ws > 1
     if device is None:
@@ -450,6 +472,8 @@ def _train(name, prof, env, seed, iterations, retrain, device, progress, arrays,
             if pose_noise is not None:
                 batch["angle_noise"] = training_pose_noise(pose_noise, seed, draws, dataset.T)
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(tcfg, it)
             loss, occ, aux = training_step(model_, net, batch, optimizer, tcfg, device,
                                            where=f"iteration {it} of {name}/{env}")
             it += 1

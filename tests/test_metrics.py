@@ -266,6 +266,28 @@ def test_evaluate_oracle_and_carving(cfg, tmp_path):
     assert np.all(np.diff(pv) >= -1e-9)
 
 
+def test_threshold_sweep_equals_evaluate_at_each_threshold(cfg):
+    from garnet_lib.evaluation import best_threshold, threshold_sweep
+
+    arrays = sphere_arrays(cfg, radii=[0.2, 0.3, 0.25], categories=[[0, -1], [3, 5], [1, -1]])
+    ds = ViewSequenceDataset(arrays, cfg, walks_per_scene=2, seed=7)
+    carving = SpaceCarving(cfg)
+    sweep = threshold_sweep(carving, ds, thresholds=(0.2, 0.5, 0.8), batch_size=3)
+    assert sweep["iou"].shape == (3, 6, 4)
+    for k, th in enumerate((0.2, 0.5, 0.8)):
+        np.testing.assert_allclose(sweep["iou"][k], evaluate(carving, ds, batch_size=3, threshold=th)["iou"])
+
+    def graded(batch):  # occupancy 0.6 inside, 0.3 on a one-voxel shell outside: best at 0.4 to 0.6
+        occ = batch["occupancy"].float()
+        shell = (torch.nn.functional.max_pool3d(occ, 3, stride=1, padding=1) - occ).clamp(min=0)
+        T = batch["depth"].shape[1]
+        return (0.6 * occ + 0.3 * shell)[:, None].expand(-1, T, -1, -1, -1, -1)
+
+    g = threshold_sweep(graded, ds, thresholds=(0.2, 0.5, 0.7))
+    np.testing.assert_allclose(g["iou"][1], 1.0)
+    assert g["iou"][0].mean() < 1 and best_threshold(g) == 0.5 and best_threshold(g, view=1) == 0.5
+
+
 def test_depth_quality_against_hand_computed_errors():
     """A depthnet stand-in whose predictions are known: errors and mask IoU computed by hand."""
 

@@ -173,3 +173,48 @@ def test_checkpoint_paths_are_built_only_by_the_store():
             if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value.strip("/") == "checkpoints":
                 bad.append(f"{path.relative_to(PKG)}:{node.lineno}")
     assert not bad, f"checkpoint paths built outside garnet_lib/checkpoints.py: {bad}"
+
+
+# -- the learning-rate schedule ----------------------------------------------------------------
+
+def test_learning_rate_schedule_shape():
+    from garnet_lib.train import learning_rate
+
+    t = get_profile("smoke").train.__class__(lr=1e-3, lr_schedule="cosine", lr_warmup=4, lr_horizon=14, lr_final=0.1)
+    lrs = [learning_rate(t, s) for s in range(20)]
+    assert lrs[:4] == pytest.approx([2.5e-4, 5e-4, 7.5e-4, 1e-3])  # linear warm-up
+    assert lrs[4] == pytest.approx(1e-3) and lrs[9] == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))  # half-way
+    assert lrs[14:] == pytest.approx([1e-4] * 6)  # the floor at and after the horizon
+    assert all(a >= b for a, b in zip(lrs[3:], lrs[4:]))
+    assert learning_rate(get_profile("smoke").train, 7) == get_profile("smoke").train.lr  # constant
+    with pytest.raises(ValueError, match="lr_warmup"):
+        t.__class__(lr_schedule="cosine", lr_warmup=5, lr_horizon=5)
+
+
+def test_a_constant_rate_keeps_its_identity_and_a_schedule_is_part_of_it(arrays):
+    from garnet_lib.checkpoints import run_config
+
+    prof = get_profile("smoke")
+    plain = run_config("tiny", prof, "single")
+    assert not set(plain["profile"]["train"]) & {"lr_schedule", "lr_warmup", "lr_horizon", "lr_final"}
+    cos = run_config("tiny", prof.with_overrides(train={"lr_schedule": "cosine", "lr_horizon": 8}), "single")
+    assert cos["profile"]["train"]["lr_horizon"] == 8 and cos != plain
+
+
+def test_a_chunked_scheduled_run_follows_the_straight_curve(arrays, cache, monkeypatch):
+    """A cosine run to its horizon of 6, trained as 4 then extended to 6, equals one straight run."""
+    def scheduled(n, **kw):
+        kw.setdefault("progress", False)
+        return train_model("tiny", PROFILE, "single", iterations=n, device="cpu", arrays=arrays,
+                           model_fn=TinyReconstruction, checkpoint_every=2, overrides={"train": {
+                               "amp": "off", "lr_schedule": "cosine", "lr_warmup": 1, "lr_horizon": 6}}, **kw)
+
+    scheduled(4)
+    chunked, hc = scheduled(6, extend=True)
+    monkeypatch.setenv("GARNET_CACHE", str(cache.parent / "straight"))
+    straight, hs = scheduled(6)
+    assert same(chunked, straight) and hc["loss"] == hs["loss"]
+    implicit, hi = train_model("tiny", PROFILE, "single", iterations=6, device="cpu", arrays=arrays,
+                               model_fn=TinyReconstruction, progress=False, overrides={"train": {
+                                   "amp": "off", "lr_schedule": "cosine", "lr_warmup": 1}})
+    assert hi["meta"]["hash"] == hs["meta"]["hash"]  # lr_horizon 0: the run's own length, 6
