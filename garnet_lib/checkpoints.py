@@ -66,6 +66,7 @@ CHECKPOINT_FILE = "checkpoint.pt"
 HISTORY_FILE = "history.json"
 POLICY_FILE = "policy.pt"
 PLATEAU_FILE = "plateau.json"
+BEST_FILE = "best.pt"
 #: The keys every stored training state has (:func:`read_state`).
 STATE_KEYS = frozenset({"model", "optimizer", "iteration", "history", "config", "hash", "done"})
 
@@ -155,8 +156,8 @@ def checkpoint_dir(cfg: dict) -> Path:
 
 def run_file(cfg: dict, name: str = CHECKPOINT_FILE) -> Path:
     """The file ``name`` (:data:`CHECKPOINT_FILE`, :data:`HISTORY_FILE`, :data:`POLICY_FILE`,
-    :data:`PLATEAU_FILE`) of the run identified by ``cfg``, in its :func:`checkpoint_dir`."""
-    if name not in (CHECKPOINT_FILE, HISTORY_FILE, POLICY_FILE, PLATEAU_FILE):
+    :data:`PLATEAU_FILE`, :data:`BEST_FILE`) of the run identified by ``cfg``, in its :func:`checkpoint_dir`."""
+    if name not in (CHECKPOINT_FILE, HISTORY_FILE, POLICY_FILE, PLATEAU_FILE, BEST_FILE):
         raise ValueError(f"run_file: unknown file {name!r} of a run folder")
     return checkpoint_dir(cfg) / name
 

@@ -4,8 +4,9 @@
 truth of the model's ``output_frame``); :func:`depth_quality` scores a depthnet's depth and mask, and
 :func:`learnt_input_ablation` what its errors cost a learnt-depth model;
 :func:`reference_frame_probs` gives any model's probabilities in the first view's frame (LSM's
-world-grid output resampled, :func:`world_to_reference`); :func:`validation_loss` is the held-out
-occupancy loss that decides when a baseline stops training. The IoU maths is :mod:`garnet_lib.metrics`.
+world-grid output resampled, :func:`world_to_reference`); :func:`threshold_sweep` scores every
+threshold of :data:`THRESHOLD_GRID` in one pass, :func:`best_threshold` picks a model's own on the
+val split. The IoU maths is :mod:`garnet_lib.metrics`.
 """
 from __future__ import annotations
 
@@ -141,12 +142,15 @@ THRESHOLD_GRID = tuple(round(0.1 * k, 1) for k in range(1, 10))
 
 
 def threshold_sweep(model, dataset, thresholds=THRESHOLD_GRID, batch_size: int = 4, device=None,
-                    amp: str = EVAL_AMP, max_items: int | None = None) -> dict:
+                    amp: str = EVAL_AMP, max_items: int | None = None, grid: Grid | None = None) -> dict:
     """Per-sequence, per-view IoU of ``model`` over ``dataset`` at each of ``thresholds``, in one
-    pass (the ground truth of the model's frame, as :func:`evaluate`): ``{"iou": (K, N, T) float64
-    (threshold, sequence, view), "thresholds": (K,), "scene": (N,)}``."""
+    pass: ``{"iou": (K, N, T) float64 (threshold, sequence, view), "thresholds": (K,), "scene": (N,)}``.
+    Scored against the ground truth of the model's frame, as :func:`evaluate`; with ``grid``, in the
+    first view's frame for every model, as :func:`evaluate_reference` (a world-grid model's
+    probabilities resampled there)."""
     frame = _frame_of(model, None)
-    key = "occupancy" if frame == "reference" else "occupancy_world"
+    resample = grid is not None and frame == "world"
+    key = "occupancy" if frame == "reference" or resample else "occupancy_world"
     device = device_of(model, device)
     n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
     ious, scenes = [[] for _ in thresholds], []
@@ -154,6 +158,8 @@ def threshold_sweep(model, dataset, thresholds=THRESHOLD_GRID, batch_size: int =
         for _, batch in dataset_batches(dataset, n, batch_size, device):
             with autocast(device, amp):
                 probs = predict_probs(model, batch).float()
+            if resample:
+                probs = world_to_reference(probs, batch["angles"], grid)
             for k, th in enumerate(thresholds):
                 ious[k].append(per_view_iou(probs, batch[key], float(th)).numpy())
             scenes.append(batch["scene"].cpu().numpy())
@@ -167,26 +173,6 @@ def best_threshold(sweep: dict, view: int = -1) -> float:
     t = sweep["iou"].shape[2] - 1 if view == -1 else view - 1
     means = sweep["iou"][:, :, t].mean(axis=1)
     return float(sweep["thresholds"][int(np.argmax(means))])
-
-
-def validation_loss(model: torch.nn.Module, dataset, pos_weight: float, batch_size: int = 4,
-                    device=None, max_items: int | None = None) -> float:
-    """The training objective on held-out sequences: the mean occupancy cross-entropy (positive
-    weight ``pos_weight``, as the model was trained) over every view of every sequence of
-    ``dataset``, against the ground truth of the model's output frame; fp32, no gradient."""
-    from .models import target_for
-    from .models.losses import occupancy_loss
-
-    device = device_of(model, device)
-    n = len(dataset) if max_items is None else min(len(dataset), int(max_items))
-    if n < 1:
-        raise ValueError("validation_loss needs a non-empty dataset")
-    total = 0.0
-    with inference(model):
-        for count, batch in dataset_batches(dataset, n, batch_size, device):
-            logits = model(batch)["occupancy_logits"].float()
-            total += float(occupancy_loss(logits, target_for(model, batch), pos_weight)) * count
-    return total / n
 
 
 def view_sensitivity(model, batch: dict, threshold: float, grid: Grid | None = None) -> dict:

@@ -15,8 +15,9 @@ import torch
 
 from .camera import Grid
 from .data import ViewSequenceDataset, collate, get_split
-from .evaluation import evaluate, evaluate_reference, reference_frame_probs, validation_loss, world_to_reference  # noqa: F401
-from .checkpoints import PLATEAU_FILE  # the held-out record's file name, named by the run store
+from .checkpoints import BEST_FILE, PLATEAU_FILE  # the plateau run's files, named by the run store
+from .evaluation import (best_threshold, evaluate, evaluate_reference, reference_frame_probs,  # noqa: F401
+                         threshold_sweep, world_to_reference)
 
 #: Test sequences: their own seed, so that every model sees the very same walks.
 TEST_WALK_SEED = 1000
@@ -29,18 +30,37 @@ def test_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = 2, arr
                                walks_per_scene=walks_per_scene, seed=TEST_WALK_SEED + seed)
 
 
-def val_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = 2) -> ViewSequenceDataset:
+#: The key suffix of a result scored at the profile's fixed threshold (:func:`run_reconstruction`).
+FIXED = "@fixed"
+#: Walks per val scene of :func:`val_dataset` (160 held-out sequences on the cpu profile's 40 scenes).
+VAL_WALKS = 4
+
+
+def val_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = VAL_WALKS) -> ViewSequenceDataset:
     """Fixed walks on the held-out ``val`` scenes of ``env``: the sequences that decide when a
-    baseline stops (:func:`train_until_plateau`); never trained on, never tested on."""
+    baseline stops (:func:`train_until_plateau`) and each model's threshold; never trained on,
+    never tested on."""
     arrays = get_split(profile, env, "val", seed=seed).load(progress=False)
     return ViewSequenceDataset(arrays, profile.data, seq_len=profile.data.seq_len,
                                walks_per_scene=walks_per_scene, seed=TEST_WALK_SEED + 700 + seed)
 
 
-#: The stopping rule of :func:`train_until_plateau`: the held-out loss is measured every ``chunk``
-#: iterations; training stops at the first measurement that is not at least ``tolerance``
-#: (relative) below the best one before it, or at the cap ``max_iterations``.
-PLATEAU_RULE = {"chunk": 250, "tolerance": 0.01}
+#: The stopping rule of :func:`train_until_plateau`: the held-out score (:func:`held_out_score`: IoU
+#: after the last view, at the model's best threshold on the val split) is measured every ``chunk``
+#: iterations and at the cap; a check *improves* when it beats the best score before it by more than
+#: ``tolerance`` (relative). Training stops after ``patience`` checks in a row that do not improve,
+#: or at the cap ``max_iterations``; the model returned is the best one measured.
+PLATEAU_RULE = {"chunk": 250, "tolerance": 0.01, "patience": 2}
+
+
+def held_out_score(model, val_set, batch_size: int = 4) -> dict:
+    """What :func:`train_until_plateau` measures: ``{"iou": mean IoU after the last view, "threshold":
+    the threshold of :data:`garnet_lib.evaluation.THRESHOLD_GRID` that gives it}`` on ``val_set``."""
+    sweep = threshold_sweep(model, val_set, batch_size=batch_size)
+    th = best_threshold(sweep)
+    k = list(sweep["thresholds"]).index(th)
+    return {"iou": float(sweep["iou"][k, :, -1].mean()), "threshold": th}
+
 
 #: How long each baseline of Table 1 may train under the rule, as fractions ``(numerator,
 #: denominator)`` of ours' fixed count (``profile.train.iterations``): ``cap``, the most iterations,
@@ -83,80 +103,119 @@ def plateau_next(val_loss: dict, chunk: int, max_iterations: int) -> int | None:
     return next((it for it in plateau_grid(chunk, max_iterations) if it not in val_loss), None)
 
 
-def plateau_stop(val_loss: dict, chunk: int, tolerance: float, max_iterations: int) -> tuple[int | None, str]:
-    """Where the rule of :data:`PLATEAU_RULE` stops, given ``{iteration: held-out loss}``.
+def plateau_stop(scores: dict, chunk: int, tolerance: float, max_iterations: int,
+                 patience: int = PLATEAU_RULE["patience"]) -> tuple[int | None, int | None, str]:
+    """Where the rule of :data:`PLATEAU_RULE` stops, given ``{iteration: held-out score}`` (higher is
+    better), and which iteration it keeps.
 
-    Returns ``(iteration, reason)``; ``(None, "")`` while it must train on."""
-    best = None
+    Returns ``(stop, best, reason)``: ``stop`` the iteration training ends at (``None`` while it must
+    train on), ``best`` the measured iteration of the highest score so far (the earlier on a tie)."""
+    best_it, best, since = None, None, 0
     for it in plateau_grid(chunk, max_iterations):
-        if it not in val_loss:
-            return None, ""
-        loss = val_loss[it]
-        if best is not None and loss > best * (1.0 - tolerance):
-            return it, f"held-out loss {loss:.4f} at {it} is not {tolerance:.0%} below the best before it, {best:.4f}"
-        best = loss if best is None else min(best, loss)
-    return max_iterations, f"cap of {max_iterations} iterations reached (held-out loss still improving)"
+        if it not in scores:
+            return None, best_it, ""
+        score = scores[it]
+        if best is None or score > best * (1.0 + tolerance):
+            since = 0
+        else:
+            since += 1
+        if best is None or score > best:
+            best_it, best = it, score
+        if since >= patience:
+            return it, best_it, (f"held-out IoU did not improve by {tolerance:.0%} in {patience} checks; the best, "
+                                 f"{best:.4f} at {best_it}, is kept")
+    still = " (held-out IoU still improving)" if since == 0 else ""
+    return max_iterations, best_it, (f"cap of {max_iterations} iterations reached{still}; the best, {best:.4f} at "
+                                     f"{best_it}, is kept")
 
 
-def plateau_path(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None) -> Path:
-    """Where :func:`train_until_plateau` keeps this run's held-out record: ``plateau.json`` in the
-    run's checkpoint folder (:func:`garnet_lib.checkpoints.run_file`). ``overrides``: ``{train
-    field: value}``, as given to it."""
+def plateau_path(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None,
+                 file: str = PLATEAU_FILE) -> Path:
+    """A file of :func:`train_until_plateau`'s run in its checkpoint folder
+    (:func:`garnet_lib.checkpoints.run_file`): the held-out record ``plateau.json``, or the best
+    model ``best.pt`` (``file=BEST_FILE``). ``overrides``: ``{train field: value}``, as given to it."""
     from .checkpoints import resolve_profile, run_config, run_file
 
     prof = resolve_profile(profile, {"train": dict(overrides)} if overrides else None)
-    return run_file(run_config(name, prof, env, seed), PLATEAU_FILE)
+    return run_file(run_config(name, prof, env, seed), file)
 
 
 def plateau_record(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None) -> dict | None:
     """The held-out record :func:`train_until_plateau` wrote for this run (``plateau.json`` beside its
-    checkpoint): ``{"val_loss": {iteration (int): loss}, "stopped_at": int | None, "reason": str,
-    "rule": {...}}``; ``None`` when there is none or it cannot be read. ``overrides``: ``{train field:
-    value}``, as given to :func:`train_until_plateau`. Other notebooks that reuse such a run (notebook
-    06's LSM) read where it stopped here and ask for exactly that length (the run store refuses any
-    other without ``extend=True``)."""
+    checkpoint): ``{"val_iou": {iteration (int): IoU}, "val_threshold": {iteration: threshold},
+    "stopped_at": int | None, "best_at": int | None, "reason": str, "rule": {...}}``; ``None`` when
+    there is none, it cannot be read, or it was written under another measure (a record of held-out
+    losses). ``overrides``: ``{train field: value}``, as given to :func:`train_until_plateau`."""
     path = plateau_path(name, profile, env, seed, overrides)
     if not path.exists():
         return None
     try:
         record = json.loads(path.read_text())
-        record["val_loss"] = {int(k): float(v) for k, v in record["val_loss"].items()}
+        for key, cast in (("val_iou", float), ("val_threshold", float)):
+            record[key] = {int(k): cast(v) for k, v in record[key].items()}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
     return record
 
 
+def plateau_model(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None,
+                  progress: bool = False):
+    """The model :func:`train_until_plateau` kept for this run (its best checkpoint) and the run's
+    history, or ``None`` when the rule has not finished this run (no record that says where it
+    stopped). Raises ``FileNotFoundError`` when the record is there but its best model is not."""
+    from .checkpoints import read_state
+    from .train import train_model
+
+    record = plateau_record(name, profile, env, seed, overrides)
+    if not record or record.get("stopped_at") is None:
+        return None
+    model, history = train_model(name, profile, env=env, seed=seed, iterations=record["stopped_at"],
+                                 progress=progress, overrides={"train": dict(overrides)} if overrides else None)
+    best_path = plateau_path(name, profile, env, seed, overrides, BEST_FILE)
+    best = read_state(best_path, required={"model", "iteration", "hash"}, what="best model")
+    if best is None or best["iteration"] != record["best_at"] or best["hash"] != history["meta"].get("hash"):
+        raise FileNotFoundError(f"{name}/{env}: the held-out record says the best model is at iteration "
+                                f"{record['best_at']}, but {best_path} does not hold it; rerun with retrain=True")
+    model.load_state_dict(best["model"])
+    history.setdefault("meta", {}).update(plateau=record, best_at=record["best_at"])
+    return model.eval(), history
+
+
 def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDataset, max_iterations: int,
                         chunk: int | None = None, tolerance: float | None = None, seed: int = 0,
-                        overrides: dict | None = None, retrain: bool = False, progress: bool = True):
-    """Train ``name`` until its held-out loss stops improving (:data:`PLATEAU_RULE`), at most
-    ``max_iterations``.
+                        overrides: dict | None = None, retrain: bool = False, progress: bool = True,
+                        patience: int | None = None):
+    """Train ``name`` until its held-out IoU stops improving (:data:`PLATEAU_RULE`), at most
+    ``max_iterations``, and return the best model measured.
 
     The run is the ordinary cached run of :func:`garnet_lib.train.train_model`, continued chunk by
     chunk on purpose: each chunk asks for the next point of the rule's grid (:func:`plateau_grid`)
     with ``extend=True``, which continues the stored shorter run exactly (the same bytes as one
-    straight run). After each chunk the loss on ``val_set`` (:func:`val_dataset`) is written to
-    ``plateau.json`` beside the checkpoint (atomically), with the rule (chunk, tolerance, cap), so a
-    rerun reads where it stopped and an interrupted one resumes. The model returned is the one at
-    the stopping iteration (within ``tolerance`` of the best measured).
+    straight run). After each chunk :func:`held_out_score` on ``val_set`` (:func:`val_dataset`) is
+    written to ``plateau.json`` beside the checkpoint (atomically), with the rule; a check that is the
+    best so far also writes the model to ``best.pt`` there. A rerun reads where it stopped and an
+    interrupted one resumes. A learning-rate schedule spans ``max_iterations``, not a chunk.
 
-    A record or checkpoint written under another rule is continued while this rule's next point is
-    still ahead of the stored run; when the run is past a point this rule needs (another chunk, a
-    lower cap), the run store refuses to cut it: :class:`garnet_lib.checkpoints.RunLengthError`,
-    naming the rule, the record and the ways on (``retrain=True``, another ``$GARNET_CACHE``), and
-    nothing is written. ``overrides``: ``{train field: value}``. Returns ``(model, history)``;
-    ``history["meta"]["plateau"]`` holds ``val_loss`` ``{iteration: loss}``, ``stopped_at``,
-    ``reason`` and the rule.
+    A record written under another rule is continued while this rule's next point is still ahead of
+    the stored run; when the run is past a point this rule needs (another chunk, a lower cap), the
+    run store refuses to cut it: :class:`garnet_lib.checkpoints.RunLengthError`, naming the rule, the
+    record and the ways on (``retrain=True``, another ``$GARNET_CACHE``), and nothing is written.
+    ``overrides``: ``{train field: value}``. Returns ``(best model, history)``: the history of the
+    whole run (to the stop); ``history["meta"]["plateau"]`` holds ``val_iou``, ``val_threshold``,
+    ``stopped_at``, ``best_at``, ``reason`` and the rule, ``history["meta"]["best_at"]`` the kept
+    iteration.
     """
-    from .checkpoints import RunLengthError, resolve_profile, save_json
+    from .checkpoints import RunLengthError, resolve_profile, save_json, save_state
     from .train import train_model
 
     chunk = int(chunk or PLATEAU_RULE["chunk"])
     tolerance = float(PLATEAU_RULE["tolerance"] if tolerance is None else tolerance)
+    patience = int(PLATEAU_RULE["patience"] if patience is None else patience)
     max_iterations = int(max_iterations)
-    if chunk < 1 or max_iterations < chunk or not 0 <= tolerance < 1:
-        raise ValueError(f"train_until_plateau needs chunk >= 1, max_iterations >= chunk and 0 <= tolerance < 1; "
-                         f"got chunk {chunk}, max_iterations {max_iterations}, tolerance {tolerance}")
+    if chunk < 1 or max_iterations < chunk or not 0 <= tolerance < 1 or patience < 1:
+        raise ValueError(f"train_until_plateau needs chunk >= 1, max_iterations >= chunk, 0 <= tolerance < 1 and "
+                         f"patience >= 1; got chunk {chunk}, max_iterations {max_iterations}, tolerance "
+                         f"{tolerance}, patience {patience}")
     over = {"train": dict(overrides)} if overrides else None
     prof = resolve_profile(profile, over)
     if prof.train.lr_schedule != "constant" and prof.train.lr_horizon == 0:  # the curve spans the cap, not a chunk
@@ -164,30 +223,38 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
         over = {"train": dict(overrides)}
         prof = resolve_profile(profile, over)
     record_path = plateau_path(name, profile, env, seed, overrides)
+    best_path = plateau_path(name, profile, env, seed, overrides, BEST_FILE)
     record = None if retrain else plateau_record(name, profile, env, seed, overrides)
-    val_loss = dict(record["val_loss"]) if record else {}  # none, or unreadable: measured again
-    stop, _ = plateau_stop(val_loss, chunk, tolerance, max_iterations)
+    scores = dict(record["val_iou"]) if record else {}  # none, or unreadable: measured again
+    thresholds = dict(record["val_threshold"]) if record else {}
+    stop, best_at, _ = plateau_stop(scores, chunk, tolerance, max_iterations, patience)
     first = True
     while True:
-        target = stop or plateau_next(val_loss, chunk, max_iterations)
+        target = stop or plateau_next(scores, chunk, max_iterations)
         try:
             model, history = train_model(name, profile, env=env, seed=seed, iterations=target, extend=True,
                                          retrain=retrain and first, progress=progress, overrides=over)
         except RunLengthError as e:
             raise RunLengthError(
                 f"{name}/{env}: the held-out rule (every {chunk} iterations, at most {max_iterations}) needs the run "
-                f"at iteration {target}; its record {record_path.name} has measurements at {sorted(val_loss)}. "
+                f"at iteration {target}; its record {record_path.name} has measurements at {sorted(scores)}. "
                 f"{e}") from e
         first = False
-        if target not in val_loss:
-            val_loss[target] = validation_loss(model, val_set, prof.train.pos_weight, prof.train.batch_size)
-        stop, reason = plateau_stop(val_loss, chunk, tolerance, max_iterations)
-        record = {"val_loss": {str(k): v for k, v in sorted(val_loss.items())}, "stopped_at": stop, "reason": reason,
-                  "rule": {"chunk": chunk, "tolerance": tolerance, "max_iterations": max_iterations}}
+        if target not in scores:
+            measured = held_out_score(model, val_set, prof.train.batch_size)
+            scores[target], thresholds[target] = measured["iou"], measured["threshold"]
+            if best_at is None or measured["iou"] > scores[best_at]:
+                save_state(best_path, {"model": model.state_dict(), "iteration": int(target),
+                                       "hash": history["meta"]["hash"], "score": measured})
+        stop, best_at, reason = plateau_stop(scores, chunk, tolerance, max_iterations, patience)
+        record = {"val_iou": {str(k): v for k, v in sorted(scores.items())},
+                  "val_threshold": {str(k): v for k, v in sorted(thresholds.items())}, "stopped_at": stop,
+                  "best_at": best_at, "reason": reason, "measure": "IoU after the last view at the best val threshold",
+                  "rule": {"chunk": chunk, "tolerance": tolerance, "patience": patience,
+                           "max_iterations": max_iterations}}
         save_json(record_path, record, indent=1)
         if stop is not None and stop == target:
-            history.setdefault("meta", {})["plateau"] = record
-            return model, history
+            return plateau_model(name, profile, env, seed, overrides, progress)
 
 
 #: What the 3D part of ours + learnt depth starts from (``learnt_depth_init`` of :func:`run_reconstruction`).
@@ -217,16 +284,22 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
     A model whose output frame is the world grid (LSM) is scored in the first view's frame, its
     probabilities resampled there (:func:`reference_frame_probs`), against the same ground truth as
     every other model; its own world-grid score is kept as ``results[name + "@world"]``.
+    Every model (and extra method) is scored at its own occupancy threshold, the one of
+    :data:`garnet_lib.evaluation.THRESHOLD_GRID` with the best mean IoU after the last view on the
+    val split (:func:`val_dataset`), and also at the profile's fixed ``train.iou_threshold``
+    (``results[name + FIXED]``).
     Returns ``{"results": {name: evaluate-dict}, "histories": {name: history}, "models": {name: model},
-    "seconds": {name: wall seconds of training (0 when reused)}, "test": ViewSequenceDataset}``.
+    "seconds": {name: wall seconds of training (0 when reused)}, "thresholds": {name: chosen
+    threshold}, "test": ViewSequenceDataset}``.
     """
     from .train import train_model
 
     if learnt_depth_init not in LEARNT_DEPTH_INITS:
         raise ValueError(f"learnt_depth_init must be one of {LEARNT_DEPTH_INITS}, got {learnt_depth_init!r}")
     test = test_dataset(profile, env, seed=seed, walks_per_scene=eval_walks)
-    out = {"results": {}, "histories": {}, "models": {}, "seconds": {}, "test": test}
+    out = {"results": {}, "histories": {}, "models": {}, "seconds": {}, "thresholds": {}, "test": test}
     overrides = train_overrides or {}
+    fixed = profile.train.iou_threshold
     grid = Grid.from_config(profile.data)
     val_set = None
     for name in models:
@@ -260,16 +333,25 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
                                          init_from=init_from)
         out["seconds"][name] = 0.0 if history.get("meta", {}).get("reused") else time.perf_counter() - t0
         model.eval()
-        score = dict(batch_size=profile.train.batch_size, threshold=profile.train.iou_threshold, progress=progress,
-                     device=next(model.parameters()).device)
-        out["results"][name], world = evaluate_reference(model, test, grid=grid, also_world=True, **score)
+        if val_set is None:
+            val_set = val_dataset(profile, env, seed=seed)
+        chosen = best_threshold(threshold_sweep(model, val_set, batch_size=profile.train.batch_size, grid=grid))
+        out["thresholds"][name] = chosen
+        score = dict(batch_size=profile.train.batch_size, progress=progress, device=next(model.parameters()).device)
+        out["results"][name], world = evaluate_reference(model, test, chosen, grid=grid, also_world=True, **score)
         if world is not None:  # LSM: its own world-grid score too, from the same forward pass
             out["results"][name + "@world"] = world
+        out["results"][name + FIXED] = evaluate_reference(model, test, fixed, grid=grid, **score)
         out["histories"][name] = history
         out["models"][name] = model
     for label, fn in (extra_methods or {}).items():
-        out["results"][label] = evaluate(fn, test, batch_size=profile.train.batch_size,
-                                         threshold=profile.train.iou_threshold, frame="reference")
+        if val_set is None:
+            val_set = val_dataset(profile, env, seed=seed)
+        chosen = best_threshold(threshold_sweep(fn, val_set, batch_size=profile.train.batch_size))
+        out["thresholds"][label] = chosen
+        for key, th in ((label, chosen), (label + FIXED, fixed)):
+            out["results"][key] = evaluate(fn, test, batch_size=profile.train.batch_size, threshold=th,
+                                           frame="reference")
     return out
 
 

@@ -70,12 +70,12 @@ def train_models(profile, env: str = "single", seed: int = 0, iterations: int | 
       ``train_noise`` (default :data:`TRAIN_NOISE`, the paper's: independent, 5 degrees);
     - ``lsm`` (only when ``lsm`` is given): ``train_model("lsm", profile, env, seed=seed,
       iterations=lsm["iterations"], overrides={"train": lsm["overrides"]})``, notebook 03's run when
-      the settings match. ``iterations`` None: where notebook 03's held-out rule stopped that run
-      (:func:`~garnet_lib.experiments.plateau_record`), so it is reused as it is and never continued
-      past that point; ``lsm["cap"]`` when notebook 03 has not trained it (default LSM's cap in
-      notebook 03, :func:`~garnet_lib.experiments.baseline_budget`).
+      the settings match. ``iterations`` None: the model notebook 03's held-out rule kept for that
+      run (:func:`~garnet_lib.experiments.plateau_model`, reused as it is, never continued); when
+      notebook 03 has not trained it, ``lsm["cap"]`` iterations (default LSM's cap in notebook 03,
+      :func:`~garnet_lib.experiments.baseline_budget`).
     """
-    from .experiments import baseline_budget, plateau_record
+    from .experiments import baseline_budget, plateau_model
     from .train import train_model
 
     train_noise = dict(TRAIN_NOISE if train_noise is None else train_noise)
@@ -90,12 +90,13 @@ def train_models(profile, env: str = "single", seed: int = 0, iterations: int | 
     if lsm is not None:
         over = lsm.get("overrides") or None
         n_lsm = lsm.get("iterations")
-        if n_lsm is None:
-            record = plateau_record("lsm", prof, env, seed, over)
+        kept = plateau_model("lsm", prof, env, seed, over, progress) if n_lsm is None else None
+        if kept is not None:  # notebook 03's run, as its held-out rule kept it
+            out["lsm"] = kept
+        else:
             cap = lsm.get("cap") or baseline_budget(prof.train.iterations)[0]["lsm"]
-            n_lsm = record["stopped_at"] if record and record.get("stopped_at") else cap
-        out["lsm"] = train_model("lsm", prof, env, seed=seed, iterations=n_lsm, progress=progress,
-                                 overrides={"train": dict(over)} if over else None)
+            out["lsm"] = train_model("lsm", prof, env, seed=seed, iterations=cap if n_lsm is None else n_lsm,
+                                     progress=progress, overrides={"train": dict(over)} if over else None)
     for model, _ in out.values():
         model.eval()
     return out

@@ -132,7 +132,7 @@ def paper_table1(path=None) -> dict:
 
 
 def table1_rows(results: dict, out_dir=None, name: str = "table1", n_views: int = 4,
-                paper_csv=None, include_paper: bool = True) -> list[dict]:
+                paper_csv=None, include_paper: bool = True, histories: dict | None = None) -> list[dict]:
     """Table 1 of the paper with our numbers beside the paper's.
 
     ``results`` is ``{env: {method: evaluate-results or (T,) per-view IoU}}`` with ``env`` in
@@ -142,13 +142,17 @@ def table1_rows(results: dict, out_dir=None, name: str = "table1", n_views: int 
     ``single_auc``, ``multi_view_1..4``, ``multi_auc`` (AUC: mean over views; for the paper rows
     it is computed from the paper's per-view numbers). Missing entries are NaN (``-`` in Markdown).
     Our rows computed from evaluate-results also carry 95% bootstrap intervals over test scenes
-    (:func:`garnet_lib.metrics.bootstrap_ci`) as ``<column>_lo`` and ``<column>_hi``.
-    If ``out_dir`` is given, writes ``<name>.csv`` and ``<name>.md`` there.
+    (:func:`garnet_lib.metrics.bootstrap_ci`) as ``<column>_lo`` and ``<column>_hi``, and the
+    occupancy threshold they were scored at (``<env>_threshold``).
+    If ``out_dir`` is given, writes ``<name>.csv`` and ``<name>.md`` there; ``histories`` (``{env:
+    {model: history}}``) adds a note under the Markdown naming every run that reached its cap with its
+    held-out score still improving (:func:`garnet_lib.experiments.train_until_plateau`).
     """
     paper = paper_table1(paper_csv) if include_paper else {}
     envs = ("single", "multi")
     ours: dict = {}
     intervals: dict = {}
+    thresholds: dict = {}
     for env, methods in results.items():
         if env not in envs:
             raise ValueError(f"unknown environment {env!r}; allowed: {envs}")
@@ -156,6 +160,8 @@ def table1_rows(results: dict, out_dir=None, name: str = "table1", n_views: int 
             label = METHOD_LABELS.get(method, method)
             pv = mean_per_view(res) if isinstance(res, dict) else np.asarray(res, dtype=np.float64)
             ours.setdefault(label, {})[env] = pv
+            if isinstance(res, dict) and "threshold" in res:
+                thresholds.setdefault(label, {})[env] = float(res["threshold"])
             if isinstance(res, dict) and "scene" in res:
                 iou = np.asarray(res["iou"], dtype=np.float64)
                 ci_view = bootstrap_ci(iou, res["scene"])
@@ -185,10 +191,24 @@ def table1_rows(results: dict, out_dir=None, name: str = "table1", n_views: int 
                         row[f"{env}_view_{t + 1}_{side}"] = float(ci[0][side][t]) if ci and t < len(pv) else math.nan
                 for side in ("lo", "hi"):
                     row[f"{env}_auc_{side}"] = float(ci[1][side]) if ci else math.nan
+                row[f"{env}_threshold"] = thresholds.get(label, {}).get(env, math.nan) if source == "ours" else math.nan
             rows.append(row)
     if out_dir is not None:
-        write_table1(rows, out_dir, name, n_views)
+        write_table1(rows, out_dir, name, n_views, notes=still_improving(histories or {}))
     return rows
+
+
+def still_improving(histories: dict) -> list[str]:
+    """One note per run of ``{env: {model: history}}`` that reached its cap with its held-out score
+    still improving (its plateau record's reason says so)."""
+    notes = []
+    for env, hs in histories.items():
+        for model, h in hs.items():
+            pl = h.get("meta", {}).get("plateau")
+            if pl and "still improving" in pl.get("reason", ""):
+                notes.append(f"{label(model)} ({env}) reached its cap of {pl['rule']['max_iterations']} iterations "
+                             f"with its held-out IoU still improving.")
+    return notes
 
 
 def table1_columns(n_views: int = 4) -> tuple[list[str], list[str]]:
@@ -211,18 +231,47 @@ def with_intervals(row: dict, columns) -> dict:
     return d
 
 
-def write_table1(rows: list[dict], out_dir, name: str = "table1", n_views: int = 4) -> tuple[Path, Path]:
+def write_table1(rows: list[dict], out_dir, name: str = "table1", n_views: int = 4,
+                 notes=()) -> tuple[Path, Path]:
     """Write Table-1 rows as ``<name>.csv`` (full precision, intervals as ``*_lo``/``*_hi``
-    columns) and ``<name>.md`` (2 decimals; a number with an interval reads ``0.68 [0.66, 0.70]``)."""
+    columns, each environment's threshold) and ``<name>.md`` (2 decimals; a number with an interval
+    reads ``0.68 [0.66, 0.70]``; ``notes`` after the table)."""
     cols, head = table1_columns(n_views)
     ci_cols = [f"{c}_{side}" for c in cols[2:] for side in ("lo", "hi")]
-    csv_path, md_path = write_table(rows, cols + ci_cols, out_dir, name)
+    th_cols = ["single_threshold", "multi_threshold"]
+    csv_path, md_path = write_table(rows, cols + ci_cols + th_cols, out_dir, name)
     shown = [with_intervals(r, cols[2:]) for r in rows]
+    cols, head = cols + th_cols, head + ["single threshold", "multi threshold"]
     note = ("Mean IoU over the test sequences; in brackets, 95% bootstrap intervals over test scenes "
-            f"({BOOTSTRAP_NOTE}).")
+            f"({BOOTSTRAP_NOTE}). Each model is scored at its own threshold, chosen on the val split."
+            + "".join(f" {n}" for n in notes))
     with atomic_path(md_path, suffix=".md") as tmp:
         tmp.write_text(markdown_table(shown, cols, head) + "\n" + note + "\n")
     return csv_path, md_path
+
+
+def threshold_table(runs: dict, fixed: float, out_dir=None, name: str = "03_thresholds") -> str:
+    """Each model's own occupancy threshold (chosen on the val split) against the fixed one:
+    ``runs`` ``{env: run_reconstruction(...)}``. Per environment and model: the chosen threshold and
+    the mean test IoU after the first and the last view at it and at ``fixed`` (the fixed-threshold
+    scores are ``results[name + "@fixed"]``). Markdown returned (files if ``out_dir``)."""
+    rows = []
+    for env, run in runs.items():
+        for model, th in run["thresholds"].items():
+            own, at_fixed = run["results"][model], run["results"].get(model + "@fixed")
+            if at_fixed is None:
+                continue
+            a, b = np.asarray(own["iou"], dtype=np.float64), np.asarray(at_fixed["iou"], dtype=np.float64)
+            rows.append({"env": env, "model": label(model), "threshold": th, "own_first": a[:, 0].mean(),
+                         "own_last": a[:, -1].mean(), "fixed_first": b[:, 0].mean(), "fixed_last": b[:, -1].mean(),
+                         "gain_last": a[:, -1].mean() - b[:, -1].mean()})
+    cols = ["env", "model", "threshold", "own_first", "own_last", "fixed_first", "fixed_last", "gain_last"]
+    heads = ["env", "model", "own threshold (val)", "view 1, own", "last view, own", f"view 1, at {fixed:g}",
+             f"last view, at {fixed:g}", "last view: own − fixed"]
+    digits = {"threshold": 1, **{c: 3 for c in cols[3:]}}
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads, digits=digits)
+    return markdown_table(rows, cols, heads, digits=digits)
 
 
 def tuning_table(tuning: dict, out_dir=None, name: str = "03_tuning") -> str:
@@ -289,13 +338,14 @@ def learnt_input_table(ablation: dict, reference: dict | None = None, out_dir=No
 
 
 def training_table(histories: dict, out_dir=None, name: str = "03_training") -> str:
-    """How long each model trained and why it stopped, for ``{env: {model: history}}``.
+    """How long each model trained, why it stopped and what was kept, for ``{env: {model: history}}``.
 
-    Columns: iterations, training seconds (as recorded step by step in the checkpoint), those seconds
-    over ours' (``grnn``'s in the same environment; ``-`` without it), the rule (a fixed count, or
-    until the held-out loss stopped improving: ``history["meta"]["plateau"]`` of
-    :func:`garnet_lib.experiments.train_until_plateau`), the held-out losses measured, and the
-    reason it stopped. Markdown returned; ``<name>.csv``/``.md`` written if ``out_dir``.
+    Columns: iterations trained, training seconds (as recorded step by step in the checkpoint), those
+    seconds over ours' (``grnn``'s in the same environment; ``-`` without it), the rule (a fixed
+    count, or until the held-out IoU stopped improving: ``history["meta"]["plateau"]`` of
+    :func:`garnet_lib.experiments.train_until_plateau`), the held-out IoU (and its threshold) at each
+    check, the iteration whose model was kept, and the reason it stopped. Markdown returned;
+    ``<name>.csv``/``.md`` written if ``out_dir``.
     """
     rows = []
     for env, hs in histories.items():
@@ -305,13 +355,16 @@ def training_table(histories: dict, out_dir=None, name: str = "03_training") -> 
             seconds = float(sum(h["seconds"]))
             rows.append({"env": env, "model": label(model), "iterations": len(h["seconds"]),
                          "seconds": seconds, "vs_ours": f"{seconds / ours:.2f}x" if ours > 0 else "-",
-                         "rule": (f"until the held-out loss stops improving (checked every {pl['rule']['chunk']}, "
-                                  f"at most {pl['rule']['max_iterations']})") if pl else "fixed count",
-                         "val_loss": ", ".join(f"{k}: {v:.4f}" for k, v in pl["val_loss"].items()) if pl else "-",
+                         "rule": (f"until the held-out IoU stops improving (checked every {pl['rule']['chunk']}, "
+                                  f"patience {pl['rule']['patience']}, at most {pl['rule']['max_iterations']})")
+                         if pl else "fixed count",
+                         "val_iou": ", ".join(f"{k}: {v:.4f} ({pl['val_threshold'][k]:.1f})"
+                                              for k, v in pl["val_iou"].items()) if pl else "-",
+                         "kept": pl["best_at"] if pl else len(h["seconds"]),
                          "reason": pl["reason"] if pl else "-"})
-    cols = ["env", "model", "iterations", "seconds", "vs_ours", "rule", "val_loss", "reason"]
-    heads = ["env", "model", "iterations", "training s", "time / ours'", "how long", "held-out loss at iteration",
-             "stopped because"]
+    cols = ["env", "model", "iterations", "seconds", "vs_ours", "rule", "val_iou", "kept", "reason"]
+    heads = ["env", "model", "iterations", "training s", "time / ours'", "how long",
+             "held-out IoU after the last view at iteration (its threshold)", "model kept", "stopped because"]
     if out_dir is not None:
         write_table(rows, cols, out_dir, name, heads, digits={"seconds": 0})
     return markdown_table(rows, cols, heads, digits={"seconds": 0})

@@ -36,7 +36,8 @@
 # | LSM + depth | `lsm_depth` | RGB, depth, mask + absolute poses | same, features from RGB-D |
 # | space carving | learning-free | depth, mask | carves free space along each ray; knows the table (see below) |
 #
-# IoU uses **one fixed threshold, p ≥ 0.4** (as 3D-R2N2), on every model, against **the same ground
+# IoU uses **each model's own threshold**, chosen on the val split (the fixed p ≥ 0.4 of 3D-R2N2 is
+# shown beside it, below Table 1), on every model, against **the same ground
 # truth**: the occupancy voxelized in the first view's frame. LSM predicts in a world-aligned grid; its
 # probabilities are resampled into the first view's grid (trilinear) and scored there, which is what
 # Table 1 shows. Its score against a world-aligned voxelization (a different discretization of the same
@@ -69,7 +70,7 @@ SEED = 0
 MODELS = ["grnn", "lstm", "lsm", "lsm_depth"]  # trained on both environments
 MULTI_ONLY = ["grnn_learnt_depth"]  # the paper reports learnt depth on two-object scenes
 ITERATIONS = None  # iterations of ours (None: the profile's train.iterations)
-BASELINE_MAX_ITERATIONS = None  # {model: cap}: baselines train until their held-out loss stops improving, at most
+BASELINE_MAX_ITERATIONS = None  # {model: cap}: baselines train until their held-out IoU stops improving, at most
                                 # this (None: experiments.BASELINE_BUDGET, at least ours' wall-clock time each)
 PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (None: the profile's budget; 0: none)
 FREEZE_DEPTHNET = True  # ours + learnt depth: keep the pretrained depthnet fixed while the 3D part adapts
@@ -98,7 +99,7 @@ seed_everything(SEED)
 THRESHOLD = profile.train.iou_threshold
 it = ITERATIONS or profile.train.iterations
 iterations = {name: ITERATIONS for name in MODELS + MULTI_ONLY if ITERATIONS}
-caps, chunks = experiments.baseline_budget(it)  # at most, and how often the held-out loss is checked
+caps, chunks = experiments.baseline_budget(it)  # at most, and how often the held-out IoU is checked
 caps = BASELINE_MAX_ITERATIONS or caps
 pretrain_depth = budget(profile.name).pretrain_depth(it) if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
 if LEARNT_DEPTH_INIT == "depthnet":  # as many 3D iterations as ours' two stages
@@ -107,7 +108,7 @@ tuning_iterations = TUNING_ITERATIONS or budget(profile.name).tuning_iterations(
 grid = Grid.from_config(profile.data)
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
       f"batch {profile.train.batch_size}, lr {profile.train.lr}, amp {profile.train.amp}, IoU threshold p >= {THRESHOLD}")
-print(f"iterations: ours {it}; baselines until the held-out loss stops improving, at most {caps} "
+print(f"iterations: ours {it}; baselines until the held-out IoU stops improving, at most {caps} "
       f"(checked every {chunks}); depthnet pretraining {pretrain_depth}; "
       f"tuning {'on ' + TUNE_ENV + ' ' + str(tuning_iterations) if TUNE else 'off'}")
 
@@ -136,14 +137,16 @@ print("settings used:", train_overrides)
 # ## Train and evaluate
 # Each model is trained on random nearby-view sequences of the training split, with the occupancy
 # cross-entropy at every view. **How long:** ours trains for the profile's fixed count (its recipe is
-# not tuned: learning rate 1e-3, positive weight 2, batch 4). Each *baseline* trains until its loss on
-# held-out scenes stops improving: the `val` split (scenes never trained or tested on) is scored every
-# `chunks[name]` iterations, and training stops at the first check that is not 1% below the best
-# before it, or at the cap `BASELINE_MAX_ITERATIONS` (`garnet_lib.experiments.train_until_plateau`;
-# the table after the training says where each stopped and why). A baseline that reaches the cap
-# was still improving: the budget, not the rule, stopped it, after at least ours' wall-clock time
-# (the training table's `time / ours'`). Each baseline thus gets whichever comes first of two fair
-# budgets: training until its held-out loss stops improving, or at least the wall-clock time ours gets. Checkpoints are cached by config hash (a rerun reuses them; an
+# not tuned: learning rate 1e-3, positive weight 2, batch 4). Each *baseline* trains until its IoU on
+# held-out scenes stops improving: the `val` split (scenes never trained or tested on, 4 walks each)
+# is scored every `chunks[name]` iterations, at the model's best threshold, and training stops after
+# two checks in a row that are not 1% above the best before them, or at the cap
+# `BASELINE_MAX_ITERATIONS`; the best model measured is kept (`garnet_lib.experiments.train_until_plateau`;
+# the table after the training says where each stopped, which iteration it kept, and why). A
+# baseline that reaches the cap still improving was stopped by the budget, not the rule, after at
+# least ours' wall-clock time (the training table's `time / ours'`; Table 1's note names it). Each
+# baseline thus gets whichever comes first of two fair budgets: training until its held-out IoU
+# stops improving, or at least the wall-clock time ours gets. Checkpoints are cached by config hash (a rerun reuses them; an
 # interrupted run resumes). *Ours + learnt depth* is trained in two stages, which the paper does not
 # spell out: the depthnet first learns inverse depth and mask on its own (`PRETRAIN_DEPTH`
 # iterations, the paper's L2 + cross-entropy loss), then the whole model starts from that depthnet and
@@ -199,9 +202,22 @@ viz.save(viz.loss_curves({env: run["histories"] for env, run in runs.items()}), 
 # (the area under the IoU-per-view curve), a summary the peers do not report.
 
 # %% tags=[]
-results = {env: runs[env]["results"] for env in ENVIRONMENTS}
-rows = tables.table1_rows(results, out_dir=figures_dir(), name="table1")
+results = {env: {k: v for k, v in runs[env]["results"].items() if not k.endswith(experiments.FIXED)}
+           for env in ENVIRONMENTS}
+rows = tables.table1_rows(results, out_dir=figures_dir(), name="table1",
+                          histories={env: runs[env]["histories"] for env in ENVIRONMENTS})
 display(Markdown((figures_dir() / "table1.md").read_text()))
+
+# %% [markdown] tags=[]
+# Every model is scored at its own occupancy threshold: the one of 0.1, 0.2, ..., 0.9 with the best
+# mean IoU after the last view on the val split (`garnet_lib.experiments.run_reconstruction`). A
+# positive weight w in the training loss moves a model's calibrated probability p of a voxel whose
+# true occupancy probability is q to wq / (wq + 1 - q), so one fixed threshold would score each model
+# at a different effective threshold. The table below sets each model's own threshold beside the
+# fixed one of the profile (`train.iou_threshold`, as 3D-R2N2).
+
+# %% tags=[]
+display(Markdown(tables.threshold_table(runs, THRESHOLD, out_dir=figures_dir())))
 
 # %% tags=[]
 viz.save(viz.iou_per_view_figure({env: {tables.label(k): metrics.mean_per_view(r) for k, r in results[env].items()}
@@ -225,8 +241,7 @@ display(Markdown(claims.table1_claims(results, out_dir=figures_dir())))
 # %% [markdown] tags=[]
 # **Reading the claims.** A claim that does not hold here may say as much about the budget as about
 # the models, so read it beside the training table: a baseline stopped at its cap was still
-# improving, and the held-out rule stops at the first check that does not improve, so a bump in a
-# baseline's held-out loss can stop it early. The scale matters too: where ours starts higher after
+# improving, and the held-out rule stops after two checks without a gain, keeping the best model. The scale matters too: where ours starts higher after
 # view 1 than the paper's, or gains less from the later views, every "after more views" gap moves
 # with it. The cell below prints each claim's verdict, how LSM's training ended
 # in each environment (the first claim is about LSM), and ours' IoU after view 1 and its gain from
@@ -325,12 +340,12 @@ if "grnn_learnt_depth" in models_multi:
     quality[tuned] = evaluation.depth_quality(models_multi["grnn_learnt_depth"].depthnet, test_multi)
     display(Markdown(tables.depth_quality_table(quality, out_dir=figures_dir())))
     # what its depth and mask errors cost: the same network fed the true mask, the true depth, both
-    # (its own depth and mask: Table 1's score, already at hand)
-    ablation = {"predicted": runs["multi"]["results"]["grnn_learnt_depth"],
+    # (its own depth and mask, at the fixed threshold: scored with Table 1's, already at hand)
+    ablation = {"predicted": runs["multi"]["results"]["grnn_learnt_depth" + experiments.FIXED],
                 **evaluation.learnt_input_ablation(models_multi["grnn_learnt_depth"], test_multi, THRESHOLD, grid,
                                                    variants=evaluation.LEARNT_INPUT_VARIANTS[1:],
                                                    batch_size=profile.train.batch_size)}
-    display(Markdown(tables.learnt_input_table(ablation, reference=runs["multi"]["results"]["grnn"],
+    display(Markdown(tables.learnt_input_table(ablation, reference=runs["multi"]["results"]["grnn" + experiments.FIXED],
                                                 out_dir=figures_dir())))
     batch = experiments.example_batch(test_multi, [0, len(test_multi) // 2])
     depth = evaluation.first_view_depth(models_multi["grnn_learnt_depth"].depthnet, batch)

@@ -64,7 +64,7 @@ SIGMAS = [0.0, 2.5, 5.0, 10.0, 15.0]  # the sigma curves, degrees
 EVAL_WALKS = 2  # random test sequences per test scene (notebook 03's test sequences)
 WITH_LSM = True  # draw LSM's curve too
 LSM_POS_WEIGHT = 5.0  # the setting notebook 03's tuning chose for LSM (figures/03_tuning.md)
-LSM_ITERATIONS = None  # None: where notebook 03's held-out rule stopped its LSM (its cap if it has not run)
+LSM_ITERATIONS = None  # None: the model notebook 03's held-out rule kept for its LSM (its cap if it has not run)
 EXAMPLE_ITEM = 0  # the test sequence reconstructed under growing noise
 RECON_SIGMAS = [0.0, 5.0, 10.0, 15.0]
 

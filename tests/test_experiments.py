@@ -82,16 +82,21 @@ def test_tune_scores_every_setting_on_heldout_scenes(tmp_path, monkeypatch):
     assert all(r["seconds"] == 0.0 for r in again["rows"])
 
 
-def test_plateau_rule_stops_where_the_heldout_loss_stops_improving():
+def test_plateau_rule_waits_its_patience_and_keeps_the_best():
     from garnet_lib.experiments import plateau_stop
 
-    # improving by more than 1% each time, then by less: stops at the first measurement that fails
-    assert plateau_stop({250: 1.0, 500: 0.9, 750: 0.895}, 250, 0.01, 2000)[0] == 750
-    assert plateau_stop({250: 1.0, 500: 0.9}, 250, 0.01, 2000) == (None, "")  # must measure 750 next
-    # a rise after a dip compares with the best so far, not with the last
-    assert plateau_stop({250: 1.0, 500: 0.8, 750: 0.85}, 250, 0.01, 2000)[0] == 750
-    stop, reason = plateau_stop({250: 1.0, 500: 0.9, 600: 0.8}, 250, 0.01, 600)
-    assert stop == 600 and "cap of 600" in reason  # the cap is measured too (600 is not a multiple of 250)
+    # two checks in a row not 1% above the best: stops at the second; the highest is kept
+    stop, best, reason = plateau_stop({250: 0.5, 500: 0.6, 750: 0.603, 1000: 0.604}, 250, 0.01, 2000, patience=2)
+    assert (stop, best) == (1000, 1000) and "in 2 checks" in reason and "at 1000, is kept" in reason
+    assert plateau_stop({250: 0.5, 500: 0.6, 750: 0.603}, 250, 0.01, 2000, patience=1)[:2] == (750, 750)
+    assert plateau_stop({250: 0.5, 500: 0.6}, 250, 0.01, 2000) == (None, 500, "")  # must measure 750 next
+    # a dip, then a real gain: the count starts again
+    assert plateau_stop({250: 0.5, 500: 0.6, 750: 0.55, 1000: 0.65}, 250, 0.01, 2000)[0] is None
+    # the best is kept, not the last
+    assert plateau_stop({250: 0.5, 500: 0.6, 750: 0.58, 1000: 0.59}, 250, 0.01, 2000)[:2] == (1000, 500)
+    stop, best, reason = plateau_stop({250: 0.5, 500: 0.6, 600: 0.7}, 250, 0.01, 600)
+    assert (stop, best) == (600, 600) and "cap of 600" in reason and "still improving" in reason
+    assert "still improving" not in plateau_stop({250: 0.5, 500: 0.6, 600: 0.6}, 250, 0.01, 600)[2]
 
 
 def test_plateau_next_is_the_first_unmeasured_point_of_the_grid():
@@ -104,29 +109,34 @@ def test_plateau_next_is_the_first_unmeasured_point_of_the_grid():
     assert plateau_grid(250, 600) == [250, 500, 600] and plateau_grid(250, 750) == [250, 500, 750]
 
 
+def _rising(monkeypatch, scores):
+    """held_out_score returns the given scores in turn (threshold 0.4)."""
+    from garnet_lib import experiments
+
+    it = iter(scores)
+    monkeypatch.setattr(experiments, "held_out_score", lambda *a, **k: {"iou": next(it), "threshold": 0.4})
+
+
 def test_train_until_plateau_continues_a_compatible_record_and_refuses_another(tmp_path, monkeypatch):
     """A record written under another chunk or cap is continued (``extend=True``) when this rule's
     grid can still be measured, and refused by the run store when the run is past a point it needs:
     a stored run is never cut to a shorter request (:class:`RunLengthError`, nothing written)."""
-    import itertools
     import json
 
-    from garnet_lib import experiments
     from garnet_lib.checkpoints import RunLengthError
     from garnet_lib.config import get_profile
     from garnet_lib.experiments import train_until_plateau, val_dataset
 
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
-    falling = itertools.count(1)  # a held-out loss that always improves: only the cap stops
-    monkeypatch.setattr(experiments, "validation_loss", lambda *a, **k: 1.0 / next(falling))
+    _rising(monkeypatch, [1 - 1 / (n + 1) for n in range(1, 30)])  # always improving: only the cap stops
     prof = get_profile("smoke").with_overrides(train={"amp": "off"})
     val = val_dataset(prof, "single")
     kw = dict(progress=False)
     _, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=2, chunk=1, **kw)
-    assert sorted(map(int, hist["meta"]["plateau"]["val_loss"])) == [1, 2]
+    assert sorted(hist["meta"]["plateau"]["val_iou"]) == [1, 2] and hist["meta"]["best_at"] == 2
     # every 2, at most 4: iteration 2 is measured, 4 is ahead of the run; it trains on to 4
     _, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=4, chunk=2, **kw)
-    assert len(hist["loss"]) == 4 and sorted(map(int, hist["meta"]["plateau"]["val_loss"])) == [1, 2, 4]
+    assert len(hist["loss"]) == 4 and sorted(hist["meta"]["plateau"]["val_iou"]) == [1, 2, 4]
     path = next(tmp_path.glob("checkpoints/smoke-single-lstm-*/plateau.json"))
     before, ckpt = path.read_text(), (path.parent / "checkpoint.pt").read_bytes()
     # every 3: iteration 3 was never measured and the run is at 4; refused, nothing written
@@ -137,56 +147,49 @@ def test_train_until_plateau_continues_a_compatible_record_and_refuses_another(t
     assert path.read_text() == before and (path.parent / "checkpoint.pt").read_bytes() == ckpt
     # retrain starts the run over under the new rule
     _, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=6, chunk=3, retrain=True, **kw)
-    assert sorted(map(int, json.loads(path.read_text())["val_loss"])) == [3, 6] and len(hist["loss"]) == 6
+    assert sorted(map(int, json.loads(path.read_text())["val_iou"])) == [3, 6] and len(hist["loss"]) == 6
 
 
-def test_a_run_stopped_by_the_rule_is_reused_at_its_stop_by_notebook_06(tmp_path, monkeypatch):
-    """Notebook 06 reuses notebook 03's LSM. When the held-out rule stopped that run before its cap,
-    :func:`noise_study.train_models` asks for the stop, not the cap; a request for another length
-    (here 4 of a run stopped at 3) is refused by the run store and leaves the checkpoint as it was, so
-    notebook 03's next cached execution finds its run as its record says."""
-    from garnet_lib import experiments, noise_study, train
+def test_the_best_model_is_kept_and_reused_by_notebook_06(tmp_path, monkeypatch):
+    """The rule stops two checks after the best (patience 2) and returns the best model, not the
+    last; notebook 06 (:func:`noise_study.train_models`) reuses notebook 03's LSM as the rule kept it;
+    a request for another length is refused by the run store and changes nothing."""
+    from garnet_lib import experiments, noise_study
     from garnet_lib.checkpoints import RunLengthError
     from garnet_lib.config import get_profile
     from garnet_lib.experiments import plateau_path, plateau_record, train_until_plateau, val_dataset
+    from garnet_lib.train import train_model
 
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
-    losses = iter([1.0, 0.5, 0.6])  # improves, then rises: the rule stops at the third measurement
-    monkeypatch.setattr(experiments, "validation_loss", lambda *a, **k: next(losses))
+    _rising(monkeypatch, [0.5, 0.6, 0.55, 0.58])  # best at 2, then two checks without a gain
     prof = get_profile("smoke").with_overrides(train={"amp": "off"})
     over = {"pos_weight": 3.0}
-    assert plateau_record("lstm", prof, "single", overrides=over) is None
-    _, hist = train_until_plateau("lstm", prof, "single", val_dataset(prof, "single"), max_iterations=5,
-                                  chunk=1, overrides=over, progress=False)
-    record = plateau_record("lstm", prof, "single", overrides=over)
-    assert record["stopped_at"] == 3 == len(hist["loss"]) and record["val_loss"] == {1: 1.0, 2: 0.5, 3: 0.6}
-    assert plateau_record("lstm", prof, "single") is None  # another setting, another run
-    asked = {}
-    real = train.train_model
-
-    def fake(name, *a, iterations=None, **k):  # records what each model is asked for
-        asked[name] = iterations
-        if name == "lsm":  # stands for notebook 03's LSM: the run trained above
-            return real("lstm", *a, iterations=iterations, **k)
-        return torch.nn.Linear(1, 1), {"meta": {"checkpoint": "unused"}}
-
-    monkeypatch.setattr(train, "train_model", fake)
-    monkeypatch.setattr(experiments, "plateau_record", lambda name, *a, **k: plateau_record("lstm", *a, **k))
+    assert plateau_record("lsm", prof, "single", overrides=over) is None
+    kept, hist = train_until_plateau("lsm", prof, "single", val_dataset(prof, "single"), max_iterations=5,
+                                     chunk=1, overrides=over, progress=False)
+    record = plateau_record("lsm", prof, "single", overrides=over)
+    assert (record["stopped_at"], record["best_at"]) == (4, 2) and len(hist["loss"]) == 4
+    assert record["val_iou"] == {1: 0.5, 2: 0.6, 3: 0.55, 4: 0.58} and hist["meta"]["best_at"] == 2
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "straight"))  # the same run trained to 2 alone
+    two, _ = train_model("lsm", prof, "single", iterations=2, overrides={"train": over}, progress=False)
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    assert all(torch.equal(v, two.state_dict()[k]) for k, v in kept.state_dict().items())
     out = noise_study.train_models(prof, "single", iterations=1, lsm={"overrides": over, "iterations": None, "cap": 5},
                                    progress=False)
-    assert asked["lsm"] == 3 and out["lsm"][1]["meta"]["reused"] and len(out["lsm"][1]["loss"]) == 3
+    assert all(torch.equal(v, two.state_dict()[k]) for k, v in out["lsm"][0].state_dict().items())
+    assert out["lsm"][1]["meta"]["reused"] and out["lsm"][1]["meta"]["best_at"] == 2
     out = noise_study.train_models(prof, "single", iterations=1, progress=False,
                                    lsm={"overrides": {"pos_weight": 7.0}, "iterations": None, "cap": 2})
-    assert asked["lsm"] == 2 and len(out["lsm"][1]["loss"]) == 2  # no record for this setting: its cap
-    ckpt = plateau_path("lstm", prof, "single", overrides=over).parent / "checkpoint.pt"
+    assert len(out["lsm"][1]["loss"]) == 2  # no record for this setting: its cap
+    ckpt = plateau_path("lsm", prof, "single", overrides=over).parent / "checkpoint.pt"
     before = ckpt.read_bytes()
-    with pytest.raises(RunLengthError, match="finished run of 3 iterations, and 4 iterations were asked for"):
+    with pytest.raises(RunLengthError, match="finished run of 4 iterations, and 5 iterations were asked for"):
         noise_study.train_models(prof, "single", iterations=1, progress=False,
-                                 lsm={"overrides": over, "iterations": 4, "cap": 5})
-    assert asked["lsm"] == 4 and ckpt.read_bytes() == before  # given explicitly: as given, and refused
-    noise_study.train_models(prof, "single", iterations=1, progress=False,
-                             lsm={"overrides": {"pos_weight": 9.0}, "iterations": None})
-    assert asked["lsm"] == experiments.baseline_budget(prof.train.iterations)[0]["lsm"]  # no cap given: notebook 03's
+                                 lsm={"overrides": over, "iterations": 5, "cap": 5})
+    assert ckpt.read_bytes() == before
+    (ckpt.parent / "best.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="best model is at iteration 2"):
+        experiments.plateau_model("lsm", prof, "single", overrides=over)
 
 
 def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
@@ -199,21 +202,25 @@ def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
     prof = get_profile("smoke").with_overrides(train={"amp": "off"})
     val = val_dataset(prof, "single")
-    model, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=3, chunk=1, progress=False)
+    model, hist = train_until_plateau("lstm", prof, "single", val, max_iterations=3, chunk=1, patience=1,
+                                      progress=False)
     rec = hist["meta"]["plateau"]
-    assert len(hist["loss"]) == rec["stopped_at"] and sorted(map(int, rec["val_loss"])) == list(range(1, rec["stopped_at"] + 1))
+    assert len(hist["loss"]) == rec["stopped_at"] and sorted(rec["val_iou"]) == list(range(1, rec["stopped_at"] + 1))
+    assert all(0.1 <= t <= 0.9 for t in rec["val_threshold"].values())
     path = next(tmp_path.glob("checkpoints/smoke-single-lstm-*/plateau.json"))
-    assert json.loads(path.read_text()) == rec
-    again, hist2 = train_until_plateau("lstm", prof, "single", val, max_iterations=3, chunk=1, progress=False)
+    assert {int(k): v for k, v in json.loads(path.read_text())["val_iou"].items()} == rec["val_iou"]
+    again, hist2 = train_until_plateau("lstm", prof, "single", val, max_iterations=3, chunk=1, patience=1,
+                                       progress=False)
     assert hist2["meta"].get("reused") and hist2["meta"]["plateau"] == rec  # read back, not retrained
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in model.state_dict().items())
     with pytest.raises(ValueError, match="max_iterations >= chunk"):
         train_until_plateau("lstm", prof, "single", val, max_iterations=1, chunk=2, progress=False)
-
-    # a lower cap than the one the cached run was trained under: a clear error that names the folder
-    n = rec["stopped_at"]  # 2 or 3: the rule needs a measurement before the one it stops at
-    with pytest.raises(RunLengthError, match=rf"at most {n - 1}\) needs the run at iteration {n - 1}.*"
-                                             rf"smoke-single-lstm-.*finished run of {n} iterations"):
-        train_until_plateau("lstm", prof, "single", val, max_iterations=n - 1, chunk=1, progress=False)
+    if rec["stopped_at"] > 1:  # a lower cap than the cached run's: a clear error that names the folder
+        n = rec["stopped_at"]
+        with pytest.raises(RunLengthError, match=rf"at most {n - 1}\) needs the run at iteration {n - 1}.*"
+                                                 rf"smoke-single-lstm-.*finished run of {n} iterations"):
+            train_until_plateau("lstm", prof, "single", val, max_iterations=n - 1, chunk=1, patience=1,
+                                progress=False)
 
 
 def test_baseline_budget_caps_are_checks_and_follow_ours_iterations():
@@ -387,3 +394,29 @@ def test_learnt_depth_starts_from_ours_or_from_the_depthnet_alone(tmp_path, monk
     assert all(torch.equal(a[k], b[k]) for k in dn)  # both start from the same pretrained depthnet
     assert all(torch.equal(a[k], grnn[k]) for k in grnn)
     assert any(not torch.equal(b[k], grnn[k]) for k in grnn)
+
+
+def test_every_model_is_scored_at_its_own_val_threshold_and_at_the_fixed_one(tmp_path, monkeypatch):
+    """run_reconstruction picks each model's threshold on the val split (threshold_sweep, the best
+    mean IoU after the last view) and scores the test split at it and at the fixed threshold."""
+    from garnet_lib.camera import Grid
+    from garnet_lib.carving import SpaceCarving
+    from garnet_lib.config import get_profile
+    from garnet_lib.evaluation import best_threshold, evaluate_reference, threshold_sweep
+    from garnet_lib.experiments import FIXED, run_reconstruction, val_dataset
+
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    prof = get_profile("smoke").with_overrides(train={"amp": "off"})
+    run = run_reconstruction(prof, "single", ["grnn", "lsm"], iterations=2, eval_walks=1, progress=False,
+                             extra_methods={"carving": SpaceCarving(prof.data)})
+    grid = Grid.from_config(prof.data)
+    val = val_dataset(prof, "single")
+    for name in ("grnn", "lsm"):
+        model = run["models"][name]
+        chosen = best_threshold(threshold_sweep(model, val, grid=grid))  # lsm: in the first view's frame
+        assert run["thresholds"][name] == chosen and run["results"][name]["threshold"] == chosen
+        fixed = run["results"][name + FIXED]
+        assert fixed["threshold"] == prof.train.iou_threshold
+        np.testing.assert_array_equal(fixed["iou"], evaluate_reference(model, run["test"], prof.train.iou_threshold,
+                                                                       grid=grid)["iou"])
+    assert "lsm@world" in run["results"] and "carving" + FIXED in run["results"] and "carving" in run["thresholds"]

@@ -171,13 +171,16 @@ def test_viz_save_writes_the_file_and_shows_that_picture(tmp_path, monkeypatch):
 def test_training_table_states_the_rule_and_the_stop(tmp_path):
     from garnet_lib.tables import training_table
 
-    plateau = {"val_loss": {"250": 0.08, "500": 0.0795}, "stopped_at": 500, "reason": "not 1% below",
-               "rule": {"chunk": 250, "tolerance": 0.01, "max_iterations": 1250}}
+    plateau = {"val_iou": {250: 0.52, 500: 0.55, 750: 0.551, 1000: 0.549}, "best_at": 750,
+               "val_threshold": {250: 0.4, 500: 0.5, 750: 0.5, 1000: 0.6}, "stopped_at": 1000,
+               "reason": "did not improve", "rule": {"chunk": 250, "tolerance": 0.01, "patience": 2,
+                                                     "max_iterations": 1250}}
     hs = {"multi": {"grnn": {"seconds": [0.5] * 4, "meta": {}},
-                    "lsm": {"seconds": [1.0] * 500, "meta": {"plateau": plateau}}}}
+                    "lsm": {"seconds": [1.0] * 1000, "meta": {"plateau": plateau}}}}
     md = training_table(hs, out_dir=tmp_path)
-    assert "| multi | ours+gt depth | 4 | 2 | 1.00x | fixed count | - | - |" in md
-    assert "at most 1250" in md and "250: 0.0800, 500: 0.0795" in md and "| 500 | 500 | 250.00x |" in md
+    assert "| multi | ours+gt depth | 4 | 2 | 1.00x | fixed count | - | 4 | - |" in md
+    assert "patience 2, at most 1250" in md and "250: 0.5200 (0.4), 500: 0.5500 (0.5)" in md
+    assert "| 1000 | 1000 | 500.00x |" in md and "| 750 | did not improve |" in md
     assert "| single | LSM | 3 | 3 | - |" in training_table({"single": {"lsm": {"seconds": [1.0] * 3}}})  # no ours
     assert (tmp_path / "03_training.csv").exists()
 
@@ -269,3 +272,18 @@ def test_cite_prints_a_tables_number_from_rows_or_from_its_csv(tmp_path):
     assert tables.cite(back, {"n": 1.5}, "v1", signed=True) == "-0.32"  # numbers match as numbers
     assert tables.cite(back, {"method": "ours", "source": "ours"}, "v1", interval=True) == "0.68 [0.61, 0.70]"
     assert tables.read_table(tmp_path, "never_written") == []
+
+
+def test_table1_shows_thresholds_and_runs_still_improving(tmp_path):
+    from garnet_lib.tables import table1_rows
+
+    rng = np.random.default_rng(0)
+    res = {"iou": rng.random((6, 4)), "scene": np.arange(6), "threshold": 0.6}
+    plateau = {"reason": "cap of 750 iterations reached (held-out IoU still improving); the best ...",
+               "rule": {"max_iterations": 750}}
+    rows = table1_rows({"single": {"lsm": res}}, out_dir=tmp_path, include_paper=False,
+                       histories={"single": {"lsm": {"meta": {"plateau": plateau}}, "grnn": {"meta": {}}}})
+    assert rows[0]["single_threshold"] == 0.6 and math.isnan(rows[0]["multi_threshold"])
+    md = (tmp_path / "table1.md").read_text()
+    assert "| 0.60 | - |" in md and "LSM (single) reached its cap of 750 iterations with its held-out IoU still" in md
+    assert "single_threshold" in (tmp_path / "table1.csv").read_text().splitlines()[0]
