@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .camera import Grid
 from .data import ViewSequenceDataset, collate, get_split

@@ -26,7 +26,7 @@
 # percent increase of IoU over the single-view reconstruction after views 2, 3 and 4, for single
 # objects and for two-object scenes.
 #
-# The rules here (all in `garnet_lib/policy.py`; its docstring states them once):
+# The rules here (all in the package `garnet_lib/policy/`; its docstring states them once):
 #
 # - **The reconstruction** is notebook 03's `grnn` (ours with ground-truth depth), trained on random
 #   walks and *frozen*. It is fed one view at a time: unprojected into the first view's frame, one GRU
