@@ -7,11 +7,14 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 PROFILE ?= cpu
-NOTEBOOKS := $(sort $(wildcard notebooks/[0-9][0-9]_*.ipynb))
+ALL_NOTEBOOKS := $(sort $(wildcard notebooks/[0-9][0-9]_*.ipynb))
+# The study of more training (issue 30) is executed by `make longer`, not by `make reproduce`: hours, not minutes.
+LONGER := notebooks/09_longer_training.ipynb
+NOTEBOOKS := $(filter-out $(LONGER),$(ALL_NOTEBOOKS))
 KERNEL := garnet
 STAMP := $(VENV)/.installed
 
-.PHONY: env reproduce test unit unit-noamx nbtest sync lab bench clean-cache system-libs estimate
+.PHONY: env reproduce longer test unit unit-noamx nbtest sync lab bench clean-cache system-libs estimate
 
 env: $(STAMP)
 
@@ -38,7 +41,7 @@ $(STAMP): environment.txt pyproject.toml | system-libs
 # notebooks/NN_name.py (jupytext percent format, the same cells as text). JupyterLab saves both;
 # `make sync` brings a pair back in line after one side was edited elsewhere (the newer one wins).
 sync: env
-	$(VENV)/bin/jupytext --sync $(NOTEBOOKS)
+	$(VENV)/bin/jupytext --sync $(ALL_NOTEBOOKS)
 
 # The cpu profile executes the committed notebooks in place (outputs are the latest run);
 # any other profile writes executed copies to build/<profile>/ (git-ignored), and its figures, tables
@@ -55,6 +58,17 @@ reproduce: env sync
 		if [ "$$out" = "$$nb" ]; then $(VENV)/bin/jupytext --sync $$nb >/dev/null; fi; \
 	done
 	@if [ "$(PROFILE)" = cpu ]; then $(PY) -m garnet_lib.readme; fi
+
+# Notebook 09 (ours, LSM and LSM + depth trained until they plateau, at most 8x notebook 03's length), in
+# place on the cpu profile (build/<profile>/ otherwise), after notebook 03. Resumable: LONGER_SECONDS=3600 stops
+# after the chunk that crosses an hour, and the next `make longer` goes on from the last check.
+SECONDS_ARG := $(if $(LONGER_SECONDS),-p SECONDS $(LONGER_SECONDS),)
+longer: env sync
+	@if [ "$(PROFILE)" = cpu ]; then out=$(LONGER); figs=$(CURDIR)/figures; \
+	else mkdir -p build/$(PROFILE); out=build/$(PROFILE)/$$(basename $(LONGER)); figs=$(CURDIR)/build/$(PROFILE)/figures; fi; \
+	echo "== $(LONGER) ($(PROFILE)) -> $$out"; \
+	GARNET_PROFILE=$(PROFILE) GARNET_FIGURES=$$figs MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $(SECONDS_ARG) $(LONGER) $$out; \
+	if [ "$$out" = "$(LONGER)" ]; then $(VENV)/bin/jupytext --sync $(LONGER) >/dev/null; fi
 
 # README.md's results section, rewritten from figures/*.csv (the cpu run's); --check fails when stale.
 .PHONY: readme

@@ -162,31 +162,6 @@ def run_file(cfg: dict, name: str = CHECKPOINT_FILE) -> Path:
     return checkpoint_dir(cfg) / name
 
 
-def find_runs(name: str, profile: Profile, env: str, seed: int = 0) -> list[tuple[dict, Path]]:
-    """Finished plain runs of model ``name`` on ``env`` with ``profile``, whatever their ``train``
-    settings: ``[(stored config, checkpoint file)]``, the most recently written first.
-
-    "Plain": trained on the profile's cached data, from scratch, with exact poses and the default
-    walks, i.e. its stored config equals :func:`run_config` of ``profile`` with the run's own
-    ``train`` section. This finds, e.g., notebook 03's tuned 1D-LSTM without repeating its tuning.
-    """
-    found = []
-    for folder in sorted(checkpoints_root().glob(f"{profile.name}-{env}-{name}-*")):
-        path = folder / CHECKPOINT_FILE
-        state = load_checkpoint(path) if path.exists() else None
-        if state is None or not state.get("done"):
-            continue
-        train = dict(state["config"].get("profile", {}).get("train", {}))
-        try:
-            prof = resolve_profile(profile, {"train": {k: v for k, v in train.items() if k != "iterations"}})
-        except (ValueError, TypeError):
-            continue
-        want = run_config(name, prof, env, seed)
-        if _normalize(state["config"]) == want and checkpoint_dir(want) == folder:
-            found.append((state["config"], path, path.stat().st_mtime))
-    return [(cfg, path) for cfg, path, _ in sorted(found, key=lambda t: -t[2])]
-
-
 def data_id_of(arrays: dict | None) -> str | None:
     """The data identity of training arrays passed in explicitly (``None``: the profile's cache)."""
     return None if arrays is None else "arrays:" + arrays_digest(arrays)

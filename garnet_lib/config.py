@@ -279,22 +279,23 @@ class NotebookBudget:
 
     Kept out of :class:`Profile` for the reason :class:`RoomConfig` is: a profile's fields enter
     every run's identity. The training lengths derived here (:meth:`pretrain_depth`,
-    :meth:`tuning_iterations`, ...) do enter the identity of the runs they size, as any run's length.
+    :meth:`noise_iterations`, ...) do enter the identity of the runs they size, as any run's length.
     Ratios are of ours' iterations (``profile.train.iterations``).
     """
 
     visibility_scenes: int = 24  # notebook 01: scenes per environment of the visibility study
     data_workers: int = 2  # notebook 01: processes generating the data sets (1: in the kernel)
     depthnet_pretrain: int = 16  # notebook 03: depthnet pretraining iterations, times ours'
-    tuning: tuple = (("lstm", 3, 2), ("lsm", 6, 1), ("lsm_depth", 6, 1))  # notebook 03: (model, d, least):
-    #                                                 each tuning run trains max(least, ours' // d) iterations
     segmentation: tuple = (2, 3)  # notebook 04: the segmentation fine-tune trains ours' * 2 // 3 (at least 1)
     noise: int = 3  # notebook 06: the noise fine-tune trains ours' // 3 (at least 1)
-    policy_episodes: int = 640  # notebook 05: training episodes per policy
-    policy_test_scenes: int = 12  # notebook 05: test scenes per environment
+    policy_episodes: int = 2560  # notebook 05: REINFORCE training episodes per policy
+    policy_test_scenes: int = 48  # notebook 05: test scenes per environment
     policy_first_views: int = 3  # notebook 05: first views per test scene
-    policy_val_scenes: int = 8  # notebook 05: val scenes per environment (the oneway direction)
+    policy_val_scenes: int = 8  # notebook 05: val scenes per environment (oneway's direction, the tree policy's check)
     policy_val_first_views: int = 2  # notebook 05: first views per val scene
+    policy_tree_scenes: int = 48  # notebook 05: training scenes whose search trees train the tree policy
+    policy_tree_first_views: int = 2  # notebook 05: first views per such scene
+    policy_tree_steps: int = 600  # notebook 05: the tree policy's updates (batches of 16 trees)
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -305,10 +306,6 @@ class NotebookBudget:
     def pretrain_depth(self, iterations: int) -> int:
         """Depthnet pretraining iterations for ours' ``iterations``."""
         return self.depthnet_pretrain * int(iterations)
-
-    def tuning_iterations(self, iterations: int) -> dict:
-        """``{model: iterations}`` of the baselines' tuning runs for ours' ``iterations``."""
-        return {m: max(least, int(iterations) // d) for m, d, least in self.tuning}
 
     def segmentation_iterations(self, iterations: int) -> int:
         """The segmentation fine-tune's iterations for ours' ``iterations``."""
@@ -321,10 +318,12 @@ class NotebookBudget:
 
 
 BUDGETS = {"smoke": NotebookBudget(visibility_scenes=3, data_workers=1, policy_episodes=16, policy_test_scenes=2,
-                                   policy_first_views=2, policy_val_scenes=2, policy_val_first_views=1),
+                                   policy_first_views=2, policy_val_scenes=2, policy_val_first_views=1,
+                                   policy_tree_scenes=3, policy_tree_first_views=1, policy_tree_steps=30),
            "cpu": NotebookBudget(),
            "paper": NotebookBudget(policy_episodes=40000, policy_test_scenes=100, policy_first_views=5,
-                                   policy_val_scenes=40, policy_val_first_views=3)}
+                                   policy_val_scenes=40, policy_val_first_views=3, policy_tree_scenes=400,
+                                   policy_tree_first_views=3)}
 
 
 def budget(profile_name: str) -> NotebookBudget:

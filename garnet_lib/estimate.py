@@ -150,11 +150,13 @@ def _read_csv(path: Path) -> list[dict]:
 
 def recorded_trainings(figures: Path) -> list[dict]:
     """Notebook 03's recorded trainings: ``{"model", "iterations", "seconds"}`` (``seconds`` is
-    ``None`` for the tuning runs, whose times are recorded only in the notebook's total)."""
+    ``None`` for the tuning runs that were not chosen, which stopped at the tuning point: their times
+    are recorded only in the notebook's total; a chosen one is the start of its run in
+    ``03_training.csv``)."""
     runs = [{"model": TRAINED[r["model"]], "iterations": int(r["iterations"]), "seconds": float(r["seconds"])}
             for r in _read_csv(figures / "03_training.csv") if r["model"] in TRAINED]
     runs += [{"model": TRAINED[r["model"]], "iterations": int(r["iterations"]), "seconds": None}
-             for r in _read_csv(figures / "03_tuning.csv") if r["model"] in TRAINED]
+             for r in _read_csv(figures / "03_tuning.csv") if r["model"] in TRAINED and not r.get("chosen")]
     return runs
 
 

@@ -39,7 +39,9 @@ SOURCES = {
     "table1_per_category_single": "03_recurrent_training", "table1_per_category_multi": "03_recurrent_training",
     "03_training": "03_recurrent_training", "03_tuning": "03_recurrent_training",
     "03_depth_quality": "03_recurrent_training", "03_learnt_inputs": "03_recurrent_training",
-    "03_view_sensitivity": "03_recurrent_training",
+    "03_view_sensitivity": "03_recurrent_training", "03_learning_curves": "03_recurrent_training",
+    "09_training": "09_longer_training", "09_learning_curves": "09_longer_training",
+    "09_longer_training": "09_longer_training", "09_answers": "09_longer_training",
     "04_merge_threshold": "04_segmentation_clustering", "04_amodal": "04_segmentation_clustering",
     "05_worst_first_view": "05_policy_learning", "05_oneway_val": "05_policy_learning",
     "06_sigma_curves": "06_noise_ablations",
@@ -214,8 +216,8 @@ def _others(fig: Figures) -> list[str]:
     if ratios:
         text += f"; the other trainings {ratios[0][1]} to {ratios[-1][1]} ours' time"
     out.append(f"- `03_training`: each training's length and why it stopped; {text}.")
-    chosen = [f"{r['model']} {r['setting']}" for r in fig.rows("03_tuning", "model", "setting", "chosen")
-              if r["chosen"].strip("*")]
+    chosen = [f"{r['model']}{' (' + r['env'] + ')' if r.get('env') else ''} {r['setting']}"
+              for r in fig.rows("03_tuning", "model", "setting", "chosen") if r["chosen"].strip("*")]
     out.append(f"- `03_tuning`: the baselines' settings, chosen on held-out scenes: {'; '.join(chosen)}.")
     dq = fig.rows("03_depth_quality", "stage", "depth_abs_error", "mask_iou")[-1]
     out.append(f"- `03_depth_quality`: the learnt depth is off by {_f(dq['depth_abs_error'], 3)} world units "
@@ -280,6 +282,11 @@ def _others(fig: Figures) -> list[str]:
         fig.rows(stem)
     out.append(f"- Also: `06_sigma_curves` (Table 5 against sigma from {sig[0]} to {sig[-1]} degrees), "
                "`03_view_sensitivity`, `05_worst_first_view`, `05_oneway_val`.")
+    if (fig.folder / "09_answers.csv").exists():  # the study of more training, run by `make longer` alone
+        answers = fig.rows("09_answers", "comparison", "view", "mean", "lo", "hi", "verdict")
+        out.append("- With more training (notebook `09_longer_training`, `make longer`; `figures/09_longer_training.md`): "
+                   + "; ".join(f"{r['comparison']} ({r['view']}) {_f(r['mean'], 3)} [{_f(r['lo'], 3)}, "
+                               f"{_f(r['hi'], 3)}]: **{r['verdict']}**" for r in answers) + ".")
     return out
 
 

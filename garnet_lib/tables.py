@@ -206,7 +206,8 @@ def still_improving(histories: dict) -> list[str]:
         for model, h in hs.items():
             pl = h.get("meta", {}).get("plateau")
             if pl and "still improving" in pl.get("reason", ""):
-                notes.append(f"{label(model)} ({env}) reached its cap of {pl['rule']['max_iterations']} iterations "
+                what = "ended its fixed count" if pl.get("keep") == "last" else "reached its cap"
+                notes.append(f"{label(model)} ({env}) {what} of {pl['rule']['max_iterations']} iterations "
                              f"with its held-out IoU still improving.")
     return notes
 
@@ -275,21 +276,90 @@ def threshold_table(runs: dict, fixed: float, out_dir=None, name: str = "03_thre
 
 
 def tuning_table(tuning: dict, out_dir=None, name: str = "03_tuning") -> str:
-    """The baselines' tuning (:func:`garnet_lib.experiments.tune`) as Markdown (and files if ``out_dir``)."""
+    """The baselines' tuning as Markdown (and files if ``out_dir``): ``{env: {"rows": [...], "best":
+    {model: setting}}}``, each of :func:`garnet_lib.experiments.tune` (or ``run_reconstruction``'s
+    ``"tuning"``): per setting, the tuning point, its best held-out check up to it (IoU after view 1
+    and the last view at its best val threshold) and whether it was chosen."""
     rows = []
-    for r in tuning["rows"]:
-        rows.append({"model": label(r["model"]),
-                     "setting": ", ".join(f"{k} {v:g}" for k, v in r["setting"].items()),
-                     "iterations": int(r["iterations"]),
-                     "iou": " / ".join(f"{x:.2f}" for x in r["iou"]),
-                     "auc": r["auc"],
-                     "chosen": "**yes**" if r["setting"] == tuning["best"][r["model"]] else ""})
-    cols = ["model", "setting", "iterations", "iou", "auc", "chosen"]
-    heads = ["model", "setting", "iterations", "IoU view 1 / 2 / 3 / 4", "mean", "chosen"]
-    title = (f"Tuning on `{tuning['env']}`: {tuning['n_fit']} fitting scenes, {tuning['n_val']} held-out scenes")
+    for env, t in tuning.items():
+        for r in t["rows"]:
+            rows.append({"env": env, "model": label(r["model"]),
+                         "setting": ", ".join(f"{k} {v:g}" for k, v in r["setting"].items()) or "profile's",
+                         "iterations": int(r["iterations"]), "at": int(r["at"]), "threshold": r["threshold"],
+                         "iou_view1": r["iou_view1"], "iou": r["iou"], "train_seconds": r["train_seconds"],
+                         "chosen": "**yes**" if r["setting"] == t["best"][r["model"]] else ""})
+    cols = ["env", "model", "setting", "iterations", "at", "threshold", "iou_view1", "iou", "train_seconds", "chosen"]
+    heads = ["env", "model", "setting", "tuning point (it)", "best check (it)", "val threshold",
+             "val IoU view 1", "val IoU last view", "training s to the point", "chosen"]
+    digits = {"threshold": 1, "iou_view1": 3, "iou": 3, "train_seconds": 0}
+    title = ("Tuning on each environment's own val split, at the first held-out check at or past a third of "
+             "each baseline's cap (the winner's run goes on from there)")
     if out_dir is not None:
-        write_table(rows, cols, out_dir, name, heads, digits={"auc": 3}, title=title)
-    return markdown_table(rows, cols, heads, digits={"auc": 3}, title=title)
+        write_table(rows, cols, out_dir, name, heads, digits=digits, title=title)
+    return markdown_table(rows, cols, heads, digits=digits, title=title)
+
+
+def learning_curve_rows(histories: dict) -> list[dict]:
+    """The held-out checks of every run, ``{env: {model: history}}``, one row per check: ``env,
+    model, iteration, seconds`` (training seconds to it, as recorded), ``iou_view1``, ``iou_last``
+    (val IoU after view 1 and the last view at the check's best threshold) and ``threshold``. Runs
+    without a held-out record (``history["meta"]["plateau"]``) are left out."""
+    rows = []
+    for env, hs in histories.items():
+        for model, h in hs.items():
+            pl = h.get("meta", {}).get("plateau")
+            if not pl or not pl.get("seconds"):
+                continue
+            for it in sorted(pl["val_iou"]):
+                rows.append({"env": env, "model": model, "iteration": int(it), "seconds": float(pl["seconds"][it]),
+                             "iou_view1": float(pl["val_iou_view1"][it]), "iou_last": float(pl["val_iou"][it]),
+                             "threshold": float(pl["val_threshold"][it])})
+    return rows
+
+
+def learning_curve_table(histories: dict, out_dir=None, name: str = "03_learning_curves") -> list[dict]:
+    """:func:`learning_curve_rows` written as ``<name>.csv``/``.md`` (if ``out_dir``); returns the rows."""
+    rows = learning_curve_rows(histories)
+    cols = ["env", "model", "iteration", "seconds", "iou_view1", "iou_last", "threshold"]
+    heads = ["env", "model", "iteration", "training s", "val IoU view 1", "val IoU last view", "val threshold"]
+    if out_dir is not None:
+        shown = [{**r, "model": label(r["model"])} for r in rows]
+        write_table(shown, cols, out_dir, name, heads,
+                    digits={"seconds": 0, "iou_view1": 4, "iou_last": 4, "threshold": 1})
+    return rows
+
+
+#: The columns of a side study's CSV (``tools/studies.py``) that :func:`study_table` shows.
+STUDY_COLUMNS = ["model", "variant", "iterations", "cpu", "train_seconds", "threshold", "test_at_chosen_view1",
+                 "test_at_chosen_last", "test_at_0.4_view1", "test_at_0.4_last", "note"]
+
+
+def study_table(rows: list[dict]) -> str:
+    """A side study of the recipe (rows of ``figures/studies/<study>.csv``, :func:`read_table`) as
+    Markdown: each run's length, its recorded training seconds, its val threshold, and its test IoU
+    after view 1 and the last view at that threshold and at 0.4."""
+    rows = [{**r, "model": label(r["model"]), "note": r.get("note") if isinstance(r.get("note"), str) else ""}
+            for r in rows]
+    heads = ["model", "variant", "iterations", "CPU", "training s", "val threshold", "test IoU view 1",
+             "test IoU last view", "view 1 at 0.4", "last view at 0.4", "note"]
+    return markdown_table(rows, STUDY_COLUMNS, heads, digits={"train_seconds": 0, "threshold": 1, **{
+        c: 3 for c in STUDY_COLUMNS[6:-1]}})
+
+
+def study_deltas(rows: list[dict], column: str = "test_at_chosen") -> list[str]:
+    """For each model of a side study, each variant minus the model's first (its reference) after
+    view 1 and the last view, ``column`` (``test_at_chosen`` or ``test_at_0.4``), as sentences."""
+    out = []
+    for model in dict.fromkeys(r["model"] for r in rows):
+        mine = [r for r in rows if r["model"] == model]
+        ref = mine[0]
+        for r in mine[1:]:
+            out.append(f"{label(model)}, {r['variant']} − {ref['variant']}: view 1 "
+                       f"{r[column + '_view1'] - ref[column + '_view1']:+.3f}, last view "
+                       f"{r[column + '_last'] - ref[column + '_last']:+.3f} ({r['iterations']:.0f} against "
+                       f"{ref['iterations']:.0f} iterations, {r['train_seconds']:.0f} against "
+                       f"{ref['train_seconds']:.0f} s recorded)")
+    return out
 
 
 def per_category_table(results: dict, env: str, out_dir=None, name: str | None = None) -> str:
@@ -355,9 +425,11 @@ def training_table(histories: dict, out_dir=None, name: str = "03_training") -> 
             seconds = float(sum(h["seconds"]))
             rows.append({"env": env, "model": label(model), "iterations": len(h["seconds"]),
                          "seconds": seconds, "vs_ours": f"{seconds / ours:.2f}x" if ours > 0 else "-",
-                         "rule": (f"until the held-out IoU stops improving (checked every {pl['rule']['chunk']}, "
-                                  f"patience {pl['rule']['patience']}, at most {pl['rule']['max_iterations']})")
-                         if pl else "fixed count",
+                         "rule": ("fixed count" if not pl else
+                                  f"fixed count (held-out IoU checked every {pl['rule']['chunk']})"
+                                  if pl.get("keep") == "last" else
+                                  f"until the held-out IoU stops improving (checked every {pl['rule']['chunk']}, "
+                                  f"patience {pl['rule']['patience']}, at most {pl['rule']['max_iterations']})"),
                          "val_iou": ", ".join(f"{k}: {v:.4f} ({pl['val_threshold'][k]:.1f})"
                                               for k, v in pl["val_iou"].items()) if pl else "-",
                          "kept": pl["best_at"] if pl else len(h["seconds"]),

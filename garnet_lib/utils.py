@@ -32,6 +32,11 @@ def cache_root() -> Path:
     return Path(os.environ.get("GARNET_CACHE", REPO_ROOT / ".cache"))
 
 
+#: The side studies of the recipe (``tools/studies.py``), run on the cpu profile and committed, whatever
+#: profile a notebook runs: notebook 03 cites them.
+STUDIES_DIR = REPO_ROOT / "figures" / "studies"
+
+
 def figures_dir() -> Path:
     """``$GARNET_FIGURES`` or ``<repo>/figures``; created if missing."""
     d = Path(os.environ.get("GARNET_FIGURES", REPO_ROOT / "figures"))

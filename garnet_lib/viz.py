@@ -291,6 +291,30 @@ def loss_curves(histories: dict, title: str = "training loss"):
     return fig
 
 
+def learning_curves(rows: list[dict], last_view: int = 4):
+    """Held-out IoU against training wall-clock time: one row of panels per environment, view 1 on the
+    left and the last view on the right, a line per model with a marker per check. ``rows``:
+    :func:`garnet_lib.tables.learning_curve_rows` (``env, model, seconds, iou_view1, iou_last``)."""
+    from .tables import label
+
+    plt = _plt()
+    envs = list(dict.fromkeys(r["env"] for r in rows))
+    fig, axes = plt.subplots(max(1, len(envs)), 2, figsize=(10, 3.4 * max(1, len(envs))), squeeze=False,
+                             sharey="row")
+    for row, env in zip(axes, envs):
+        models = list(dict.fromkeys(r["model"] for r in rows if r["env"] == env))
+        for ax, key, view in ((row[0], "iou_view1", 1), (row[1], "iou_last", last_view)):
+            for model in models:
+                pts = sorted((r["seconds"], r[key]) for r in rows if r["env"] == env and r["model"] == model)
+                ax.plot([p[0] / 60 for p in pts], [p[1] for p in pts], marker="o", ms=3, label=label(model))
+            ax.set(xlabel="training wall-clock time (min, as recorded)", ylabel=f"val IoU after view {view}",
+                   title=f"{env}: after view {view}")
+            ax.grid(alpha=0.3)
+        row[1].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def iou_per_view_figure(per_view: dict, threshold: float, size=(5.0, 3.6)):
     """One panel per environment, ``per_view = {env: {label: (T,) IoU}}``, on a shared y axis."""
     plt = _plt()
@@ -627,16 +651,26 @@ def amodal_figure(examples: list[dict], size: float = 2.4):
 # Notebook 05: active view selection
 # ---------------------------------------------------------------------------------------------
 
-POLICY_STYLE = {"random": ("0.55", "--"), "oneway": ("tab:brown", "--"), "greedy": ("tab:green", "-."),
-                "oracle-100": ("tab:purple", ":"), "oracle": ("k", ":"), "active": ("tab:red", "-")}
+POLICY_STYLE = {"random": ("0.55", "--"), "oneway": ("tab:brown", "--"), "open-loop": ("tab:olive", "--"),
+                "greedy": ("tab:green", "-."), "oracle-100": ("tab:purple", ":"), "oracle": ("k", ":"),
+                "active": ("tab:red", "-"), "tree": ("tab:blue", "-")}
+#: A category gets its own panel of :func:`policy_iou_curves` only with at least this many test scenes.
+MIN_CATEGORY_SCENES = 10
 
 
 def _episode_groups(res: dict) -> dict:
-    """``{panel title: episode mask}``: two-object scenes, or one panel per single-object category."""
+    """``{panel title: episode mask}``: all episodes of the environment, then one panel per category
+    with at least :data:`MIN_CATEGORY_SCENES` test scenes (single objects; two-object scenes are one
+    category)."""
     from .policy import category_of
 
     cats = np.array(category_of(res["categories"]))
-    return {c: cats == c for c in dict.fromkeys(cats)}
+    groups = {"all episodes": np.ones(len(cats), bool)}
+    for c in dict.fromkeys(cats):
+        m = cats == c
+        if len(set(np.asarray(res["scene"])[m])) >= MIN_CATEGORY_SCENES and not m.all():
+            groups[c] = m
+    return groups
 
 
 def policy_iou_curves(results: dict, size=(3.2, 2.8)):
@@ -651,13 +685,15 @@ def policy_iou_curves(results: dict, size=(3.2, 2.8)):
         T = res["iou"]["random"].shape[1]
         x = np.arange(1, T + 1)
         for key, (color, ls) in POLICY_STYLE.items():
-            if key == "active":
-                per = np.stack([res["iou"][k][m].mean(0) for k in res["active"]])
+            if key in ("active", "tree"):
+                if not res.get(key):
+                    continue
+                per = np.stack([res["iou"][k][m].mean(0) for k in res[key]])
                 ax.fill_between(x, per.min(0), per.max(0), color=color, alpha=0.2, lw=0)
-                ax.plot(x, per.mean(0), color=color, ls=ls, marker="o", label=f"active ({len(per)} seeds)")
-            else:
+                ax.plot(x, per.mean(0), color=color, ls=ls, marker="o", label=f"{key} ({len(per)} seeds)")
+            elif key in res["iou"]:
                 ax.plot(x, res["iou"][key][m].mean(0), color=color, ls=ls, marker=".", label=key)
-        ax.set_title(f"{title} ({int(m.sum())} episodes)", fontsize=9)
+        ax.set_title(f"{env}, {title} ({int(m.sum())} episodes)", fontsize=9)
         ax.set_xlabel("views")
         ax.set_xticks(x)
         ax.grid(alpha=0.3)
@@ -668,21 +704,46 @@ def policy_iou_curves(results: dict, size=(3.2, 2.8)):
 
 
 def reward_curves(histories: dict, smooth: int = 10, size=(4.6, 3.2)):
-    """Mean episode return (sum of IoU gains) against training episodes, per environment: the mean
-    over seeds (moving average of ``smooth`` updates) with the seeds' range shaded.
+    """Mean episode return (sum of IoU gains, top) and the policy's entropy (bottom) against training
+    episodes, per environment: the mean over seeds (moving average of ``smooth`` updates) with the
+    seeds' range shaded.
+    ``histories`` ``{env: {seed: history}}``."""
+    plt = _plt()
+    fig, axes = plt.subplots(2, len(histories), figsize=(size[0] * len(histories), 2 * size[1]), squeeze=False)
+    for col, (env, hs) in enumerate(histories.items()):
+        x = np.asarray(next(iter(hs.values()))["episodes"])
+        for ax, key, ylabel, color in ((axes[0, col], "return", "return (IoU gain over 3 moves)", "tab:red"),
+                                       (axes[1, col], "entropy", "policy entropy (nats)", "tab:blue")):
+            curves = np.stack([_smooth(h[key], smooth) for h in hs.values()])
+            ax.fill_between(x, curves.min(0), curves.max(0), color=color, alpha=0.2, lw=0, label="range over seeds")
+            ax.plot(x, curves.mean(0), color=color, label=f"mean of {len(curves)} seeds")
+            ax.set_title(f"{env}: REINFORCE training, {key}", fontsize=9)
+            ax.set_xlabel("episodes")
+            ax.set_ylabel(ylabel)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def tree_policy_curves(histories: dict, size=(4.6, 3.2)):
+    """The tree policy's training (:func:`garnet_lib.policy.fit_tree_policy`), per environment: the
+    val trees' mean final IoU of its arg-max paths at each check (a line per seed; the kept check
+    marked) and the expected final IoU under its probabilities on the training batch.
     ``histories`` ``{env: {seed: history}}``."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(histories), figsize=(size[0] * len(histories), size[1]), squeeze=False)
     for ax, (env, hs) in zip(axes[0], histories.items()):
-        curves = np.stack([_smooth(h["return"], smooth) for h in hs.values()])
-        x = np.asarray(next(iter(hs.values()))["episodes"])
-        ax.fill_between(x, curves.min(0), curves.max(0), color="tab:red", alpha=0.2, lw=0, label="range over seeds")
-        ax.plot(x, curves.mean(0), color="tab:red", label=f"mean of {len(curves)} seeds")
-        ax.set_title(f"{env}: REINFORCE training", fontsize=9)
-        ax.set_xlabel("episodes")
-        ax.set_ylabel("return (IoU gain over 3 moves)")
+        for k, (seed, h) in enumerate(hs.items()):
+            color = f"C{k}"
+            ax.plot(h["check_step"], h["val_iou"], color=color, marker=".", label=f"seed {seed}: val, arg-max")
+            ax.plot(h["check_step"], h["train_value"], color=color, ls=":", label=f"seed {seed}: train, expected")
+            if "best_step" in h:
+                i = h["check_step"].index(h["best_step"])
+                ax.plot([h["best_step"]], [h["val_iou"][i]], color=color, marker="*", ms=10)
+        ax.set(xlabel="updates", ylabel="final IoU", title=f"{env}: tree policy")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6)
     fig.tight_layout()
     return fig
 

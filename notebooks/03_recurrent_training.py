@@ -59,7 +59,7 @@ from garnet_lib import claims, evaluation, experiments, metrics, runcost, tables
 from garnet_lib.camera import Grid
 from garnet_lib.carving import SpaceCarving
 from garnet_lib.config import ENVIRONMENTS, budget, get_profile
-from garnet_lib.utils import bf16_supported, figures_dir, seed_everything
+from garnet_lib.utils import STUDIES_DIR, bf16_supported, figures_dir, seed_everything
 
 print("python", platform.python_version(), "| torch", torch.__version__, "| threads", torch.get_num_threads(),
       "| bf16 autocast:", bf16_supported("cpu"), "| cuda:", torch.cuda.is_available())
@@ -76,9 +76,7 @@ PRETRAIN_DEPTH = None  # depthnet iterations alone before ours + learnt depth (N
 FREEZE_DEPTHNET = True  # ours + learnt depth: keep the pretrained depthnet fixed while the 3D part adapts
 LEARNT_DEPTH_INIT = "ours"  # ours + learnt depth's 3D part starts from "ours" (trained on true depth, then
                             # ITERATIONS on predicted depth) or "depthnet" (2 x ITERATIONS on predicted depth)
-TUNE = True  # search the baselines' settings on held-out training scenes first
-TUNE_ENV = "multi"  # the environment tuned on; the chosen settings apply to both
-TUNING_ITERATIONS = None  # {model: iterations} of the tuning runs (None: the profile's budget)
+TUNE = True  # choose the baselines' settings on each environment's val split first (experiments.TUNING_GRID)
 EVAL_WALKS = 2  # random test sequences per test scene
 RETRAIN = False  # True: ignore cached checkpoints
 
@@ -104,40 +102,37 @@ caps = BASELINE_MAX_ITERATIONS or caps
 pretrain_depth = budget(profile.name).pretrain_depth(it) if PRETRAIN_DEPTH is None else PRETRAIN_DEPTH
 if LEARNT_DEPTH_INIT == "depthnet":  # as many 3D iterations as ours' two stages
     iterations["grnn_learnt_depth"] = 2 * it
-tuning_iterations = TUNING_ITERATIONS or budget(profile.name).tuning_iterations(it)
+tuning = experiments.TUNING_GRID if TUNE else None
+tuning_points = {n: experiments.tuning_point(caps[n], chunks[n]) for n in caps}
+train_overrides = {"grnn_learnt_depth": {"freeze": ["depthnet"]}} if FREEZE_DEPTHNET else {}
 grid = Grid.from_config(profile.data)
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
       f"batch {profile.train.batch_size}, lr {profile.train.lr}, amp {profile.train.amp}, IoU threshold p >= {THRESHOLD}")
-print(f"iterations: ours {it}; baselines until the held-out IoU stops improving, at most {caps} "
-      f"(checked every {chunks}); depthnet pretraining {pretrain_depth}; "
-      f"tuning {'on ' + TUNE_ENV + ' ' + str(tuning_iterations) if TUNE else 'off'}")
+print(f"iterations: ours {it} (held-out IoU checked every {experiments.ours_checks(it)}); baselines until the "
+      f"held-out IoU stops improving, at most {caps} (checked every {chunks}); depthnet pretraining {pretrain_depth}; "
+      f"tuning {'at ' + str(tuning_points) if TUNE else 'off'}")
 
 # %% [markdown] tags=[]
 # ## A fair tuning of the baselines
 # Occupied voxels are a few percent of the grid, and a model that pools a whole view into one vector
-# (the 1D-LSTM) can settle on predicting empty space everywhere (the table below shows what the
-# profile's default positive weight of 2 gives it on two-object scenes). So before the main runs, each baseline
-# gets a small search, `garnet_lib.experiments.tune`: the occupancy loss's positive weight for all
-# three, and the learning rate too for the 1D-LSTM. Each setting trains on 80% of the training scenes of
-# `TUNE_ENV` for a shortened budget (`TUNING_ITERATIONS`) and is scored by its mean IoU over views
-# 1-4 on the other 20%: the test split is never looked at. The winners train the baselines in both
-# environments. Our model keeps the profile's defaults (it is not tuned).
-
-# %% tags=[]
-tuning = experiments.tune(profile, TUNE_ENV, iterations=tuning_iterations, seed=SEED) if TUNE else None
-train_overrides = dict(tuning["best"]) if TUNE else {}
-if FREEZE_DEPTHNET:
-    train_overrides["grnn_learnt_depth"] = {"freeze": ["depthnet"]}
-if TUNE:
-    display(Markdown(tables.tuning_table(tuning, out_dir=figures_dir())))
-    print(f"tuning: training time {sum(r['train_seconds'] for r in tuning['rows']):.0f} s as recorded in its checkpoints")
-print("settings used:", train_overrides)
+# (the 1D-LSTM) can settle on predicting empty space everywhere. So each baseline gets a small search
+# (`garnet_lib.experiments.TUNING_GRID`): the occupancy loss's positive weight for all three, and the
+# learning rate too for the 1D-LSTM. The search is part of each environment's training
+# (`garnet_lib.experiments.tune`, called by `run_reconstruction`): every setting starts the very run
+# it would train in full, under the held-out rule below, up to the first check at or past a third of
+# its cap (`tuning_points` above). The setting with the best held-out IoU so far (on that
+# environment's own val split, at its own best threshold, so the positive weight is judged together
+# with the threshold it is scored at) goes on to the end of its run; the others stop there. Nothing
+# is trained twice, and the test split is never looked at. Our model keeps the profile's defaults
+# (it is not tuned). The tuning table follows the training below.
 
 # %% [markdown] tags=[]
 # ## Train and evaluate
 # Each model is trained on random nearby-view sequences of the training split, with the occupancy
 # cross-entropy at every view. **How long:** ours trains for the profile's fixed count (its recipe is
-# not tuned: learning rate 1e-3, positive weight 2, batch 4). Each *baseline* trains until its IoU on
+# not tuned: learning rate 1e-3, positive weight 2, batch 4; its held-out IoU is measured along the
+# way for the learning curves, `garnet_lib.experiments.train_with_checks`, and the last model is
+# kept, the very run the later notebooks reuse). Each *baseline* trains until its IoU on
 # held-out scenes stops improving: the `val` split (scenes never trained or tested on, 4 walks each)
 # is scored every `chunks[name]` iterations, at the model's best threshold, and training stops after
 # two checks in a row that are not 1% above the best before them, or at the cap
@@ -167,7 +162,7 @@ for env in ENVIRONMENTS:
         profile, env, MODELS + (MULTI_ONLY if env == "multi" else []), seed=SEED, iterations=iterations,
         retrain=RETRAIN, eval_walks=EVAL_WALKS, extra_methods={"carving": SpaceCarving(profile.data, carve_behind_table=True)},
         train_overrides=train_overrides, pretrain_depth=pretrain_depth, plateau=caps, plateau_chunk=chunks,
-        learnt_depth_init=LEARNT_DEPTH_INIT)
+        learnt_depth_init=LEARNT_DEPTH_INIT, tuning=tuning)
     # the sequences the later figures show; the test set itself (~0.4 GB of arrays) is released before
     # the next environment trains, except the two-object one, which the learnt-depth section scores
     test = run["test"]
@@ -182,6 +177,11 @@ for env, run in runs.items():  # training time as recorded step by step in each 
           + ", ".join(f"{k} {sum(h['seconds']):.0f}" for k, h in run["histories"].items()))
 
 # %% tags=[]
+if TUNE:
+    display(Markdown(tables.tuning_table({env: run["tuning"] for env, run in runs.items()}, out_dir=figures_dir())))
+    print("settings chosen:", {env: run["tuning"]["best"] for env, run in runs.items()})
+
+# %% tags=[]
 display(Markdown(tables.training_table({env: run["histories"] for env, run in runs.items()}, out_dir=figures_dir())))
 
 # %% tags=[]
@@ -193,6 +193,61 @@ for env, run in runs.items():  # recorded seconds per iteration over ours' (what
 
 # %% tags=[]
 viz.save(viz.loss_curves({env: run["histories"] for env, run in runs.items()}), "03_loss_curves.png")
+
+# %% [markdown] tags=[]
+# ### Learning curves: which method leads at each budget
+# Every run's held-out checks (ours' too: its fixed count is checked every sixth of it, without being
+# stopped), as IoU after view 1 and after the last view on the val split, at each check's best
+# threshold, against the training wall-clock time recorded up to the check. A curve still rising at
+# its right end was stopped by its budget, not by a plateau (the training table's last column).
+
+# %% tags=[]
+curves = tables.learning_curve_table({env: run["histories"] for env, run in runs.items()}, out_dir=figures_dir())
+viz.save(viz.learning_curves(curves, last_view=profile.data.seq_len), "03_learning_curves.png")
+for env in ENVIRONMENTS:  # who leads at the end of ours' time, and at the end of every run
+    pts = [r for r in curves if r["env"] == env]
+    ours_s = max((r["seconds"] for r in pts if r["model"] == "grnn"), default=None)
+    if ours_s is not None:
+        at = {m: max((r for r in pts if r["model"] == m and r["seconds"] <= ours_s), key=lambda r: r["seconds"],
+                     default=None) for m in dict.fromkeys(r["model"] for r in pts)}
+        print(f"{env}: within ours' {ours_s:.0f} s, val IoU view 1 / last: "
+              + ", ".join(f"{tables.label(m)} {r['iou_view1']:.3f} / {r['iou_last']:.3f}" for m, r in at.items() if r))
+
+# %% [markdown] tags=[]
+# ### The recipe: learning-rate schedule and memories
+# Two side studies of the recipe on single objects (cpu profile, `tools/studies.py`, its CSVs in
+# `figures/studies/`; each run scored on val and test at every threshold), whatever profile this
+# notebook runs:
+# - **learning-rate schedule**: the constant rate against a warm-up of 50 iterations and a cosine decay
+#   over the run, at the same budget, for ours and for LSM. One schedule serves every model.
+# - **memories**: layer normalization in ours' ConvGRU (the authors' code has it), and in LSM's, and
+#   LSM's memory as the original LSM's (32 channels and layer norm), each at equal wall-clock time: it
+#   trains as many iterations as the profile's model does in its budget, from the step-time ratios
+#   of `tests/benchmarks/bench_models.py --memories`.
+#
+# The cell after the tables prints each variant's difference from the recipe this notebook uses
+# (the first row of each model), at each run's own val threshold.
+
+# %% tags=[]
+for study in ("lr_schedule", "memory"):
+    found = tables.read_table(STUDIES_DIR, study)
+    if found:
+        display(Markdown(f"**{study}** (`figures/studies/{study}.csv`)\n\n" + tables.study_table(found)))
+        for line in tables.study_deltas(found):
+            print(line)
+    else:
+        print(f"{study}: not run (python tools/studies.py {study})")
+
+# %% [markdown] tags=[]
+# **What the workbook keeps.** The schedule stays *constant*: the cosine decay helps LSM and costs ours
+# about as much (the differences above), so neither schedule wins for every model; and the held-out
+# rule needs a rate that does not depend on where the run will stop (a cosine spans a known cap,
+# while the rule, and notebook 09, stop where the held-out IoU plateaus). The memories stay as the
+# paper's equations (16 channels, no normalization): at equal wall-clock time, layer norm leaves ours
+# and LSM slightly lower, and the original LSM's memory, whose step costs several times LSM's here
+# (`bench_models.py --memories`), gets so few iterations in that time that it ends far lower (the
+# differences above). One caveat the table's note gives: the recorded seconds of ours' plain run are
+# not its cost, as another training shared the cores then.
 
 # %% [markdown] tags=[]
 # ## Table 1
@@ -403,7 +458,9 @@ else:
 
 # %% tags=[]
 trained = runcost.ran_seconds(h for run in runs.values() for h in run["histories"].values())
-trained += [r["seconds"] for r in (tuning["rows"] if TUNE else []) if r["seconds"] > 0]
-n_runs = sum(len(run["histories"]) for run in runs.values()) + (len(tuning["rows"]) if TUNE else 0)
+losers = [r for run in runs.values() for r in run["tuning"]["rows"]  # tuning runs that stopped at the tuning point
+          if r["setting"] != run["tuning"]["best"][r["model"]]]
+trained += [r["seconds"] for r in losers if r["seconds"] > 0]
+n_runs = sum(len(run["histories"]) for run in runs.values()) + len(losers)
 cost.finish_runs(trained, n_runs, details="the others reused cached checkpoints")
 print(cost)

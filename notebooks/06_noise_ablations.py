@@ -63,7 +63,6 @@ NOISE_ITERATIONS = None  # fine-tuning steps with noise from notebook 03's model
 SIGMAS = [0.0, 2.5, 5.0, 10.0, 15.0]  # the sigma curves, degrees
 EVAL_WALKS = 2  # random test sequences per test scene (notebook 03's test sequences)
 WITH_LSM = True  # draw LSM's curve too
-LSM_POS_WEIGHT = 5.0  # the setting notebook 03's tuning chose for LSM (figures/03_tuning.md)
 LSM_ITERATIONS = None  # None: the model notebook 03's held-out rule kept for its LSM (its cap if it has not run)
 EXAMPLE_ITEM = 0  # the test sequence reconstructed under growing noise
 RECON_SIGMAS = [0.0, 5.0, 10.0, 15.0]
@@ -76,11 +75,14 @@ THRESHOLD = profile.train.iou_threshold
 grid = Grid.from_config(profile.data)
 noise_iterations = NOISE_ITERATIONS or budget(profile.name).noise_iterations(profile.train.iterations)
 train_noise = {"sigma_deg": SIGMA, "mode": TRAIN_NOISE_MODE}
-lsm = {"overrides": {"pos_weight": LSM_POS_WEIGHT},
-       "iterations": LSM_ITERATIONS} if WITH_LSM else None
+# LSM's setting: the one notebook 03's tuning chose on single objects, read back from its runs' records
+# (tuned here, as there, when notebook 03 has not run; figures/03_tuning.md)
+lsm_setting = experiments.tune(profile, "single", {"lsm": experiments.TUNING_GRID["lsm"]}, seed=SEED)["best"]["lsm"] \
+    if WITH_LSM else None
+lsm = {"overrides": lsm_setting, "iterations": LSM_ITERATIONS} if WITH_LSM else None
 print(f"{profile.name}: grid {grid.size}^3, images {profile.data.image_size}^2, T = {profile.data.seq_len} views, "
       f"IoU threshold p >= {THRESHOLD}; training noise {train_noise}, {noise_iterations} fine-tuning steps; "
-      f"sigmas {SIGMAS} deg")
+      f"sigmas {SIGMAS} deg; LSM: {lsm_setting if WITH_LSM else 'not drawn'}")
 
 # %% [markdown] tags=[]
 # ## The two variants of our model

@@ -57,7 +57,7 @@ import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from garnet_lib import claims, data, experiments, rooms, runcost, tables, viz
+from garnet_lib import claims, data, experiments, metrics, rooms, runcost, tables, viz
 from garnet_lib.camera import Grid, ViewSphere
 from garnet_lib.config import ROOMS, get_profile, room_config
 from garnet_lib.evaluation import reference_frame_probs
@@ -172,16 +172,23 @@ viz.save(viz.loss_curves({ROOMS: run["histories"]}, title="fine-tuning on the ro
 
 # %% [markdown] tags=[]
 # ## Table 2
-# Mean IoU over the test sequences after each view; in brackets the 95% bootstrap interval over test
+# Mean IoU over the test sequences after each view, each model at its own occupancy threshold
+# (chosen on the rooms' val split, as in Table 1); in brackets the 95% bootstrap interval over test
 # rooms (`metrics.bootstrap_ci`: 2000 resamples of the rooms, seeded; a room's walks are resampled
 # together). The paper's rows are SUNCG. Ours are the procedural rooms.
 
 # %% tags=[]
-rows = tables.table2_rows(run["results"], out_dir=figures_dir())
+results = {k: v for k, v in run["results"].items() if not k.endswith(experiments.FIXED)}
+rows = tables.table2_rows(results, out_dir=figures_dir())
 display(Markdown((figures_dir() / "table2.md").read_text()))
+fixed = {k: metrics.mean_per_view(run["results"][k + experiments.FIXED]) for k in results}
+print("each model at its own threshold, chosen on the rooms' val split as in Table 1: "
+      + ", ".join(f"{tables.TABLE2_LABELS[k]} p >= {th:.1f}" for k, th in run["thresholds"].items())
+      + f"; at the fixed p >= {THRESHOLD} after the last view: "
+      + ", ".join(f"{tables.TABLE2_LABELS[k]} {v[-1]:.3f}" for k, v in fixed.items()))
 
 # %% tags=[]
-display(Markdown(claims.table2_claims(run["results"], out_dir=figures_dir())))
+display(Markdown(claims.table2_claims(results, out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
 # **How to read Table 2.** These rooms are simpler than SUNCG's houses (seven procedural categories,
@@ -200,7 +207,7 @@ for r in claims.summary_rows(claims.read_claims(figures_dir()), claims.claims_of
     print(f"{r['verdict']}: {r['claim']} ({r['evidence']})")
 
 # %% tags=[]
-curves = {f"{tables.TABLE2_LABELS[k]}, here (rooms)": np.asarray(v["iou"]).mean(0) for k, v in run["results"].items()}
+curves = {f"{tables.TABLE2_LABELS[k]}, here (rooms)": np.asarray(v["iou"]).mean(0) for k, v in results.items()}
 curves.update({f"{m}, paper (SUNCG)": v for m, v in tables.paper_table2().items()})
 viz.save(viz.iou_per_view_figure({ROOMS: curves}, THRESHOLD), "07_iou_per_view.png")
 

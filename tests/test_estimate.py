@@ -21,7 +21,8 @@ def _write(path, header, rows):
 @pytest.fixture
 def recorded(tmp_path):
     """A recorded cpu run: ours trained at 0.3 s/it there; notebook 03 ran two trainings of
-    ours (750 it each, 450 s) and a tuning run of LSM (100 it), 500 s in all."""
+    ours (750 it each, 450 s) and a tuning run of LSM that was not chosen (100 it; the chosen one is the start of a run
+    of 03_training.csv, not counted again), 500 s in all."""
     cost = [
         {"notebook": "01_data_rendering", "profile": "cpu", "caches": "empty", "wall_s": 200, "details": ""},
         {"notebook": "01_data_rendering", "profile": "cpu", "caches": "cached", "wall_s": 20, "details": ""},
@@ -39,8 +40,9 @@ def recorded(tmp_path):
     _write(tmp_path / "03_training.csv", ["env", "model", "iterations", "seconds"],
            [{"env": "single", "model": "ours+gt depth", "iterations": 750, "seconds": 225},
             {"env": "multi", "model": "ours+gt depth", "iterations": 750, "seconds": 225}])
-    _write(tmp_path / "03_tuning.csv", ["model", "setting", "iterations"],
-           [{"model": "LSM", "setting": "pos_weight 5", "iterations": 100}])
+    _write(tmp_path / "03_tuning.csv", ["env", "model", "setting", "iterations", "chosen"],
+           [{"env": "multi", "model": "LSM", "setting": "pos_weight 5", "iterations": 100, "chosen": ""},
+            {"env": "multi", "model": "LSM", "setting": "pos_weight 2", "iterations": 100, "chosen": "**yes**"}])
     return tmp_path
 
 

@@ -51,35 +51,61 @@ def test_export_mesh_of_a_sphere(tmp_path):
     assert not (tmp_path / "e.ply").exists()
 
 
-def test_holdout_is_a_disjoint_split():
-    from garnet_lib.experiments import holdout
-
-    arrays = {"rgb": np.arange(10)[:, None], "labels": np.arange(10)[:, None] * 2}
-    fit, val = holdout(arrays, 0.2)
-    assert fit["rgb"].ravel().tolist() == list(range(8)) and val["rgb"].ravel().tolist() == [8, 9]
-    assert val["labels"].ravel().tolist() == [16, 18]
-    with pytest.raises(ValueError, match="no fit or no validation"):
-        holdout(arrays, 0.01)
-
-
-def test_tune_scores_every_setting_on_heldout_scenes(tmp_path, monkeypatch):
+def test_tune_chooses_by_the_start_of_the_runs_and_the_winner_goes_on(tmp_path, monkeypatch):
+    """Each setting trains its own run under the rule up to the tuning point (a third of the cap);
+    the best held-out IoU so far wins; a rerun and :func:`tuned_setting` read the records back
+    without training; the winner's run then goes on from its record, and the loser's stays put."""
+    from garnet_lib import experiments
     from garnet_lib.config import get_profile
-    from garnet_lib.experiments import tune
+    from garnet_lib.experiments import baseline_budget, plateau_record, train_until_plateau, tune, tuned_setting
 
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
     prof = get_profile("smoke").with_overrides(train={"amp": "off"})
-    grid = {"lstm": [{"pos_weight": 2.0}, {"pos_weight": 50.0}]}
-    res = tune(prof, "single", grid=grid, iterations=3, fraction=0.25, progress=False)
-    assert [r["setting"] for r in res["rows"]] == grid["lstm"]
-    assert res["n_fit"] + res["n_val"] == 12 and res["n_val"] == 3
-    for r in res["rows"]:
-        assert len(r["iou"]) == prof.data.seq_len and abs(r["auc"] - np.mean(r["iou"])) < 1e-12
-    best = max(res["rows"], key=lambda r: r["auc"])
-    assert res["best"]["lstm"] == best["setting"]
-    # a rerun reuses the cached runs and scores the same
-    again = tune(prof, "single", grid=grid, iterations=3, fraction=0.25, progress=False)
-    assert [r["auc"] for r in again["rows"]] == [r["auc"] for r in res["rows"]]
-    assert all(r["seconds"] == 0.0 for r in again["rows"])
+    caps, chunks = baseline_budget(prof.train.iterations)
+    grid = {"lsm": [{"pos_weight": 2.0}, {"pos_weight": 5.0}]}
+    point = experiments.tuning_point(caps["lsm"], chunks["lsm"])
+    assert point == -(-caps["lsm"] // 3) == 2 and chunks["lsm"] == 1
+    assert tuned_setting("lsm", prof, "single", grid=grid) is None  # nothing tuned yet
+    _rising(monkeypatch, [0.3, 0.4, 0.5, 0.45])  # setting 1: best 0.4 at 2; setting 2: best 0.5 at 1
+    res = tune(prof, "single", grid=grid, progress=False)
+    assert [r["setting"] for r in res["rows"]] == grid["lsm"] and res["best"] == {"lsm": {"pos_weight": 5.0}}
+    assert [(r["iterations"], r["at"], r["iou"]) for r in res["rows"]] == [(2, 2, 0.4), (2, 1, 0.5)]
+    for setting in grid["lsm"]:
+        rec = plateau_record("lsm", prof, "single", overrides=setting)
+        assert sorted(rec["val_iou"]) == [1, 2] and rec["stopped_at"] is None  # stopped at the point, not finished
+        assert rec["seconds"][2] > rec["seconds"][1] > 0
+    _rising(monkeypatch, [])  # a rerun measures nothing
+    again = tune(prof, "single", grid=grid, progress=False)
+    assert again["rows"] == [{**r, "seconds": 0.0} for r in res["rows"]]
+    assert tuned_setting("lsm", prof, "single", grid=grid) == {"pos_weight": 5.0}
+    _rising(monkeypatch, [0.44])  # the winner goes on from 2, whose check was no gain: one more, and it stops
+    _, hist = train_until_plateau("lsm", prof, "single", None, max_iterations=caps["lsm"], chunk=chunks["lsm"],
+                                  overrides={"pos_weight": 5.0}, progress=False)
+    assert (hist["meta"]["plateau"]["stopped_at"], hist["meta"]["best_at"], len(hist["loss"])) == (3, 1, 3)
+    assert sorted(plateau_record("lsm", prof, "single", overrides={"pos_weight": 2.0})["val_iou"]) == [1, 2]
+
+
+def test_ours_fixed_count_with_checks_is_the_plain_run(tmp_path, monkeypatch):
+    """train_with_checks measures the held-out IoU along a fixed count without stopping it, keeps
+    the last model, and its run is the very run train_model trains straight (the same bytes)."""
+    from garnet_lib.config import get_profile
+    from garnet_lib.experiments import plateau_model, train_with_checks
+    from garnet_lib.train import train_model
+
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    _rising(monkeypatch, [0.5, 0.4, 0.3])  # falling: the rule would stop; a fixed count does not
+    prof = get_profile("smoke").with_overrides(train={"amp": "off"})
+    model, hist = train_with_checks("grnn", prof, "single", None, iterations=3, chunk=1, progress=False)
+    rec = hist["meta"]["plateau"]
+    assert (rec["stopped_at"], rec["best_at"], rec["keep"], len(hist["loss"])) == (3, 3, "last", 3)
+    assert rec["val_iou_view1"] == {1: 0.25, 2: 0.2, 3: 0.15} and "fixed count of 3" in rec["reason"]
+    assert not (next(tmp_path.glob("checkpoints/smoke-single-grnn-*")) / "best.pt").exists()
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "straight"))
+    straight, _ = train_model("grnn", prof, "single", iterations=3, progress=False)
+    assert all(torch.equal(v, straight.state_dict()[k]) for k, v in model.state_dict().items())
+    monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
+    again, hist2 = plateau_model("grnn", prof, "single")
+    assert hist2["meta"]["reused"] and all(torch.equal(v, again.state_dict()[k]) for k, v in model.state_dict().items())
 
 
 def test_plateau_rule_waits_its_patience_and_keeps_the_best():
@@ -97,6 +123,10 @@ def test_plateau_rule_waits_its_patience_and_keeps_the_best():
     stop, best, reason = plateau_stop({250: 0.5, 500: 0.6, 600: 0.7}, 250, 0.01, 600)
     assert (stop, best) == (600, 600) and "cap of 600" in reason and "still improving" in reason
     assert "still improving" not in plateau_stop({250: 0.5, 500: 0.6, 600: 0.6}, 250, 0.01, 600)[2]
+    # a fixed count (patience None): never stopped early, the last kept
+    falling = {250: 0.6, 500: 0.5, 750: 0.4, 1000: 0.3}
+    assert plateau_stop(falling, 250, 0.01, 1000, patience=None)[:2] == (1000, 1000)
+    assert plateau_stop({250: 0.6, 500: 0.5, 750: 0.4}, 250, 0.01, 1000, patience=None) == (None, None, "")
 
 
 def test_plateau_next_is_the_first_unmeasured_point_of_the_grid():
@@ -114,7 +144,12 @@ def _rising(monkeypatch, scores):
     from garnet_lib import experiments
 
     it = iter(scores)
-    monkeypatch.setattr(experiments, "held_out_score", lambda *a, **k: {"iou": next(it), "threshold": 0.4})
+
+    def score(*a, **k):
+        iou = next(it)
+        return {"iou": iou, "threshold": 0.4, "iou_view1": iou / 2}
+
+    monkeypatch.setattr(experiments, "held_out_score", score)
 
 
 def test_train_until_plateau_continues_a_compatible_record_and_refuses_another(tmp_path, monkeypatch):
@@ -227,7 +262,7 @@ def test_baseline_budget_caps_are_checks_and_follow_ours_iterations():
     from garnet_lib.experiments import BASELINE_BUDGET, baseline_budget, plateau_grid
 
     caps, chunks = baseline_budget(750)  # the cpu profile's
-    assert caps == {"lstm": 2000, "lsm": 750, "lsm_depth": 750} and chunks == {"lstm": 500, "lsm": 250, "lsm_depth": 250}
+    assert caps == {"lstm": 2000, "lsm": 750, "lsm_depth": 750} and chunks == {"lstm": 250, "lsm": 125, "lsm_depth": 125}
     for it in (1, 2, 6, 10, 750, 10000):
         caps, chunks = baseline_budget(it)
         assert set(caps) == set(chunks) == set(BASELINE_BUDGET)
@@ -237,6 +272,8 @@ def test_baseline_budget_caps_are_checks_and_follow_ours_iterations():
             assert grid[-1] == caps[name] and all(b > a for a, b in zip(grid, grid[1:]))
             num, den = BASELINE_BUDGET[name]["cap"]
             assert caps[name] == max(chunks[name], it * num // den)
+            if it >= 6:  # room for the rule (patience 2) to stop a run at half its cap
+                assert len(grid) >= 6
     with pytest.raises(ValueError, match="iterations >= 1"):
         baseline_budget(0)
 

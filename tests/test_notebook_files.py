@@ -85,7 +85,8 @@ def test_papermill_parameters_take_effect(tmp_path):
     nb = nbformat.read(out, as_version=4)
     text = "\n".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "stream")
     assert "smoke: grid 16^3" in text
-    assert "iterations: ours 2; baselines until the held-out IoU stops improving, at most {'lstm': 3}" in text
+    assert ("iterations: ours 2 (held-out IoU checked every 1); baselines until the held-out IoU stops improving, "
+            "at most {'lstm': 3}") in text
     assert "depthnet pretraining 0; tuning off" in text
     hist = {p.parent.name.split("-")[2]: json.loads(p.read_text())
             for p in (tmp_path / "cache" / "checkpoints").glob("smoke-single-*/history.json")}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from garnet_lib import claims, data, rooms, tables
 from garnet_lib.camera import ViewSphere, voxel_centers
-from garnet_lib.checkpoints import find_runs, run_config
+from garnet_lib.checkpoints import run_config
 from garnet_lib.config import CATEGORIES, ROOMS, RoomConfig, get_profile, room_config
 from garnet_lib.render import build_ray_scene, render_views
 from garnet_lib.scenes import Scene
@@ -182,19 +182,6 @@ def test_rooms_cache_lives_apart_and_leaves_other_identities_alone(isolated_cach
         data.SplitCache(split.path, SMOKE.data, ROOMS, "test", 0)
     with pytest.raises(ValueError, match="unknown environment"):
         data.get_split(SMOKE, "room", "test")
-
-
-def test_find_runs_finds_plain_runs_with_their_settings(isolated_cache):
-    from garnet_lib.testing import synthetic_arrays
-    from garnet_lib.train import train_model
-
-    train_model("lstm", SMOKE, env="multi", iterations=1, progress=False, overrides={"train": {"lr": 5e-4}})
-    train_model("lstm", SMOKE, env="multi", iterations=1, progress=False,
-                arrays=synthetic_arrays(SMOKE, n=4))  # another data set: not a plain run
-    found = find_runs("lstm", SMOKE, "multi")
-    assert [cfg["profile"]["train"]["lr"] for cfg, _ in found] == [5e-4]
-    assert found[0][1].exists()
-    assert find_runs("lstm", SMOKE, "single") == [] and find_runs("grnn", SMOKE, "multi") == []
 
 
 def _fake_results(means: dict, n_scenes=20, T=4, seed=0):

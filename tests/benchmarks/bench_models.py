@@ -34,6 +34,10 @@ fused ConvGRU and folded unprojection replaced (:func:`use_reference`), timed al
 default in the same process so that ``reference / fused`` is measured side by side even on a
 machine whose speed drifts; both in the training default's precision.
 
+``--memories`` times, for each model of ``--models`` that has a ConvGRU memory, the memory variants
+of :data:`MEMORY_VARIANTS` side by side (round-robin, in the training default), each over the
+profile's own: the cost side of the question "layer norm and 32 channels, as the original LSM?".
+
 Last, notebook 03's caps for the baselines (:data:`garnet_lib.experiments.BASELINE_BUDGET`) as step
 time over ours' in the training default (the model step alone: notebook 03's training table adds data
 loading, a larger share of the 1D-LSTM's iteration).
@@ -60,6 +64,21 @@ from garnet_lib.runcost import host_speed_tflops
 from garnet_lib.testing import Timing, synthetic_batch, time_call
 from garnet_lib.unproject import unproject_sequence
 from garnet_lib.utils import bf16_supported, cpu_kind
+
+#: ``--memories``: model-config overrides of each memory variant, by model; ``{}`` is the profile's.
+#: LSM's ``lsm_feature_channels`` sets both its unprojected 2D features and its ConvGRU (the original
+#: LSM: 32 filters and layer norm); ours' ConvGRU width is ``gru_channels``.
+MEMORY_VARIANTS = {
+    "grnn": [{}, {"gru_norm": "layer"}],
+    "lsm": [{}, {"gru_norm": "layer"}, {"lsm_feature_channels": 32}, {"lsm_feature_channels": 32, "gru_norm": "layer"}],
+    "lsm_depth": [{}, {"lsm_feature_channels": 32, "gru_norm": "layer"}],
+}
+
+
+def variant_label(over: dict) -> str:
+    """A memory variant's row label: its overrides, or ``profile`` for none."""
+    return ", ".join(f"{k}={v}" for k, v in over.items()) or "profile"
+
 
 def nominal_fp32_peak(cpuinfo: str = "/proc/cpuinfo") -> tuple[float, str]:
     """``(FLOP/s, how)``: cores this process may use x FLOP per cycle (2 FMA pipes x 2 FLOP x the
@@ -224,6 +243,8 @@ def main(argv=None) -> None:
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile lever")
     ap.add_argument("--gru-split", action="store_true",
                     help="also time the split-input ConvGRU (ConvGRU3d.split_input) in the training default")
+    ap.add_argument("--memories", action="store_true",
+                    help="also time the memory variants of MEMORY_VARIANTS (layer norm, 32 channels) side by side")
     ap.add_argument("--reference", action="store_true",
                     help="also time the reference formulation (use_reference), alternating with the default")
     args = ap.parse_args(argv)
@@ -292,6 +313,18 @@ def main(argv=None) -> None:
             print(f"{name:<19}{'reference (alternated)':<26}{f'{tr.median:.3f} +- {tr.spread:.3f}':>16}"
                   f"  fused (alternated) {tf.median:.3f} +- {tf.spread:.3f}, reference / fused "
                   f"{tr.median / tf.median:.2f}", flush=True)
+        if args.memories and name in MEMORY_VARIANTS:
+            fns = {}
+            for over in MEMORY_VARIANTS[name]:
+                torch.manual_seed(0)
+                m = build_model(name, profile.with_overrides(model=over)).to(memory_format=torch.channels_last_3d)
+                fns[variant_label(over)] = train_step_fn(m, batch, native)
+            times = time_interleaved(fns, args.repeats)
+            own = times["profile"].median
+            for label, t in times.items():
+                print(f"{name:<19}{'memory: ' + label:<60}{f'{t.median:.3f} +- {t.spread:.3f}':>16}"
+                      f"  x profile's {t.median / own:.2f}", flush=True)
+            del fns
     if "grnn" in default_s:  # notebook 03's caps (experiments.BASELINE_BUDGET) in wall-clock, over ours' fixed count
         caps, _ = baseline_budget(profile.train.iterations)
         ours = profile.train.iterations * default_s["grnn"]
