@@ -52,11 +52,14 @@ CLAIM_COLUMNS = ["key", "claim", "setting", "comparison", "view", "paper", "mean
 class Series:
     """Per-sequence values of one series: ``values`` ``(N, T)`` (e.g. IoU after each of ``T``
     views), ``scene`` ``(N,)`` each sequence's test scene, ``item`` ``(N,)`` each sequence's id
-    (``None`` when the source has none; then pairing is checked on ``scene`` alone)."""
+    (``None`` when the source has none; then pairing is checked on ``scene`` alone), ``runs``
+    ``(N,)`` the training run (seed) of each row, or ``None``: given, the intervals resample the runs
+    as well as the scenes (:func:`garnet_lib.metrics.bootstrap_ci`)."""
 
     values: np.ndarray
     scene: np.ndarray
     item: np.ndarray | None = None
+    runs: np.ndarray | None = None
 
     @classmethod
     def of(cls, result: dict, key: str = "iou") -> "Series":
@@ -68,7 +71,7 @@ class Series:
     @classmethod
     def constant(cls, value: float, like: "Series") -> "Series":
         """A floor (e.g. the majority-class accuracy) as a series on ``like``'s sequences."""
-        return cls(np.full_like(like.values, float(value)), like.scene, like.item)
+        return cls(np.full_like(like.values, float(value)), like.scene, like.item, like.runs)
 
 
 @dataclass(frozen=True)
@@ -221,9 +224,11 @@ def decide(claim: Claim, series: dict, labels: dict | None = None, paper: dict |
         if not np.array_equal(sa.scene, sb.scene) or (
                 sa.item is not None and sb.item is not None and not np.array_equal(sa.item, sb.item)):
             raise ValueError(f"{claim.key}: {c.a} and {c.b} were not scored on the same test sequences")
+        if (sa.runs is None) != (sb.runs is None) or (sa.runs is not None and not np.array_equal(sa.runs, sb.runs)):
+            raise ValueError(f"{claim.key}: {c.a} and {c.b} do not carry the same training runs")
         va, vb = _view_label(c.a, sa), _view_label(c.b, sb)
         diff = column_at(sa, c.a.view) - column_at(sb, c.b.view)
-        ci = bootstrap_ci(diff, sa.scene)
+        ci = bootstrap_ci(diff, sa.scene, runs=sa.runs)
         name = (lambda t: labels.get(t.series, t.series))
         set_a, set_b = c.a.setting or c.setting, c.b.setting or c.setting
         view = str(va) if va == vb else f"{va} vs {vb}"

@@ -79,7 +79,7 @@ from .utils import atomic_path, cache_root, cpu_kind, update_digest
 #: The version of what the cached functions return for given arguments. Bump it (and record the
 #: golden results again: ``python tests/test_golden_eval.py --record``) whenever a change makes any
 #: of them return something else for the same arguments; see the module's docstring.
-EVAL_VERSION = 1
+EVAL_VERSION = 2  # 2: the policies' evaluations (visited views masked, oneway horizontal or vertical, open-loop)
 #: The libraries whose code computes cached results: ``(name, module, distributions)``. The version
 #: is the imported module's ``__version__`` when it is imported, else that of the first installed
 #: distribution of the list (read from its metadata, without importing it); ``None`` when absent.

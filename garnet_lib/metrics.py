@@ -98,39 +98,66 @@ def area_under_curve(per_view) -> float:
 BOOTSTRAP = {"n_boot": 2000, "seed": 0, "level": 0.95}
 
 
+def bootstrap_means(values, scene, n_boot: int | None = None, seed: int | None = None, runs=None) -> np.ndarray:
+    """The resampled means ``(n_boot, T)`` of :func:`bootstrap_ci` (``values (N, T)``), for a
+    statistic of the means (e.g. Table 3's ratio of means, :func:`garnet_lib.policy.percent_increase`)."""
+    n_boot = int(BOOTSTRAP["n_boot"] if n_boot is None else n_boot)
+    seed = int(BOOTSTRAP["seed"] if seed is None else seed)
+    v = np.asarray(values, dtype=np.float64)
+    scene = np.asarray(scene)
+    if v.ndim != 2 or scene.shape != (v.shape[0],) or v.shape[0] == 0:
+        raise ValueError(f"bootstrap_ci needs values (N, T) or (N,) and scene (N,) with N >= 1; got "
+                         f"{v.shape} and {scene.shape}")
+    if n_boot < 1:
+        raise ValueError(f"bootstrap_ci needs n_boot >= 1, got {n_boot}")
+    ids, inv = np.unique(scene, return_inverse=True)
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(len(ids), size=(n_boot, len(ids)))
+    mult = np.stack([np.bincount(d, minlength=len(ids)) for d in draws]).astype(np.float64)  # (B, n_scenes)
+    if runs is None:
+        sums = np.zeros((len(ids), v.shape[1]))
+        np.add.at(sums, inv, v)
+        counts = np.bincount(inv, minlength=len(ids)).astype(np.float64)
+        return (mult @ sums) / (mult @ counts)[:, None]
+    run = np.asarray(runs)  # the runs are drawn after the scenes, independently
+    if run.shape != scene.shape:
+        raise ValueError(f"bootstrap_ci: runs must be (N,) like scene, got {run.shape} and {scene.shape}")
+    rids, rinv = np.unique(run, return_inverse=True)
+    sums = np.zeros((len(ids), len(rids), v.shape[1]))
+    np.add.at(sums, (inv, rinv), v)
+    counts = np.zeros((len(ids), len(rids)))
+    np.add.at(counts, (inv, rinv), 1.0)
+    rdraws = rng.integers(len(rids), size=(n_boot, len(rids)))
+    rmult = np.stack([np.bincount(d, minlength=len(rids)) for d in rdraws]).astype(np.float64)
+    weight = np.einsum("bs,br,sr->b", mult, rmult, counts)
+    return np.einsum("bs,br,srt->bt", mult, rmult, sums) / weight[:, None]
+
+
 def bootstrap_ci(values, scene, n_boot: int | None = None, seed: int | None = None,
-                 level: float | None = None) -> dict:
-    """Mean and percentile confidence interval of per-sequence values, bootstrapping over scenes.
+                 level: float | None = None, runs=None) -> dict:
+    """Mean and percentile confidence interval of per-sequence values, bootstrapping over scenes
+    (and over training runs, given ``runs``).
 
     Args:
         values: ``(N, T)`` (or ``(N,)``) per-sequence numbers, e.g. IoU after each view.
         scene: ``(N,)`` the scene of each sequence; each draw picks as many scenes as there are,
             with replacement, and takes all of a picked scene's sequences.
+        runs: ``(N,)`` the training run (a policy's seed) each row comes from, or ``None``. Given,
+            each draw also picks as many runs as there are, with replacement, independently of the
+            scenes, and a row counts as often as its scene times as often as its run: the interval
+            then holds the spread over seeds as well as over scenes.
         n_boot, seed, level: default :data:`BOOTSTRAP`.
     Returns ``{"mean": (T,), "lo": (T,), "hi": (T,)}`` (scalars for 1-D ``values``): the plain mean
     over sequences and the ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles of the resampled
-    means (each draw's mean weighs every drawn sequence equally).
+    means (each draw's mean weighs every drawn sequence equally; :func:`bootstrap_means`).
     """
-    n_boot = int(BOOTSTRAP["n_boot"] if n_boot is None else n_boot)
-    seed = int(BOOTSTRAP["seed"] if seed is None else seed)
     level = float(BOOTSTRAP["level"] if level is None else level)
+    if not 0 < level < 1:
+        raise ValueError(f"bootstrap_ci needs 0 < level < 1 and n_boot >= 1, got {level}, {n_boot}")
     v = np.asarray(values, dtype=np.float64)
     one_d = v.ndim == 1
     v = v[:, None] if one_d else v
-    scene = np.asarray(scene)
-    if v.ndim != 2 or scene.shape != (v.shape[0],) or v.shape[0] == 0:
-        raise ValueError(f"bootstrap_ci needs values (N, T) or (N,) and scene (N,) with N >= 1; got "
-                         f"{v.shape} and {scene.shape}")
-    if not 0 < level < 1 or n_boot < 1:
-        raise ValueError(f"bootstrap_ci needs 0 < level < 1 and n_boot >= 1, got {level}, {n_boot}")
-    ids, inv = np.unique(scene, return_inverse=True)
-    sums = np.zeros((len(ids), v.shape[1]))
-    np.add.at(sums, inv, v)
-    counts = np.bincount(inv, minlength=len(ids)).astype(np.float64)
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(len(ids), size=(n_boot, len(ids)))
-    mult = np.stack([np.bincount(d, minlength=len(ids)) for d in draws]).astype(np.float64)  # (B, n_scenes)
-    means = (mult @ sums) / (mult @ counts)[:, None]
+    means = bootstrap_means(v, scene, n_boot, seed, runs)
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2], axis=0)
     out = {"mean": v.mean(axis=0), "lo": lo, "hi": hi}
     return {k: float(x[0]) for k, x in out.items()} if one_d else out

@@ -36,28 +36,43 @@
 #   would leave the sphere cannot be chosen (5 valid moves there, 8 on the middle ring). The mask is
 #   `ViewSphere.action_mask`; the environment refuses a masked move rather than clamping it into a
 #   repeat.
-# - **A revisit is allowed but earns nothing.** Moving back to a view already seen adds no
-#   observation. The memory and the reconstruction stay as they are, so the reward is exactly 0, and
-#   a policy has to learn to avoid it.
-# - **REINFORCE** with a baseline: a running mean of the return of each step, the advantage divided by
-#   a running standard deviation of the returns (no critic; the paper's "Monte Carlo baseline"). Plus
-#   an entropy bonus; Adam; gradient norm clipped at 10. Actions are sampled in training and taken
-#   by arg-max at test. Three seeds; every number of the active policy is a mean and standard
-#   deviation over them.
+# - **Visited views are masked too.** A move back to a view already seen would add no observation;
+#   every policy and baseline plays by the rule the random walks follow: 4 distinct views.
+# - **REINFORCE** (the paper's "active" row): episodes come in groups of `GROUP` that share a scene
+#   and a first view, and each episode's baseline is the mean return of the other episodes of its
+#   group (a Monte Carlo baseline without a critic that also removes how hard the scene and the
+#   first view are). The advantages are IoU gains, not rescaled; an entropy bonus; Adam; gradient
+#   norm clipped at 10. Actions are sampled in training and taken by arg-max at test. Three seeds.
+# - **Beyond the paper, the tree policy**: the exhaustive search trees do not depend on any policy,
+#   so they are tabulated once on training scenes and a small policy is trained on them without
+#   sampling (`garnet_lib.policy.exact`): either on the exact expected final IoU over all of a tree's
+#   paths under its own probabilities, or by imitating the tree's best move at every node, whichever
+#   scores better on val trees. It reads the memory pooled to 4³ cells, its pose relative to the
+#   first view, the step and the valid moves, not the image. Three seeds.
 # - **Baselines**, all on the same test scenes from the same first views:
 #   - *random*: notebook 03's walks (`ViewSphere.random_walk`), averaged over 20 walks per first view;
-#   - *oneway*: the same move at every step, bouncing off the top and bottom rings, with the
-#     direction chosen on the val split;
+#   - *oneway*: the same move at every step, **horizontal or vertical** (the paper's), the direction
+#     chosen on the val split; where the move would leave the sphere or reach a visited view it
+#     bounces in elevation, else steps in azimuth (so a vertical oneway zigzags along azimuth);
+#   - *open-loop*: the one fixed plan of 3 moves (with oneway's rule where a move is masked) that is
+#     best on the test trees themselves: a diagnostic, the best any fixed sweep can do here, which
+#     says whether a policy must read the scene to do better;
 #   - *1-step greedy*: the move with the largest immediate IoU gain (it sees the ground truth);
 #   - *oracle*: the best final IoU over **all** valid trajectories, searched exhaustively, and the
 #     paper's oracle, the best of 100 sampled walks.
 #
 #   The exhaustive search shares the GRU state of common prefixes: one GRU step and one decode per
-#   node of the tree of action sequences. That is at most 1 + 8 + 64 + 512 nodes; with the mask, a
-#   middle-ring first view has 296 valid trajectories and 273 nodes that see a new view, and a top or
-#   bottom one 206 and 195. Running each trajectory from scratch costs about 4 steps and decodes per
-#   trajectory instead (`tests/benchmarks/bench_policy.py` measures both). Every node is decoded, so
-#   greedy, oneway, random and both oracles are look-ups in the same tree.
+#   node of the tree of action sequences (the cell after the evaluation prints how many). Running
+#   each trajectory from scratch costs about 4 steps and decodes per trajectory instead
+#   (`tests/benchmarks/bench_policy.py` measures both). Every node is decoded, so greedy, oneway,
+#   open-loop, random and both oracles are look-ups in the same tree.
+#
+# **What differs from the paper and the authors' code** (the paper's policy and reward are kept): the
+# baseline of a group's other episodes instead of a running mean; unscaled advantages; the entropy
+# weight and learning rate of `PolicyConfig` (the authors' are not stated); batches of 16 episodes
+# (groups of 4) instead of 4; fc layers of `policy_fc` (512 on the cpu profile) instead of 4096;
+# `budget.policy_episodes` episodes per policy instead of about 40k; visited views masked; and the
+# tree policy, the open-loop row and the exhaustive oracle, which the paper does not have.
 
 # %% tags=[]
 import os
@@ -80,10 +95,12 @@ SEED = 0  # the seed of the test episodes' first views and of the random walks
 POLICY_SEEDS = [0, 1, 2]  # the paper trains with three seeds
 ENVS = ["single", "multi"]
 N_VIEWS = 4  # the first view and 3 moves
-BATCH_EPISODES = 8  # episodes per REINFORCE update
-LR = 1e-3  # Adam
-ENTROPY_WEIGHT = 0.01
+BATCH_EPISODES = 16  # episodes per REINFORCE update
+GROUP = 4  # episodes per (scene, first view) in a batch: each one's baseline is the others' mean return
+LR = 5e-4  # Adam
+ENTROPY_WEIGHT = 0.005  # of the mean entropy, beside unscaled advantages (IoU gains)
 GRAD_CLIP = 10.0
+TREE_STEPS = None  # the tree policy's Adam updates, batches of 16 trees (None: the profile's budget)
 N_RANDOM = 20  # random walks averaged per test episode (the random baseline)
 N_ORACLE_SAMPLES = 100  # the paper's sampled oracle
 TRAJECTORY_EPISODES = 3  # test episodes (two-object scenes) whose trajectories are drawn
@@ -93,12 +110,16 @@ cost = runcost.RunCost("05_policy_learning", PROFILE)
 profile = get_profile(PROFILE)
 seed_everything(SEED)
 budget = config.budget(profile.name)  # episodes, test and val scenes and first views
-cfg = policy.PolicyConfig(episodes=budget.policy_episodes, batch_episodes=BATCH_EPISODES, lr=LR,
+cfg = policy.PolicyConfig(episodes=budget.policy_episodes, batch_episodes=BATCH_EPISODES, group=GROUP, lr=LR,
                           entropy_weight=ENTROPY_WEIGHT, grad_clip=GRAD_CLIP, n_views=N_VIEWS)
+tree_cfg = policy.TreePolicyConfig(steps=TREE_STEPS or budget.policy_tree_steps,
+                                   eval_every=max(1, (TREE_STEPS or budget.policy_tree_steps) // 24))
 print(f"{profile.name}: grid {profile.data.grid_size}^3, images {profile.data.image_size}^2, IoU threshold "
       f"p >= {profile.train.iou_threshold}; policy fc {profile.model.policy_fc}; {cfg}")
 print(f"test: {budget.policy_test_scenes} scenes x {budget.policy_first_views} first views per environment; "
-      f"val (oneway): {budget.policy_val_scenes} scenes x {budget.policy_val_first_views} first views")
+      f"val (oneway, the tree policy's check): {budget.policy_val_scenes} scenes x {budget.policy_val_first_views} "
+      f"first views; tree policy: {budget.policy_tree_scenes} training scenes x {budget.policy_tree_first_views} "
+      f"first views; {tree_cfg}")
 
 # %% [markdown] tags=[]
 # ## The frozen reconstruction and the three splits
@@ -117,10 +138,10 @@ for env in ENVS:
 
 # %% [markdown] tags=[]
 # ## Training the policies
-# Three seeds per environment. Each episode draws a train scene and a first view uniformly, then
-# samples 3 moves from the policy among the valid ones; `BATCH_EPISODES` episodes make one update.
-# Each run is cached under its own hash, reused when it exists and is finished. An interrupted run
-# leaves no file under the real name.
+# Three seeds per environment. Each group of `GROUP` episodes draws a train scene and a first view
+# uniformly, then each episode samples 3 moves from the policy among the valid ones;
+# `BATCH_EPISODES` episodes make one update. Each run is cached under its own hash, reused when it
+# exists and is finished. An interrupted run resumes from its last checkpoint.
 
 # %% tags=[]
 policies = {}
@@ -133,22 +154,48 @@ for env in ENVS:
         print(f"{env} seed {s}: {h['episodes'][-1]} episodes, {'reused' if h['meta']['reused'] else 'trained'} "
               f"({sum(h['seconds']):.0f} s, {h['episodes'][-1] / max(sum(h['seconds']), 1e-9):.1f} episodes/s), "
               f"return {np.mean(h['return'][:5]):.3f} -> {np.mean(h['return'][-5:]):.3f}, "
-              f"revisits {np.mean(h['revisits'][:5]):.2f} -> {np.mean(h['revisits'][-5:]):.2f}")
+              f"entropy {np.mean(h['entropy'][:5]):.2f} -> {np.mean(h['entropy'][-5:]):.2f} nats")
 
 # %% [markdown] tags=[]
-# ### Reward during training
+# ### Reward and entropy during training
 # The return of an episode is the IoU gained over its 3 moves. Below: the mean over the three seeds
-# (moving average over 10 updates), with the range of the seeds shaded.
+# (moving average over 10 updates), with the range of the seeds shaded, and the entropy of the
+# policy's move distribution (at most ln 8, about 2.08 nats, for a uniform choice among 8 moves). An
+# entropy that collapses before the return levels off stops the exploration too early.
 
 # %% tags=[]
 viz.save(viz.reward_curves({env: {s: h for s, (_, h) in policies[env].items()} for env in ENVS}),
          "05_reward_curves.png")
 
 # %% [markdown] tags=[]
+# ## The tree policy (beyond the paper)
+# The search trees of `budget.policy_tree_scenes` training scenes (from `budget.policy_tree_first_views`
+# first views each) and of the val scenes are tabulated once (cached, shared by every seed). Both
+# objectives are fitted with the first seed and scored on the val trees (the mean final IoU of the
+# policy's arg-max paths); the better one trains the three seeds. The training curves follow.
+
+# %% tags=[]
+tree_policies, tree_fit = {}, {}
+for env in ENVS:
+    train_env = policy.make_envs(profile, recon[env][0], env, splits=("train",))["train"]
+    train_trees = policy.split_trees(train_env, budget.policy_tree_scenes, budget.policy_tree_first_views, N_VIEWS, SEED)
+    del train_env
+    val_trees = policy.split_trees(envs[env]["val"], budget.policy_val_scenes, budget.policy_val_first_views, N_VIEWS,
+                                   SEED + 1)
+    tree_fit[env] = policy.train_tree_policies(train_trees, val_trees, envs[env]["val"].sphere, POLICY_SEEDS, tree_cfg)
+    tree_policies[env] = tree_fit[env]["policies"]
+    print(f"{env}: {len(train_trees)} training trees, {len(val_trees)} val trees; val IoU of the first seed by objective: "
+          + ", ".join(f"{o} {v:.4f}" for o, v in tree_fit[env]["val_iou"].items())
+          + f"; chosen: {tree_fit[env]['objective']}")
+    del train_trees, val_trees
+viz.save(viz.tree_policy_curves({env: {s: h for s, (_, h) in tree_policies[env].items()} for env in ENVS}),
+         "05_tree_policy_curves.png")
+
+# %% [markdown] tags=[]
 # ## The oneway direction, chosen on the val split
-# The paper's *oneway* moves "along the same direction at each timestep". Which direction is a choice,
-# so it is made on held-out val scenes, never on test. Below: the val IoU after the last view of each
-# of the 8 directions. A direction with an elevation part bounces off the top or bottom ring.
+# The paper's *oneway* moves "along the same direction at each timestep", horizontal or vertical.
+# Which direction is a choice, so it is made on held-out val scenes, never on test. Below: the val
+# IoU after the last view of each of the 4 directions (the diagonals are not oneway directions).
 
 # %% tags=[]
 oneway = {env: policy.val_oneway(envs[env]["val"], budget.policy_val_scenes, budget.policy_val_first_views, N_VIEWS, SEED)
@@ -163,19 +210,22 @@ display(Markdown(policy.oneway_table(oneway, out_dir=figures_dir(), name="05_one
 
 # %% tags=[]
 results = {env: policy.evaluate_test(envs[env]["test"], budget.policy_test_scenes, budget.policy_first_views, policies[env],
-                                     oneway[env]["best"], N_VIEWS, N_RANDOM, N_ORACLE_SAMPLES, SEED)
+                                     oneway[env]["best"], N_VIEWS, N_RANDOM, N_ORACLE_SAMPLES, SEED,
+                                     tree_policies=tree_policies[env])
            for env in ENVS}
 for env, res in results.items():
     print(f"{env}: {len(res['scene'])} episodes ({len(set(res['scene']))} scenes x {budget.policy_first_views} first "
-          f"views), evaluated in {res['seconds']:.0f} s when computed; exhaustive search {res['gru_steps'].mean():.0f} GRU steps per episode "
-          f"(at most 8 + 64 + 512 + 1)")
+          f"views), evaluated in {res['seconds']:.0f} s when computed; exhaustive search {res['gru_steps'].mean():.0f} "
+          f"GRU steps and decodes per episode; the best open-loop plan on these episodes: {res['open_loop']['name']}")
 
 # %% [markdown] tags=[]
 # ## Table 3
 # Percent increase of the mean IoU after views 2, 3 and 4 over the mean single-view IoU (a ratio of
-# means), ours beside the paper's. The active policy is a mean ± standard deviation over its three
-# seeds. The paper's *oracle* row is its 100-sample oracle. The paper gives random and oneway only in
-# its supplementary material (not available here), and has no exhaustive oracle.
+# means), ours beside the paper's. The active and tree policies are a mean ± standard deviation over
+# their three seeds; every row carries a 95% bootstrap interval over test scenes and, for the two
+# trained policies, over their seeds as well. The paper's *oracle* row is its 100-sample oracle. The
+# paper gives random and oneway only in its supplementary material (not available here), and has no
+# exhaustive oracle, no open-loop row and no tree policy.
 
 # %% tags=[]
 table3 = policy.table3_rows(results, out_dir=figures_dir(), name="table3")
@@ -185,8 +235,8 @@ display(Markdown(policy.table3_markdown(figures_dir(), "table3")))
 # ### The paper's claims, checked
 # The paper reads Table 3 this way: the learned policy beats the baselines, it stays below the
 # oracle, and it is "worse than 1-step greedy policy in the first view, but outperforms it as more
-# views become available". Each claim is checked as a paired IoU difference on the same episodes
-# (the active policy averaged over seeds), with its 95% bootstrap interval over test scenes:
+# views become available". Each claim is checked as a paired IoU difference on the same episodes,
+# seed by seed, with its 95% bootstrap interval over test scenes and the policy's seeds:
 # *holds* when the interval is above 0, *reversed* below 0, *not resolved* when it contains 0. The
 # column *seeds agreeing* counts the seeds whose own mean difference has the claimed sign.
 
@@ -199,16 +249,18 @@ display(Markdown(policy.table3_claims(results, out_dir=figures_dir())))
 # oracle included. So read each method against the oracle as well as against the paper. The 100-walk
 # oracle (the paper's) beside the exhaustive one says whether sampling 100 walks is a good stand-in
 # for the full search on these 4-view episodes. In the claims table, *seeds agreeing* says whether a
-# verdict rests on every seed or only on their mean. A val-chosen oneway that moves diagonally sweeps
-# both azimuth and elevation, which can make it a strong baseline on this sphere; greedy sees the
-# ground truth, so a policy trained for the cumulative reward overtakes it only if it plans better
-# than one step ahead.
+# verdict rests on every seed or only on their mean. The open-loop row is the best fixed sweep,
+# chosen on the test episodes themselves: a policy above it reads the scene, one at it has learned a
+# sweep. Greedy sees the ground truth, so a policy trained for the cumulative reward overtakes it
+# only if it plans better than one step ahead.
 #
-# What limits the policy shows in its training: its budget (`cfg.episodes` episodes per policy; the
-# paper trained for about 10k iterations), how far its entropy fell, whether it learned to stop
-# revisiting views and whether its return still rose (the training log above). The cell below prints
-# the shared first-view IoU, both oracles at the last view, each claim's verdict, and each policy's
-# entropy over its first and last updates.
+# The aims: the active policy above random and oneway at view 4, and at 1-step greedy by view 4;
+# the tree policy half the way from greedy to the exhaustive oracle. What limits the REINFORCE
+# policy shows in its training: its budget (`cfg.episodes` episodes per policy; the paper trained
+# for about 10k iterations), how far its entropy fell and whether its return still rose (the curves
+# above). The cell below prints the shared first-view IoU, both oracles at the last view, each
+# claim's verdict, where each trained policy stands between greedy and the oracle, and each
+# policy's entropy over its first and last updates.
 
 # %% tags=[]
 for env, res in results.items():
@@ -220,6 +272,16 @@ for env, res in results.items():
              if o is not None and o100 is not None else ""))
 for r in claims.summary_rows(claims.read_claims(figures_dir()), claims.claims_of("table3")):
     print(f"{r['verdict']}: {r['claim']}")
+for env, res in results.items():  # the aims: where each trained policy ends between random, greedy and the oracle
+    final = {k: float(res["iou"][k][:, -1].mean()) for k in ("random", "open-loop", "greedy", "oracle") if k in res["iou"]}
+    for key in policy.SEEDED:
+        if res.get(key):
+            f = float(np.mean([res["iou"][k][:, -1].mean() for k in res[key]]))
+            gap = final["oracle"] - final["greedy"]
+            print(f"{env}: {key} after the last view {f:.4f} (random {final['random']:.4f}, open-loop "
+                  f"{final['open-loop']:.4f}, greedy {final['greedy']:.4f}, oracle {final['oracle']:.4f}); "
+                  + (f"{(f - final['greedy']) / gap:+.0%} of the way from greedy to the oracle" if gap > 0 else
+                     "greedy already reaches the oracle"))
 for env in ENVS:
     for s, (_, h) in policies[env].items():
         k = min(3, len(h["entropy"]))
@@ -228,8 +290,9 @@ for env in ENVS:
 
 # %% [markdown] tags=[]
 # ## IoU after each view, per policy
-# Two-object scenes, and each single-object category on its own (the same one policy serves all three
-# categories). The active line is the mean over seeds, with the seeds' range shaded.
+# Every episode of each environment, then each category with at least 10 test scenes on its own
+# (the same one policy serves all three single-object categories). The active and tree lines are the
+# mean over seeds, with the seeds' range shaded.
 
 # %% tags=[]
 viz.save(viz.policy_iou_curves(results), "05_iou_curves.png")
@@ -255,7 +318,9 @@ display(Markdown(policy.worst_first_view_table(results, out_dir=figures_dir(), n
 for env, res in results.items():
     gap = {}
     for key in policy.TABLE3_METHODS:
-        keys = res["active"] if key == "active" else [key]
+        keys = res.get(key, []) if key in policy.SEEDED else [key] if key in res["iou"] else []
+        if not keys:
+            continue
         gap[policy.TABLE3_LABELS[key]] = np.mean([res["iou"][k][:, -1].mean() - policy.worst_first_view(res["iou"][k], res["scene"])[-1]
                                                   for k in keys])
     print(f"{env}: mean over first views minus each scene's worst, after the last view: "
@@ -263,13 +328,15 @@ for env, res in results.items():
 
 # %% [markdown] tags=[]
 # ## Trajectories on the view sphere
-# The paper's trajectory figure: oneway against active (seed 0), for a few two-object test episodes.
+# The paper's trajectory figure: oneway against active (seed 0) and the tree policy (seed 0), for a
+# few two-object test episodes.
 # Left: the 3 × 18 views (azimuth across, elevation up), each path from its first view (square). Right:
 # the 4 views each policy saw, with the IoU after each.
 
 # %% tags=[]
 viz.save(viz.trajectories_figure(results["multi"], envs["multi"]["test"].dataset,
-                                 range(min(TRAJECTORY_EPISODES, len(results["multi"]["scene"])))),
+                                 range(min(TRAJECTORY_EPISODES, len(results["multi"]["scene"]))),
+                                 policies=("oneway", results["multi"]["active"][0]) + tuple(results["multi"]["tree"][:1])),
          "05_trajectories.png", dpi=90)
 
 # %% [markdown] tags=[]
@@ -284,7 +351,7 @@ print(f"oneway's direction, chosen on val: {oneway['multi']['name']}")
 for i in range(min(TRAJECTORY_EPISODES, len(res_m["scene"]))):
     print(f"episode {i}: " + "; ".join(
         f"{name} " + " ".join(f"({e:.0f}°, {a:.0f}°)" for e, a in sphere_m.all_angles()[res_m["views"][name][i]])
-        + f", IoU {res_m['iou'][name][i, -1]:.2f}" for name in ("oneway", res_m["active"][0])))
+        + f", IoU {res_m['iou'][name][i, -1]:.2f}" for name in ["oneway", res_m["active"][0]] + res_m["tree"][:1]))
 
 # %% tags=[]
 cost.finish_runs(runcost.ran_seconds(h for env in ENVS for _, h in policies[env].values()),

@@ -112,8 +112,8 @@ def test_pictures_only_draw():
 
 
 def test_the_policy_package_imports_in_its_order():
-    """env -> reinforce -> search -> notebook -> tables: a submodule never imports a later one."""
-    order = ["env", "reinforce", "search", "notebook", "tables"]
+    """env -> reinforce -> search -> exact -> notebook -> tables: a submodule never imports a later one."""
+    order = ["env", "reinforce", "search", "exact", "notebook", "tables"]
     graph = _imports()
     subs = sorted(m for m in graph if m.startswith("garnet_lib.policy."))
     assert [m.rsplit(".", 1)[1] for m in subs] == sorted(order), f"unlisted policy modules: {subs}"

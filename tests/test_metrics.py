@@ -332,6 +332,28 @@ def test_bootstrap_ci_equals_a_naive_resampling_of_scenes():
     assert np.allclose(ci["mean"], values.mean(axis=0))
 
 
+def test_bootstrap_over_scenes_and_seeds_equals_a_naive_resampling_of_both():
+    from garnet_lib.metrics import bootstrap_ci
+
+    rng = np.random.default_rng(6)
+    n_scenes, n_seeds = 12, 3
+    scene = np.tile(np.repeat(np.arange(n_scenes), 2), n_seeds)  # 2 episodes per scene, for every seed
+    runs = np.repeat(np.arange(n_seeds), 2 * n_scenes)
+    values = rng.random((len(scene), 2)) + 0.3 * runs[:, None]  # the seeds differ
+    ci = bootstrap_ci(values, scene, n_boot=200, seed=3, runs=runs)
+    gen = np.random.default_rng(3)
+    sd = gen.integers(n_scenes, size=(200, n_scenes))
+    rd = gen.integers(n_seeds, size=(200, n_seeds))
+    means = np.stack([np.concatenate([values[(scene == a) & (runs == b)] for a in s_row for b in r_row]).mean(0)
+                      for s_row, r_row in zip(sd, rd)])
+    assert np.allclose(ci["lo"], np.quantile(means, 0.025, axis=0))
+    assert np.allclose(ci["hi"], np.quantile(means, 0.975, axis=0))
+    scenes_only = bootstrap_ci(values, scene, n_boot=200, seed=3)
+    assert ((ci["hi"] - ci["lo"]) > (scenes_only["hi"] - scenes_only["lo"])).all()  # the seeds' spread counts
+    with pytest.raises(ValueError, match="runs"):
+        bootstrap_ci(values, scene, runs=runs[:5])
+
+
 def test_bootstrap_ci_matches_the_normal_interval_for_iid_data():
     from garnet_lib.metrics import bootstrap_ci
 

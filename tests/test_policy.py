@@ -121,16 +121,26 @@ def test_masked_distribution_gives_masked_moves_probability_zero():
 
 # -- the environment ---------------------------------------------------------------------------
 
-def test_reward_of_a_revisit_is_exactly_zero(env):
+def test_a_revisit_is_refused_and_masked(env):
     up, down = ACTIONS.index((1, 0)), ACTIONS.index((-1, 0))
     ep = env.reset([0, 1], [MIDDLE_VIEW, MIDDLE_VIEW])
     r1 = env.step(ep, [up, up])
-    state = ep.state.clone()
-    r2 = env.step(ep, [down, down])  # back to the first view
-    assert (r2 == 0.0).all()
-    assert torch.equal(ep.state, state)
-    assert ep.ious[0][2] == ep.ious[0][1]
     assert r1[0] == ep.ious[0][1] - ep.ious[0][0]
+    assert not bool(env.action_masks(ep)[0, down])  # back to the first view: masked
+    with pytest.raises(ValueError, match="returns to visited view"):
+        env.step(ep, [down, down])
+
+
+def test_a_shared_start_is_one_gru_step_and_the_same_episode(env):
+    ep = env.reset([0, 0, 1, 0], [MIDDLE_VIEW, MIDDLE_VIEW, 3, MIDDLE_VIEW])
+    assert ep.gru_steps == 2
+    alone = env.reset([0], [MIDDLE_VIEW])
+    for b in (1, 3):  # one shared step, copied
+        assert torch.equal(ep.state[b], ep.state[0]) and ep.ious[b] == ep.ious[0]
+    # the same step alone (a batch of one: fp32 sums in another order)
+    torch.testing.assert_close(ep.state[0], alone.state[0], atol=1e-6, rtol=1e-5)
+    assert ep.ious[0][0] == pytest.approx(alone.ious[0][0], abs=1e-3)
+    assert torch.equal(ep.rgb[0], alone.rgb[0]) and torch.equal(ep.occupancy[3], alone.occupancy[0])
 
 
 def test_rollout_agrees_with_the_tree(env):
@@ -148,14 +158,19 @@ def test_rollout_agrees_with_the_tree(env):
 def test_prefix_sharing_search_equals_brute_force(env):
     tree = P.search_tree(env, 1, MIDDLE_VIEW, chunk=48)
 
-    def n_paths(e, moves):  # valid action sequences, counted from the elevation ring alone
+    sphere = env.sphere
+
+    def n_paths(path, moves):  # walks of distinct views, counted on the sphere's own coordinates
         if moves == 0:
             return 1
-        return sum(n_paths(e + de, moves - 1) for de, _ in ACTIONS if 0 <= e + de < 3)
+        e, a = sphere.view_coords(path[-1])
+        nxt = {sphere.view_index(e + de, a + da) for de, da in ACTIONS if 0 <= e + de < sphere.n_elev}
+        return sum(n_paths(path + [w], moves - 1) for w in nxt if w not in path)
 
-    assert len(tree.actions) == n_paths(1, 3) == 296  # every valid path of a middle-ring first view
+    assert len(tree.actions) == n_paths([MIDDLE_VIEW], 3)  # every valid path of a middle-ring first view
     assert len({tuple(a) for a in tree.actions}) == len(tree.actions)
-    assert tree.gru_steps <= 1 + 8 + 64 + 512
+    assert all(len(set(v)) == len(v) for v in tree.views)  # no view twice
+    assert tree.gru_steps == sum(len(level["iou"]) for level in tree.levels)
     brute = brute_force_final_iou(env, tree)
     assert np.ptp(brute) > 1e-4  # the paths really differ
     # fp32 convolutions over different batch sizes differ by ~1e-7, which can flip a voxel whose
@@ -172,6 +187,7 @@ def test_exhaustive_oracle_is_never_worse_than_any_policy(env):
         res = P.evaluate_policies(env, [2], np.array([[first]]), pols, oneway=2, n_random=10, n_oracle_samples=30,
                                   progress=False)
         best = res["iou"]["oracle"][0, -1]
+        assert {"open-loop", "oneway", "greedy", "random"} <= set(res["iou"])
         for name, v in res["iou"].items():
             assert v[0, -1] <= best + 1e-9, name
         for a in range(8):  # every oneway direction, by rollout
@@ -188,6 +204,81 @@ def test_greedy_takes_the_best_immediate_gain(env):
     assert tree.ious[g, 2] == tree.ious[same_first, 2].max()
 
 
+def test_oneway_is_horizontal_or_vertical_and_every_plan_is_a_valid_walk(env):
+    sphere = env.sphere
+    assert sorted(ACTIONS[a] for a in P.ONEWAY_DIRECTIONS) == [(-1, 0), (0, -1), (0, 1), (1, 0)]
+    up = ACTIONS.index((1, 0))
+    views = [MIDDLE_VIEW]
+    for a in P.oneway_actions(sphere, MIDDLE_VIEW, up, 3):
+        views.append(sphere.move(views[-1], a))
+    rings = [sphere.view_coords(v)[0] for v in views]
+    assert rings == [1, 2, 2, 1] and len(set(views)) == 4  # up, blocked: a step of azimuth, then down
+    for first in range(sphere.n_views):
+        for plan in [(a,) for a in range(8)] + [(0, 1, 2), (7, 7, 7), (1, 0, 1)]:
+            acts = P.planned_actions(sphere, first, plan, 3)
+            walk = [first]
+            for a in acts:
+                assert sphere.action_mask(walk[-1])[a]
+                walk.append(sphere.move(walk[-1], a))
+            assert len(set(walk)) == 4
+
+
+def test_open_loop_is_the_best_fixed_plan_by_brute_force(env):
+    trees = [P.search_tree(env, s, v) for s, v in ((0, MIDDLE_VIEW), (1, 3), (2, 40))]
+    best = P.best_open_loop(trees, env.sphere)
+    scores = {}
+    for plan in np.ndindex(8, 8, 8):
+        scores[plan] = np.mean([t.ious[t.lookup(P.planned_actions(env.sphere, t.first_view, plan))][-1] for t in trees])
+    assert best["final_iou"] == pytest.approx(max(scores.values()))
+    assert scores[tuple(best["plan"])] == pytest.approx(best["final_iou"])
+
+
+def _tree_with_features(env, scene, first):
+    return P.search_tree(env, scene, first, features=P.memory_features)
+
+
+def test_the_exact_objective_is_the_expectation_over_every_path(env):
+    """tree_value's dynamic programme equals the sum over the tree's paths of the product of the
+    policy's move probabilities times the path's final IoU, and best_moves leads to the oracle."""
+    tree = _tree_with_features(env, 0, MIDDLE_VIEW)
+    feats = np.asarray(tree.features[0])
+    assert feats.shape == (1, PROFILE.model.gru_channels * P.POOL ** 3)
+    torch.manual_seed(0)
+    pol = P.TreePolicyNet(feats.shape[1], P.pose_inputs(env.sphere, tree.levels[0]["views"], 3)[0].shape[1], 32)
+    value = float(P.tree_value(pol, tree, env.sphere).detach())
+    total = 0.0
+    with torch.no_grad():
+        for path, acts, ious in zip(tree.views, tree.actions, tree.ious):
+            prob = 1.0
+            for d in range(3):
+                node = int(np.flatnonzero((tree.levels[d]["views"] == path[:d + 1]).all(1))[0])
+                f = torch.from_numpy(np.asarray(tree.features[d][node:node + 1], np.float32))
+                pose, valid = P.pose_inputs(env.sphere, path[None, :d + 1], 3)
+                logp, _ = P.masked_distribution(pol(f, torch.from_numpy(pose)), torch.from_numpy(valid))
+                prob *= float(logp[0, acts[d]].exp())
+            total += prob * ious[-1]
+    assert value == pytest.approx(total, rel=1e-5)
+    moves = P.best_moves(tree)
+    assert moves[0][0] == tree.actions[tree.oracle(), 0] or \
+        tree.ious[tree.actions[:, 0] == moves[0][0], -1].max() == tree.ious[:, -1].max()
+
+
+def test_a_tree_policy_learns_the_trees_it_is_trained_on(env):
+    trees = [_tree_with_features(env, s, v) for s, v in ((0, MIDDLE_VIEW), (1, MIDDLE_VIEW), (2, 3))]
+    cfg = P.TreePolicyConfig(steps=60, batch_trees=3, eval_every=20, hidden=32, lr=3e-3)
+    untrained = P.TreePolicyNet(trees[0].features[0].shape[1], 5 + 3 + 8, 32)
+    torch.manual_seed(0)
+    start = float(np.mean([float(P.tree_value(untrained, t, env.sphere).detach()) for t in trees]))
+    pol, hist = P.fit_tree_policy(trees, trees, env.sphere, cfg, seed=0, progress=False)
+    trained = float(np.mean([float(P.tree_value(pol, t, env.sphere).detach()) for t in trees]))
+    assert trained > start and hist["best_step"] in hist["check_step"]
+    assert P.mean_final_iou(pol, trees, env.sphere) == pytest.approx(max(hist["val_iou"]))
+    again, _ = P.fit_tree_policy(trees, trees, env.sphere, cfg, seed=0, progress=False)
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in pol.state_dict().items())  # seeded
+    choice = P.tree_choice(pol, trees[0], env.sphere)
+    assert pol.choose_path(trees[0], env.sphere) == choice
+
+
 # -- REINFORCE ------------------------------------------------------------------------------------
 
 def test_reinforce_finds_the_best_arm_of_a_toy_bandit():
@@ -198,14 +289,13 @@ def test_reinforce_finds_the_best_arm_of_a_toy_bandit():
     g = torch.Generator().manual_seed(0)
     theta = torch.zeros(8, requires_grad=True)
     opt = torch.optim.Adam([theta], lr=0.05)
-    base = P.RunningBaseline(1)
     picked = []
     for _ in range(300):
         logp, ent = P.masked_distribution(theta.expand(32, 8), mask.expand(32, 8))
         a = torch.multinomial(logp.detach().exp(), 1, generator=g)[:, 0]
         picked.append(a)
         r = means[a] + 0.3 * torch.randn(32, generator=g)
-        loss, _ = P.reinforce_loss(logp.gather(1, a[:, None]), ent[:, None], r[:, None], base, 0.01)
+        loss, _ = P.reinforce_loss(logp.gather(1, a[:, None]), ent[:, None], r[:, None], 4, 0.01)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -214,13 +304,25 @@ def test_reinforce_finds_the_best_arm_of_a_toy_bandit():
     assert not (torch.cat(picked) == 5).any()
 
 
+def test_leave_one_out_baseline_is_the_mean_of_the_others():
+    g = torch.tensor([[1.0, 0.5], [2.0, 0.0], [4.0, 1.0], [0.0, 3.0], [1.0, 1.0], [3.0, 2.0]])
+    adv = P.leave_one_out(g, 3)
+    for i in range(6):
+        grp = range(3 * (i // 3), 3 * (i // 3) + 3)
+        others = torch.stack([g[j] for j in grp if j != i]).mean(0)
+        torch.testing.assert_close(adv[i], g[i] - others)
+    torch.testing.assert_close(P.leave_one_out(g + 7.0, 3), adv)  # a scene's difficulty cancels
+    with pytest.raises(ValueError, match="group"):
+        P.leave_one_out(g, 4)
+
+
 def test_returns_are_reverse_cumulative_sums():
     r = torch.tensor([[0.1, 0.0, 0.3], [0.0, 0.2, -0.1]])
     torch.testing.assert_close(P.returns_of(r), torch.tensor([[0.4, 0.3, 0.3], [0.1, 0.1, -0.1]]))
 
 
 def test_seeded_training_is_reproducible_and_checkpointed(env, cache):
-    cfg = P.PolicyConfig(episodes=16, batch_episodes=8)
+    cfg = P.PolicyConfig(episodes=16, batch_episodes=8, group=2)
     a, ha = P.train_policy(env, PROFILE, "multi", 3, "recon@1", cfg, save=False, progress=False)
     b, hb = P.train_policy(env, PROFILE, "multi", 3, "recon@1", cfg, save=False, progress=False)
     c, _ = P.train_policy(env, PROFILE, "multi", 4, "recon@1", cfg, save=False, progress=False)
@@ -268,7 +370,8 @@ def _mark_ran():
 
 @pytest.mark.parametrize("kwargs, match", [({"batch_episodes": 1}, "batch_episodes"), ({"episodes": 0}, "episodes"),
                                            ({"lr": -1.0}, "lr"), ({"entropy_weight": -0.1}, "entropy_weight"),
-                                           ({"amp": "fp8"}, "amp"), ({"baseline_momentum": 1.0}, "momentum")])
+                                           ({"amp": "fp8"}, "amp"), ({"group": 1}, "group"),
+                                           ({"batch_episodes": 6, "group": 4}, "multiple of group")])
 def test_bad_policy_config_raises(kwargs, match):
     with pytest.raises(ValueError, match=match):
         P.PolicyConfig(**kwargs)

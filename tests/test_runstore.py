@@ -136,7 +136,7 @@ def test_an_interrupted_policy_resumes_to_the_same_bytes(env, cache, monkeypatch
     monkeypatch.setenv("GARNET_CACHE", str(cache.parent / "straight"))
     straight, hs = P.train_policy(env, PROFILE, "single", 0, "recon@1", cfg, progress=False)
     assert same(resumed, straight)
-    for k in ("episodes", "return", "rewards", "entropy", "loss", "revisits"):
+    for k in ("episodes", "return", "rewards", "entropy", "loss", "advantage"):
         assert hr[k] == hs[k], k
     unsaved, _ = P.train_policy(env, PROFILE, "single", 0, "recon@1", cfg, progress=False, save=False)
     assert same(unsaved, straight)  # checkpointing changes nothing that is trained

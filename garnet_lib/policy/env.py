@@ -106,12 +106,6 @@ class ActiveEnv:
                                        b["angles"][first:], self.sphere, self.grid)
         return x.to(self.device), rgb.to(self.device)
 
-    def image(self, scene: int, view: int) -> torch.Tensor:
-        """The RGB image ``(3, H, W)`` in [0, 1] of ``view`` of ``scene`` (what the policy sees), on the device."""
-        # a copy: the cached arrays are read-only, and torch warns on a tensor that views one
-        return torch.tensor(self.dataset.a["rgb"][int(scene), int(view)]).permute(2, 0, 1).float().div_(255.0) \
-            .to(self.device)
-
     def advance(self, x: torch.Tensor, state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """One GRU step for each row: ``x (B, 7, S^3)``, ``state (B, C, S^3)`` or None (first view)
         -> ``(new state (B, C, S^3), occupancy logits (B, 1, S^3) float32)``."""
@@ -132,14 +126,18 @@ class ActiveEnv:
     # -- episodes --------------------------------------------------------------------------------
 
     def reset(self, scenes, first_views) -> Episodes:
-        """Start ``B`` episodes at ``first_views (B,)`` of ``scenes (B,)``: one GRU step each."""
+        """Start ``B`` episodes at ``first_views (B,)`` of ``scenes (B,)``: one GRU step per distinct
+        (scene, first view), shared by the episodes that start there (a group of REINFORCE)."""
         scenes = np.asarray(scenes, dtype=np.int64).reshape(-1)
         first_views = np.asarray(first_views, dtype=np.int64).reshape(-1)
         if scenes.shape != first_views.shape or len(scenes) == 0:
             raise ValueError(f"reset needs scenes and first_views of the same length >= 1, got "
                              f"{scenes.shape} and {first_views.shape}")
+        starts = list(dict.fromkeys(zip(scenes.tolist(), first_views.tolist())))
+        which = torch.as_tensor([starts.index(k) for k in zip(scenes.tolist(), first_views.tolist())],
+                                device=self.device)
         xs, rgbs, occ, ref = [], [], [], []
-        for s, v in zip(scenes, first_views):
+        for s, v in starts:
             self._check_episode(s, v)
             b = self.dataset.sample(int(s), [int(v)])
             x, rgb = self._unprojected(b, 0)
@@ -149,19 +147,27 @@ class ActiveEnv:
             ref.append(b["angles"][0])
         occupancy = torch.stack(occ).to(self.device)
         state, logits = self.advance(torch.cat(xs), None)
-        ious = self.score(logits, occupancy)
-        return Episodes(scenes, [[int(v)] for v in first_views], [[float(i)] for i in ious], state,
-                        torch.cat(rgbs), occupancy, torch.stack(ref), gru_steps=len(scenes))
+        ious = self.score(logits, occupancy)[which.cpu().numpy()]
+        return Episodes(scenes, [[int(v)] for v in first_views], [[float(i)] for i in ious],
+                        state.index_select(0, which), torch.cat(rgbs).index_select(0, which),
+                        occupancy.index_select(0, which), torch.stack(ref).index_select(0, which.cpu()),
+                        gru_steps=len(starts))
+
+    def valid_moves(self, view: int, visited) -> np.ndarray:
+        """``(8,)`` bool: the moves from ``view`` that stay on the sphere and reach a view not in
+        ``visited`` (the rule every policy and baseline plays by, as random walks do)."""
+        seen = set(int(v) for v in visited)
+        return self.masks[int(view)] & np.array([int(w) not in seen for w in self.moves[int(view)]])
 
     def action_masks(self, ep: Episodes) -> torch.Tensor:
-        """``(B, 8)`` bool: the valid moves from each episode's current view."""
-        return torch.from_numpy(self.masks[ep.current]).to(self.device)
+        """``(B, 8)`` bool: the valid moves from each episode's current view (:meth:`valid_moves`)."""
+        return torch.from_numpy(np.stack([self.valid_moves(v[-1], v) for v in ep.views])).to(self.device)
 
     def step(self, ep: Episodes, actions) -> np.ndarray:
         """Apply ``actions (B,)`` (indices of :data:`ACTIONS`); returns the rewards ``(B,)`` float64.
 
-        A masked action raises ``ValueError``. A move to a visited view costs no GRU step and its
-        reward is exactly 0 (memory and reconstruction unchanged).
+        A masked action (off the sphere, or back to a visited view: :meth:`valid_moves`) raises
+        ``ValueError``.
         """
         actions = np.asarray(actions.cpu() if isinstance(actions, torch.Tensor) else actions, dtype=np.int64)
         actions = actions.reshape(-1)
@@ -175,31 +181,22 @@ class ActiveEnv:
             raise ValueError(f"action {ACTION_NAMES[actions[b]]} from view {cur[b]} leaves the sphere (masked); "
                              f"valid: {[ACTION_NAMES[k] for k in np.flatnonzero(self.masks[cur[b]])]}")
         new_views = self.moves[cur, actions]
-        fresh = [b for b in range(B) if int(new_views[b]) not in ep.visited(b)]
+        again = [b for b in range(B) if int(new_views[b]) in ep.visited(b)]
+        if again:
+            b = again[0]
+            raise ValueError(f"action {ACTION_NAMES[actions[b]]} from view {cur[b]} returns to visited view "
+                             f"{new_views[b]} (masked); valid: "
+                             f"{[ACTION_NAMES[k] for k in np.flatnonzero(self.valid_moves(cur[b], ep.views[b]))]}")
+        xs, imgs = zip(*(self.view_inputs(ep.scenes[b], [new_views[b]], ep.views[b][0]) for b in range(B)))
+        ep.state, logits = self.advance(torch.cat(xs), ep.state)
+        new_iou = self.score(logits, ep.occupancy)
+        ep.rgb = torch.cat(imgs)
+        ep.gru_steps += B
         rewards = np.zeros(B, dtype=np.float64)
-        rgb = ep.rgb.clone()
-        if fresh:
-            xs, imgs = zip(*(self.view_inputs(ep.scenes[b], [new_views[b]], ep.views[b][0]) for b in fresh))
-            idx = torch.as_tensor(fresh, device=self.device)
-            state, logits = self.advance(torch.cat(xs), ep.state.index_select(0, idx))
-            new_iou = self.score(logits, ep.occupancy.index_select(0, idx))
-            full = ep.state.clone()
-            full[idx] = state.to(full.dtype)
-            ep.state = full
-            rgb[idx] = torch.cat(imgs)
-            ep.gru_steps += len(fresh)
-        k = 0
         for b in range(B):
-            last = ep.ious[b][-1]
-            if fresh and k < len(fresh) and fresh[k] == b:
-                ep.ious[b].append(float(new_iou[k]))
-                rewards[b] = float(new_iou[k]) - last
-                k += 1
-            else:  # a revisit: no new observation, reward exactly 0
-                ep.ious[b].append(last)
-                rgb[b] = self.image(ep.scenes[b], new_views[b])
+            rewards[b] = float(new_iou[b]) - ep.ious[b][-1]
+            ep.ious[b].append(float(new_iou[b]))
             ep.views[b].append(int(new_views[b]))
-        ep.rgb = rgb
         return rewards
 
 

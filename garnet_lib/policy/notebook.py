@@ -9,8 +9,9 @@ import torch
 from ..data import ViewSequenceDataset
 
 from .env import ActiveEnv
+from .exact import OBJECTIVES, TreePolicyConfig, fit_tree_policy
 from .reinforce import PolicyConfig, reconstruction_id, train_policy
-from .search import choose_oneway, evaluate_policies, first_views
+from .search import choose_oneway, evaluate_policies, first_views, tabulate_trees
 
 
 def reconstruction_model(profile, env_name: str) -> tuple[torch.nn.Module, str]:
@@ -53,13 +54,50 @@ def val_oneway(env: ActiveEnv, n_scenes: int, per_scene: int, n_views: int = 4, 
     return choose_oneway(env, np.repeat(np.arange(n), fv.shape[1]), fv.reshape(-1), n_views)
 
 
+def split_trees(env: ActiveEnv, n_scenes: int, per_scene: int, n_views: int = 4, seed: int = 0,
+                progress: bool = True) -> list:
+    """:func:`tabulate_trees` of the first ``n_scenes`` scenes of ``env``'s split from ``per_scene``
+    seeded first views each (cached)."""
+    n = min(int(n_scenes), env.dataset.n_scenes)
+    fv = first_views(n, per_scene, env.sphere.n_views, seed)
+    return tabulate_trees(env, np.repeat(np.arange(n), fv.shape[1]), fv.reshape(-1), n_views, progress=progress)
+
+
+def train_tree_policies(train_trees: list, val_trees: list, sphere, seeds, cfg: TreePolicyConfig | None = None,
+                        progress: bool = True) -> dict:
+    """The beyond-paper policy (:mod:`garnet_lib.policy.exact`): each objective of :data:`OBJECTIVES`
+    is fitted with the first seed and scored on ``val_trees`` (the mean final IoU of its arg-max
+    paths at its best check); the better one (the earlier on a tie) trains every seed. Returns
+    ``{"policies": {seed: (policy, history)}, "objective": chosen, "val_iou": {objective: score}}``."""
+    import dataclasses
+
+    cfg = cfg or TreePolicyConfig()
+    seeds = [int(s) for s in seeds]
+    fitted, scores = {}, {}
+    for obj in OBJECTIVES:
+        c = dataclasses.replace(cfg, objective=obj)
+        fitted[obj] = fit_tree_policy(train_trees, val_trees, sphere, c, seeds[0], progress)
+        h = fitted[obj][1]
+        scores[obj] = float(max(h["val_iou"]))
+    chosen = max(OBJECTIVES, key=lambda o: (scores[o], -OBJECTIVES.index(o)))
+    c = dataclasses.replace(cfg, objective=chosen)
+    out = {seeds[0]: fitted[chosen]}
+    for s in seeds[1:]:
+        out[s] = fit_tree_policy(train_trees, val_trees, sphere, c, s, progress)
+    return {"policies": out, "objective": chosen, "val_iou": scores}
+
+
 def evaluate_test(env: ActiveEnv, n_scenes: int, per_scene: int, policies: dict, oneway: int, n_views: int = 4,
-                  n_random: int = 20, n_oracle_samples: int = 100, seed: int = 0) -> dict:
+                  n_random: int = 20, n_oracle_samples: int = 100, seed: int = 0, tree_policies: dict | None = None) -> dict:
     """:func:`evaluate_policies` on the first ``n_scenes`` test scenes from ``per_scene`` seeded
-    first views each; ``policies``: ``{seed: (policy, history)}`` (named ``active_seed<k>``)."""
+    first views each; ``policies``: ``{seed: (policy, history)}`` (named ``active_seed<k>``),
+    ``tree_policies`` the same of :func:`train_tree_policies`' (named ``tree_seed<k>``)."""
     n = min(int(n_scenes), env.dataset.n_scenes)
     fv = first_views(n, per_scene, env.sphere.n_views, seed)
     pols = {f"active_seed{s}": p for s, (p, _) in policies.items()}
-    res = evaluate_policies(env, np.arange(n), fv, pols, oneway, n_views, n_random, n_oracle_samples, seed)
+    trees = {f"tree_seed{s}": p for s, (p, _) in (tree_policies or {}).items()}
+    res = evaluate_policies(env, np.arange(n), fv, pols, oneway, n_views, n_random, n_oracle_samples, seed,
+                            tree_policies=trees)
     res["active"] = sorted(pols)
+    res["tree"] = sorted(trees)
     return res

@@ -1,4 +1,4 @@
-"""REINFORCE: the policy's configuration, the running baseline, the loss, and the training run in the run store.
+"""REINFORCE: the policy's configuration, the leave-one-out baseline, the loss, and the training run in the run store.
 
 See :mod:`garnet_lib.policy` for the method as a whole."""
 from __future__ import annotations
@@ -23,70 +23,65 @@ from ..utils import autocast, seed_everything
 from .env import ActiveEnv, masked_distribution
 
 
-#: Bump when the environment, the reward, the loss or the training loop changes what is trained.
-POLICY_VERSION = 1
+#: Bump when the environment, the reward, the loss or the training loop changes what is trained
+#: (2: visited views masked; the leave-one-out baseline of a group of episodes).
+POLICY_VERSION = 2
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
     """What a policy training run does; every field enters its checkpoint's identity.
 
-    episodes: training episodes (sampled scene of the train split, uniform first view);
-    batch_episodes: episodes per update (>= 2: the policy's batch norm needs a batch);
-    lr: Adam's learning rate; entropy_weight: weight of the mean entropy bonus; grad_clip: max
-    gradient norm; baseline_momentum: of the running mean / std of the returns; n_views: views per
-    episode (the first one given); amp: autocast of the *policy* network (the reconstruction's is
-    :class:`ActiveEnv`'s). Default "off" (fp32): under bf16 autocast this CPU's conv3d backward on a
-    1^3 input (the policy's last memory layer at the smoke profile's 16^3 grid) returned garbage
-    weight gradients (different on every call, up to 1e30, then NaN logits); fp32 is exact, and the
-    policy costs little beside the GRU steps.
+    episodes: training episodes; batch_episodes: episodes per update, in groups of ``group``
+    episodes that share one (scene, first view), a train scene and a first view drawn uniformly per
+    group (``batch_episodes`` a multiple of ``group``; ``group >= 2``: each episode's baseline is the
+    mean return of the other ``group - 1``, which removes the scene's and the first view's
+    difficulty from the advantage, :func:`leave_one_out`); lr: Adam's learning rate;
+    entropy_weight: weight of the mean entropy bonus (the advantages are IoU gains, unscaled);
+    grad_clip: max gradient norm; n_views: views per episode (the first one given); amp: autocast of
+    the *policy* network (the reconstruction's is :class:`ActiveEnv`'s). Default "off" (fp32): under
+    bf16 autocast this CPU's conv3d backward on a 1^3 input (the policy's last memory layer at the
+    smoke profile's 16^3 grid) returned garbage weight gradients (different on every call, up to
+    1e30, then NaN logits); fp32 is exact, and the policy costs little beside the GRU steps.
     """
 
-    episodes: int = 960
-    batch_episodes: int = 8
+    episodes: int = 2560
+    batch_episodes: int = 16
+    group: int = 4
     lr: float = 5e-4
-    entropy_weight: float = 0.01
+    entropy_weight: float = 0.005
     grad_clip: float = 10.0
-    baseline_momentum: float = 0.9
     n_views: int = 4
     amp: str = "off"
 
     def __post_init__(self):
-        for name, lo in (("episodes", 1), ("batch_episodes", 2), ("n_views", 2)):
+        for name, lo in (("episodes", 1), ("batch_episodes", 2), ("group", 2), ("n_views", 2)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"PolicyConfig.{name} must be an integer >= {lo}, got {v!r}")
+        if self.batch_episodes % self.group:
+            raise ValueError(f"PolicyConfig.batch_episodes ({self.batch_episodes}) must be a multiple of group "
+                             f"({self.group})")
         for name in ("lr", "grad_clip"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
                 raise ValueError(f"PolicyConfig.{name} must be a positive number, got {v!r}")
         if not isinstance(self.entropy_weight, (int, float)) or not 0 <= self.entropy_weight < math.inf:
             raise ValueError(f"PolicyConfig.entropy_weight must be a number >= 0, got {self.entropy_weight!r}")
-        if not isinstance(self.baseline_momentum, (int, float)) or not 0 <= self.baseline_momentum < 1:
-            raise ValueError(f"PolicyConfig.baseline_momentum must be in [0, 1), got {self.baseline_momentum!r}")
         if self.amp not in ("auto", "off", "bf16"):
             raise ValueError(f"PolicyConfig.amp must be one of auto, off, bf16; got {self.amp!r}")
 
 
-class RunningBaseline:
-    """Running mean of the return of each step ``(n_steps,)`` and a running standard deviation of
-    all returns (exponential, ``momentum``), initialized from the first batch."""
-
-    def __init__(self, n_steps: int, momentum: float = 0.9):
-        self.mean = np.zeros(int(n_steps))
-        self.std = 1.0
-        self.momentum, self.started = float(momentum), False
-
-    def advantages(self, returns: torch.Tensor) -> torch.Tensor:
-        """``(B, n_steps)`` returns -> advantages ``(G - b_t) / s`` (then the statistics update)."""
-        g = returns.detach().double().cpu().numpy()
-        if not self.started:
-            self.mean, self.std, self.started = g.mean(0), float(g.std()) + 1e-8, True
-        adv = (g - self.mean) / max(self.std, 1e-3)
-        m = self.momentum
-        self.mean = m * self.mean + (1 - m) * g.mean(0)
-        self.std = m * self.std + (1 - m) * float(g.std())
-        return torch.as_tensor(adv, dtype=torch.float32)
+def leave_one_out(returns: torch.Tensor, group: int) -> torch.Tensor:
+    """Advantages ``(B, T)`` of ``returns (B, T)`` whose rows come in consecutive groups of ``group``
+    episodes of one (scene, first view): each return minus the mean of the other ``group - 1`` of
+    its group, step by step (unbiased: the baseline does not depend on the episode's own actions)."""
+    B, T = returns.shape
+    if group < 2 or B % group:
+        raise ValueError(f"leave_one_out needs group >= 2 dividing the batch, got group {group} for {B} episodes")
+    g = returns.detach().reshape(B // group, group, T)
+    others = (g.sum(1, keepdim=True) - g) / (group - 1)
+    return (g - others).reshape(B, T)
 
 
 def returns_of(rewards: torch.Tensor) -> torch.Tensor:
@@ -94,18 +89,19 @@ def returns_of(rewards: torch.Tensor) -> torch.Tensor:
     return rewards.flip(1).cumsum(1).flip(1)
 
 
-def reinforce_loss(logp: torch.Tensor, entropy: torch.Tensor, rewards: torch.Tensor, baseline: RunningBaseline,
+def reinforce_loss(logp: torch.Tensor, entropy: torch.Tensor, rewards: torch.Tensor, group: int,
                    entropy_weight: float) -> tuple[torch.Tensor, dict]:
     """``logp``, ``entropy``, ``rewards``: ``(B, T)`` (log-probability and entropy of each step's
-    action distribution, the reward after it) -> ``(loss, stats)``; the loss is
-    ``-mean(logp * A) - entropy_weight * mean(entropy)``, ``A`` from ``baseline``."""
+    action distribution, the reward after it; rows in groups of ``group``, :func:`leave_one_out`)
+    -> ``(loss, stats)``; the loss is ``-mean(logp * A) - entropy_weight * mean(entropy)``."""
     if not (logp.shape == entropy.shape == rewards.shape) or logp.dim() != 2:
         raise ValueError(f"logp, entropy and rewards must all be (B, T); got {tuple(logp.shape)}, "
                          f"{tuple(entropy.shape)}, {tuple(rewards.shape)}")
     G = returns_of(rewards.float())
-    adv = baseline.advantages(G).to(logp.device)
+    adv = leave_one_out(G, group).to(logp.device)
     loss = -(logp * adv).mean() - float(entropy_weight) * entropy.mean()
-    return loss, {"return": float(G[:, 0].mean()), "entropy": float(entropy.mean().detach())}
+    return loss, {"return": float(G[:, 0].mean()), "entropy": float(entropy.mean().detach()),
+                  "advantage": float(adv[:, 0].abs().mean())}
 
 
 def policy_run_config(profile, env: str, seed: int, recon_id: str, cfg: PolicyConfig, threshold: float) -> dict:
@@ -140,17 +136,7 @@ POLICY_CHECKPOINT_EVERY = 10
 _POLICY_KEYS = frozenset({"model", "config", "hash", "done", "history"})
 
 
-_HISTORY_KEYS = ("episodes", "return", "rewards", "entropy", "loss", "revisits", "seconds")
-
-
-def _baseline_state(baseline: RunningBaseline) -> dict:
-    return {"mean": torch.from_numpy(np.array(baseline.mean, dtype=np.float64)), "std": float(baseline.std),
-            "started": bool(baseline.started), "momentum": float(baseline.momentum)}
-
-
-def _restore_baseline(baseline: RunningBaseline, st: dict) -> None:
-    baseline.mean = st["mean"].numpy().astype(np.float64)
-    baseline.std, baseline.started, baseline.momentum = float(st["std"]), bool(st["started"]), float(st["momentum"])
+_HISTORY_KEYS = ("episodes", "return", "rewards", "entropy", "loss", "advantage", "seconds")
 
 
 def train_policy(env: ActiveEnv, profile, env_name: str, seed: int, recon_id: str, cfg: PolicyConfig | None = None,
@@ -159,15 +145,15 @@ def train_policy(env: ActiveEnv, profile, env_name: str, seed: int, recon_id: st
     """Train (or resume, or reuse) a :class:`PolicyNet` with REINFORCE on the episodes of ``env``
     (train split).
 
-    Episodes: scene uniform among ``env.dataset``'s, first view uniform over the sphere, actions
-    sampled among the valid moves; ``cfg.batch_episodes`` episodes per Adam update, ``ceil(episodes /
-    batch_episodes)`` updates in all: the run's target length. Seeded: the same arguments give the
-    same weights and history.
+    Episodes: in groups of ``cfg.group`` sharing a scene (uniform among ``env.dataset``'s) and a
+    first view (uniform over the sphere), actions sampled among the valid moves (never off the
+    sphere, never back to a visited view); ``cfg.batch_episodes`` episodes per Adam update,
+    ``ceil(episodes / batch_episodes)`` updates in all: the run's target length. Seeded: the same
+    arguments give the same weights and history.
 
     With ``save`` (default), the run lives in the run store (:func:`policy_checkpoint_path`): a
     checkpoint every ``checkpoint_every`` updates (default :data:`POLICY_CHECKPOINT_EVERY`) and at
-    the end holds the policy, the optimizer, the :class:`RunningBaseline`, the states of the
-    episode generator (numpy), the action sampler (torch) and the global RNGs, the history and the
+    the end holds the policy, the optimizer, the states of the episode generator (numpy), the action sampler (torch) and the global RNGs, the history and the
     updates done. A finished run is reused; an interrupted one resumes from its last checkpoint and
     gives the very bytes of an uninterrupted one; a stored run of another length, or of another
     identity, raises :class:`garnet_lib.checkpoints.CheckpointMismatchError`
@@ -177,7 +163,7 @@ def train_policy(env: ActiveEnv, profile, env_name: str, seed: int, recon_id: st
 
     Returns ``(policy in eval mode, history)``; history lists per update ``episodes`` (done so far),
     ``return`` (mean sum of rewards), ``rewards`` (mean per step), ``entropy``, ``loss``,
-    ``revisits`` (share of moves to a visited view), ``seconds``, plus ``meta``.
+    ``advantage`` (mean absolute advantage of the first move), ``seconds``, plus ``meta``.
     """
     cfg = cfg or PolicyConfig()
     if not isinstance(cfg, PolicyConfig):
@@ -209,12 +195,10 @@ def train_policy(env: ActiveEnv, profile, env_name: str, seed: int, recon_id: st
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     rng = np.random.default_rng([int(seed), 505])
     gen = torch.Generator().manual_seed(int(seed))
-    baseline = RunningBaseline(cfg.n_views - 1, cfg.baseline_momentum)
     hist = {k: [] for k in _HISTORY_KEYS}
     if action == "resume":
         policy.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
-        _restore_baseline(baseline, state["baseline"])
         rng.bit_generator.state = state["generator"]
         gen.set_state(state["sampler"])
         set_rng_state(state["rng"])
@@ -226,20 +210,19 @@ def train_policy(env: ActiveEnv, profile, env_name: str, seed: int, recon_id: st
         history = dict(hist, meta=meta) if done else {k: hist[k] for k in _HISTORY_KEYS}
         save_state(path, {"model": policy.state_dict(), "optimizer": opt.state_dict(), "config": run, "hash": h,
                           "iteration": int(updates), "target": int(n_updates), "checkpoint_every": every,
-                          "done": bool(done), "history": history, "baseline": _baseline_state(baseline),
-                          "generator": rng.bit_generator.state, "sampler": gen.get_state(), "rng": rng_state()})
+                          "done": bool(done), "history": history, "generator": rng.bit_generator.state, "sampler": gen.get_state(), "rng": rng_state()})
 
     bar = progress_bar(total=n_updates, initial=start, desc=f"REINFORCE {env_name} seed {seed}", disable=not progress)
     episodes_done = start * cfg.batch_episodes
     try:
         for u in range(start, n_updates):
             t0 = time.perf_counter()
-            B = cfg.batch_episodes
-            scenes = rng.integers(env.dataset.n_scenes, size=B)
-            first = rng.integers(env.sphere.n_views, size=B)
+            B, K = cfg.batch_episodes, cfg.group
+            scenes = np.repeat(rng.integers(env.dataset.n_scenes, size=B // K), K)
+            first = np.repeat(rng.integers(env.sphere.n_views, size=B // K), K)
             ep = env.reset(scenes, first)
             policy.train()
-            logps, ents, rews, revisits = [], [], [], 0
+            logps, ents, rews = [], [], []
             for _t in range(cfg.n_views - 1):
                 with autocast(env.device, cfg.amp):
                     logits = policy(ep.rgb, env.memory(ep))
@@ -247,12 +230,9 @@ def train_policy(env: ActiveEnv, profile, env_name: str, seed: int, recon_id: st
                 a = torch.multinomial(logp.detach().exp().cpu(), 1, generator=gen)[:, 0]
                 logps.append(logp.gather(1, a[:, None].to(logp.device))[:, 0])
                 ents.append(ent)
-                before = [len(set(v)) for v in ep.views]
                 rews.append(torch.as_tensor(env.step(ep, a.numpy())))
-                revisits += sum(len(set(v)) == n for v, n in zip(ep.views, before))
             rewards = torch.stack(rews, 1)
-            loss, stats = reinforce_loss(torch.stack(logps, 1), torch.stack(ents, 1), rewards, baseline,
-                                         cfg.entropy_weight)
+            loss, stats = reinforce_loss(torch.stack(logps, 1), torch.stack(ents, 1), rewards, K, cfg.entropy_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
@@ -263,7 +243,7 @@ def train_policy(env: ActiveEnv, profile, env_name: str, seed: int, recon_id: st
             hist["rewards"].append(rewards.mean(0).tolist())
             hist["entropy"].append(stats["entropy"])
             hist["loss"].append(float(loss.detach()))
-            hist["revisits"].append(revisits / (B * (cfg.n_views - 1)))
+            hist["advantage"].append(stats["advantage"])
             hist["seconds"].append(time.perf_counter() - t0)
             bar.update(1)
             bar.set_postfix(ret=f"{np.mean(hist['return'][-10:]):.3f}")

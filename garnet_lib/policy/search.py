@@ -20,7 +20,9 @@ from .env import ActiveEnv, N_ACTIONS, masked_distribution, rollout
 
 
 #: The baselines of Table 3 (the active policies are named ``active`` / ``active_seed<k>``).
-BASELINES = ("random", "oneway", "greedy", "oracle", "oracle-100")
+BASELINES = ("random", "oneway", "open-loop", "greedy", "oracle", "oracle-100")
+#: The pooled memory's side for the features of a search tree's nodes (:func:`memory_features`).
+POOL = 4
 
 
 def policy_chooser(policy: PolicyNet, amp: str = "off"):
@@ -34,19 +36,69 @@ def policy_chooser(policy: PolicyNet, amp: str = "off"):
     return choose
 
 
+#: The oneway directions (the paper's "horizontal or vertical"): indices of ACTIONS of the moves
+#: along one axis, azimuth or elevation.
+ONEWAY_DIRECTIONS = tuple(k for k, (de, da) in enumerate(ACTIONS) if (de == 0) != (da == 0))
+
+
+def _fallbacks(action: int) -> list[int]:
+    """The moves a fixed plan takes where ``action`` is masked, in order: its reverse in elevation
+    (bouncing off the top or bottom ring), then +20 and -20 degrees of azimuth, then every move."""
+    de, da = ACTIONS[int(action)]
+    order = [ACTIONS.index((-de, da)), ACTIONS.index((0, 1)), ACTIONS.index((0, -1))]
+    return list(dict.fromkeys(order + list(range(N_ACTIONS))))
+
+
+def planned_actions(sphere: ViewSphere, first_view: int, plan, n_moves: int | None = None) -> list[int]:
+    """The moves an open-loop ``plan`` (an action per step) makes from ``first_view``: each step its
+    planned move where it is valid (on the sphere, to a view not yet visited), else the first valid
+    move of :func:`_fallbacks`; a plan shorter than ``n_moves`` repeats its last move. Then every
+    plan is a valid trajectory from every first view."""
+    plan = [int(a) for a in plan]
+    n_moves = len(plan) if n_moves is None else int(n_moves)
+    if not plan or any(not 0 <= a < N_ACTIONS for a in plan):
+        raise ValueError(f"plan must be a non-empty list of actions in 0..{N_ACTIONS - 1}, got {plan!r}")
+    v, seen, out = int(first_view), [int(first_view)], []
+    for t in range(n_moves):
+        want = plan[min(t, len(plan) - 1)]
+        for a in [want] + _fallbacks(want):
+            w = sphere.move(v, a) if sphere.action_mask(v)[a] else None
+            if w is not None and w not in seen:
+                break
+        else:
+            raise ValueError(f"no valid move from view {v} after {seen}")
+        out.append(a)
+        v = w
+        seen.append(w)
+    return out
+
+
 def oneway_actions(sphere: ViewSphere, first_view: int, action: int, n_moves: int) -> list[int]:
-    """The *oneway* policy: ``action`` at every step; where it would leave the sphere its elevation
-    part is reversed (it bounces off the top or bottom ring) and keeps the reversed direction."""
+    """The *oneway* policy: ``action`` at every step (:func:`planned_actions` of a one-move plan):
+    where it would leave the sphere or reach a visited view, its reverse in elevation (it bounces off
+    the top or bottom ring), else a step of azimuth. A vertical direction on the three rings thus
+    zigzags up and down while it steps in azimuth."""
     if not 0 <= int(action) < N_ACTIONS:
         raise ValueError(f"action must be in 0..{N_ACTIONS - 1}, got {action!r}")
-    a, v, out = int(action), int(first_view), []
-    for _ in range(int(n_moves)):
-        if not sphere.action_mask(v)[a]:
-            de, da = ACTIONS[a]
-            a = ACTIONS.index((-de, da))
-        out.append(a)
-        v = sphere.move(v, a)
-    return out
+    return planned_actions(sphere, first_view, [int(action)], n_moves)
+
+
+def best_open_loop(trees: list, sphere: ViewSphere) -> dict:
+    """The best fixed (open-loop) plan of moves on ``trees`` (:func:`search_tree`): every plan of
+    ``n_views - 1`` actions, played by :func:`planned_actions` from each tree's first view, scored by
+    the mean final IoU over the trees. Returns ``{"plan": actions, "name", "final_iou": mean, "paths":
+    the path index in each tree}`` (the first in action order among ties)."""
+    if not trees:
+        raise ValueError("best_open_loop needs at least one search tree")
+    n_moves = trees[0].actions.shape[1]
+    best = None
+    for plan in np.ndindex(*(N_ACTIONS,) * n_moves):
+        paths = [t.lookup(planned_actions(sphere, t.first_view, plan, n_moves)) for t in trees]
+        score = float(np.mean([t.ious[i, -1] for t, i in zip(trees, paths)]))
+        if best is None or score > best["final_iou"]:
+            best = {"plan": [int(a) for a in plan], "final_iou": score, "paths": paths}
+    best["name"] = " ".join(ACTION_NAMES[a] for a in best["plan"])
+    return best
 
 
 def fixed_chooser(actions: np.ndarray):
@@ -57,14 +109,14 @@ def fixed_chooser(actions: np.ndarray):
 
 @memoize("oneway")
 def choose_oneway(env: ActiveEnv, scenes, first_views, n_views: int = 4) -> dict:
-    """Score the 8 oneway directions on ``(scenes, first_views)`` (the val split's): returns
-    ``{"final_iou": (8,) mean IoU after the last view, "best": index of ACTIONS, "name": ...}``."""
-    finals = []
-    for a in progress_bar(range(N_ACTIONS), desc="oneway directions (val)"):
+    """Score the oneway directions (:data:`ONEWAY_DIRECTIONS`, horizontal or vertical) on ``(scenes,
+    first_views)`` (the val split's): returns ``{"final_iou": (8,) mean IoU after the last view (NaN
+    for a diagonal, not a oneway direction), "best": index of ACTIONS, "name": ...}``."""
+    finals = np.full(N_ACTIONS, np.nan)
+    for a in progress_bar(ONEWAY_DIRECTIONS, desc="oneway directions (val)"):
         acts = np.array([oneway_actions(env.sphere, v, a, n_views - 1) for v in first_views])
-        finals.append(rollout(env, scenes, first_views, fixed_chooser(acts), n_views)["ious"][:, -1].mean())
-    finals = np.array(finals)
-    best = int(np.argmax(finals))
+        finals[a] = rollout(env, scenes, first_views, fixed_chooser(acts), n_views)["ious"][:, -1].mean()
+    best = int(np.nanargmax(finals))
     return {"final_iou": finals, "best": best, "name": ACTION_NAMES[best]}
 
 
@@ -74,7 +126,10 @@ class SearchTree:
 
     ``views (P, n_views)``, ``actions (P, n_views - 1)`` (in action order, depth first),
     ``ious (P, n_views)`` float64 (the IoU after each view along each path); ``gru_steps`` and
-    ``decodes``: the work the search did.
+    ``decodes``: the work the search did. ``levels``: the nodes of each depth ``d`` (0: the root),
+    ``{"parent": (n_d,) index into level d - 1, "action": (n_d,), "iou": (n_d,), "views": (n_d, d + 1)}``;
+    ``features``: per decision level (0 .. n_views - 2), what ``features`` gave for its nodes'
+    memories (``None`` when none was asked), e.g. :func:`garnet_lib.policy.exact.memory_features`.
     """
 
     scene: int
@@ -84,6 +139,8 @@ class SearchTree:
     ious: np.ndarray
     gru_steps: int
     decodes: int
+    levels: list = field(default_factory=list, repr=False)
+    features: list | None = field(default=None, repr=False)
     _index: dict = field(default_factory=dict, repr=False)
 
     def lookup(self, actions) -> int:
@@ -116,40 +173,44 @@ class SearchTree:
         return int(idx[0])
 
 
-def search_tree(env: ActiveEnv, scene: int, first_view: int, n_views: int = 4, chunk: int = 64) -> SearchTree:
-    """Exhaustive search over the valid trajectories from ``first_view``, sharing GRU states of
-    common prefixes: one GRU step and one decode per tree node that sees a new view (a revisit
-    copies its parent); nodes of a level go through the GRU and decoder ``chunk`` at a time, and
-    the states of the last level are not kept."""
+def search_tree(env: ActiveEnv, scene: int, first_view: int, n_views: int = 4, chunk: int = 64,
+                features=None) -> SearchTree:
+    """Exhaustive search over the valid trajectories from ``first_view`` (no view visited twice),
+    sharing GRU states of common prefixes: one GRU step and one decode per tree node; nodes of a
+    level go through the GRU and decoder ``chunk`` at a time, and the states of the last level are
+    not kept. ``features(memory (n, C, S, S, S) float32) -> (n, F)``: recorded for the nodes where a
+    move is decided (:attr:`SearchTree.features`)."""
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
     env._check_episode(scene, first_view)
     ep = env.reset([scene], [first_view])
-    # per level: lists of nodes (parent, action, view, path views, iou, state)
     paths_v, paths_a, paths_i = [[int(first_view)]], [[]], [[ep.ious[0][0]]]
     states = [ep.state[0]]
+    levels = [{"parent": np.zeros(1, np.int64) - 1, "action": np.zeros(1, np.int64) - 1,
+               "iou": np.array([ep.ious[0][0]]), "views": np.array(paths_v, np.int64)}]
+    feats = [] if features is not None else None
     steps, decodes = 1, 1
     cache: dict = {}
     for depth in range(1, n_views):
         last = depth == n_views - 1
-        nv, na, ni, parents, fresh = [], [], [], [], []
+        if feats is not None:
+            with torch.no_grad():
+                feats.append(np.asarray(features(env.model.memory.read(torch.stack(states)).float())))
+        nv, na, ni, parents = [], [], [], []
         for p, pv in enumerate(paths_v):
             v = pv[-1]
-            for a in np.flatnonzero(env.masks[v]):
-                w = int(env.moves[v, a])
-                nv.append(pv + [w])
+            for a in np.flatnonzero(env.valid_moves(v, pv)):
+                nv.append(pv + [int(env.moves[v, a])])
                 na.append(paths_a[p] + [int(a)])
                 parents.append(p)
                 ni.append(list(paths_i[p]))
-                fresh.append(w not in pv)
-        need = sorted({pv[-1] for pv, f in zip(nv, fresh) if f} - set(cache))
+        need = sorted({pv[-1] for pv in nv} - set(cache))
         if need:
             x, _ = env.view_inputs(scene, need, first_view)
             cache.update({w: x[k] for k, w in enumerate(need)})
         new_states = [None] * len(nv)
-        rows = [k for k, f in enumerate(fresh) if f]
-        for s in range(0, len(rows), chunk):
-            part = rows[s:s + chunk]
+        for s in range(0, len(nv), chunk):
+            part = range(s, min(s + chunk, len(nv)))
             x = torch.stack([cache[nv[k][-1]] for k in part])
             st = torch.stack([states[parents[k]] for k in part])
             new, logits = env.advance(x, st)
@@ -160,13 +221,33 @@ def search_tree(env: ActiveEnv, scene: int, first_view: int, n_views: int = 4, c
                     new_states[k] = new[j]
             steps += len(part)
             decodes += len(part)
-        for k, f in enumerate(fresh):
-            if not f:
-                ni[k].append(ni[k][-1])
-                new_states[k] = states[parents[k]]
+        levels.append({"parent": np.array(parents, np.int64), "action": np.array([a[-1] for a in na], np.int64),
+                       "iou": np.array([i[-1] for i in ni]), "views": np.array(nv, np.int64)})
         paths_v, paths_a, paths_i, states = nv, na, ni, ([] if last else new_states)
     return SearchTree(int(scene), int(first_view), np.array(paths_v, np.int64), np.array(paths_a, np.int64),
-                      np.array(paths_i, np.float64), steps, decodes)
+                      np.array(paths_i, np.float64), steps, decodes, levels, feats)
+
+
+def memory_features(memory: torch.Tensor) -> np.ndarray:
+    """``memory (n, C, S, S, S)`` float32 -> ``(n, C * POOL^3)`` float32: the mean over each of the
+    ``POOL^3`` blocks of the grid (``adaptive_avg_pool3d``), channel-major: what the tree policy of
+    :mod:`garnet_lib.policy.exact` reads at a node."""
+    if memory.dim() != 5:
+        raise ValueError(f"memory must be (n, C, S, S, S), got {tuple(memory.shape)}")
+    return torch.nn.functional.adaptive_avg_pool3d(memory.float(), POOL).flatten(1).numpy().astype(np.float32)
+
+
+@memoize("trees", skip=("progress",))
+def tabulate_trees(env: ActiveEnv, scenes, first_views, n_views: int = 4, progress: bool = True) -> list:
+    """The search trees (:func:`search_tree`, with :func:`memory_features` at every decision node)
+    of the episodes ``(scenes[i], first_views[i])`` of ``env``'s split; cached: they depend on the
+    reconstruction and the data, never on a policy, so every seed and every policy shares them."""
+    scenes, first_views = np.asarray(scenes, np.int64).reshape(-1), np.asarray(first_views, np.int64).reshape(-1)
+    if scenes.shape != first_views.shape:
+        raise ValueError(f"scenes and first_views must have one entry per episode, got {scenes.shape} and "
+                         f"{first_views.shape}")
+    return [search_tree(env, int(s), int(v), n_views, features=memory_features)
+            for s, v in progress_bar(list(zip(scenes, first_views)), desc="search trees", disable=not progress)]
 
 
 def first_views(n_scenes: int, per_scene: int, n_views: int, seed: int = 0) -> np.ndarray:
@@ -180,15 +261,20 @@ def first_views(n_scenes: int, per_scene: int, n_views: int, seed: int = 0) -> n
 @memoize("policies", skip=("progress",))
 def evaluate_policies(env: ActiveEnv, scenes, views_per_scene: np.ndarray, policies: dict, oneway: int,
                       n_views: int = 4, n_random: int = 20, n_oracle_samples: int = 100, seed: int = 0,
-                      chunk: int = 64, progress: bool = True) -> dict:
+                      progress: bool = True, tree_policies: dict | None = None) -> dict:
     """Score every policy on the same episodes: scene ``scenes[i]`` from each first view of
     ``views_per_scene[i]``.
 
     ``policies``: ``{name: PolicyNet}`` (arg-max rollouts); ``oneway``: the action index chosen on
-    val. Returns ``{"scene": (N,), "first_view": (N,), "categories": (N, 2), "iou": {name: (N,
-    n_views)}, "views": {name: (N, n_views)}, "gru_steps": (N,), "seconds": float}`` where ``N`` is
-    the number of episodes; ``random`` is the mean over ``n_random`` walks per episode (its
-    ``views`` the first walk), ``oracle-100`` the best of ``n_oracle_samples`` walks.
+    val; ``tree_policies``: ``{name: policy}`` played down each episode's tree by its
+    ``choose_path(tree, sphere)`` (:class:`garnet_lib.policy.TreePolicyNet`: its inputs are stored in
+    the tree). The trees are :func:`tabulate_trees`' (cached apart: a later call for the same
+    episodes reads them back). Returns ``{"scene": (N,), "first_view": (N,), "categories": (N, 2), "iou":
+    {name: (N, n_views)}, "views": {name: (N, n_views)}, "gru_steps": (N,), "open_loop": the best
+    fixed plan (:func:`best_open_loop`, without its paths), "seconds": float}`` where ``N`` is the
+    number of episodes; ``random`` is the mean over ``n_random`` walks per episode (its ``views``
+    the first walk), ``oracle-100`` the best of ``n_oracle_samples`` walks, ``open-loop`` the one
+    plan of moves best on these very episodes (a diagnostic: what a fixed sweep can reach at best).
     """
     scenes = np.asarray(scenes, dtype=np.int64)
     views_per_scene = np.asarray(views_per_scene, dtype=np.int64)
@@ -200,8 +286,8 @@ def evaluate_policies(env: ActiveEnv, scenes, views_per_scene: np.ndarray, polic
     res = {"scene": ep_scene, "first_view": ep_first, "categories": env.dataset.a["categories"][ep_scene],
            "iou": {k: [] for k in BASELINES}, "views": {k: [] for k in BASELINES}, "gru_steps": []}
     rng = np.random.default_rng([int(seed), 606])
-    for s, v in progress_bar(list(zip(ep_scene, ep_first)), desc="exhaustive search"):
-        tree = search_tree(env, int(s), int(v), n_views, chunk)
+    trees = tabulate_trees(env, ep_scene, ep_first, n_views, progress=progress)
+    for s, v, tree in zip(ep_scene, ep_first, trees):
         res["gru_steps"].append(tree.gru_steps)
         walks = [tree.lookup_views(env.sphere.random_walk(rng, n_views, start=int(v)))
                  for _ in range(max(n_random, n_oracle_samples))]
@@ -214,6 +300,14 @@ def evaluate_policies(env: ActiveEnv, scenes, views_per_scene: np.ndarray, polic
         for k, i in picks.items():
             res["iou"][k].append(tree.ious[i])
             res["views"][k].append(tree.views[i])
+    plan = best_open_loop(trees, env.sphere)
+    res["iou"]["open-loop"] = np.array([t.ious[i] for t, i in zip(trees, plan["paths"])])
+    res["views"]["open-loop"] = np.array([t.views[i] for t, i in zip(trees, plan["paths"])])
+    res["open_loop"] = {k: v for k, v in plan.items() if k != "paths"}
+    for name, pol in (tree_policies or {}).items():
+        paths = [pol.choose_path(t, env.sphere) for t in trees]
+        res["iou"][name] = np.array([t.ious[i] for t, i in zip(trees, paths)])
+        res["views"][name] = np.array([t.views[i] for t, i in zip(trees, paths)])
     for name, pol in policies.items():
         out = [rollout(env, ep_scene[i:i + 16], ep_first[i:i + 16], policy_chooser(pol), n_views)
                for i in range(0, len(ep_scene), 16)]

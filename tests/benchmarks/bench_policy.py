@@ -9,8 +9,11 @@ and the first test scene.
   batched) against :func:`garnet_lib.testing.brute_force_final_iou` (every trajectory run from
   scratch by ``GRNN.forward``, 4 views each), measured side by side on the same scene and first
   views, one middle-ring and one bottom-ring first view; with their final IoUs compared.
-- Training: :func:`garnet_lib.policy.train_policy` for ``--episodes`` episodes (not saved):
-  episodes per second, and seconds per update.
+- REINFORCE training: :func:`garnet_lib.policy.train_policy` for ``--episodes`` episodes (not
+  saved), the notebook's groups of 4 episodes per (scene, first view), whose start is one shared GRU
+  step, against groups of 2 (as many starts as episodes / 2), side by side: episodes per second.
+- The tree policy (:mod:`garnet_lib.policy.exact`): tabulating the search trees (nodes per second)
+  and its training by each objective on them (tree nodes per second of the exact objective).
 """
 from __future__ import annotations
 
@@ -48,12 +51,30 @@ def main(argv=None) -> None:
               f"({tree.gru_steps} GRU steps + decodes) | brute force {t_brute:.2f} s "
               f"({sum(len(set(v)) for v in tree.views)} GRU steps + decodes) | speed-up {t_brute / t_tree:.2f}x | "
               f"max |IoU difference| {np.abs(tree.ious[:, -1] - brute).max():.2e}")
-    cfg = P.PolicyConfig(episodes=args.episodes, batch_episodes=8)
+    rates = {}
+    for group in (4, 2, 4, 2):  # alternated, so that a drift of the host's speed affects both alike
+        cfg = P.PolicyConfig(episodes=args.episodes, batch_episodes=16, group=group)
+        t0 = time.perf_counter()
+        _, hist = P.train_policy(envs["train"], prof, args.env, 0, rid, cfg, save=False, progress=False)
+        rates.setdefault(group, []).append(args.episodes / (time.perf_counter() - t0))
+    for group, r in rates.items():
+        print(f"REINFORCE, batches of 16 in groups of {group}: {np.median(r):.2f} episodes/s (runs: "
+              + ", ".join(f"{x:.2f}" for x in r) + ")")
+    print(f"groups of 4 over groups of 2: {np.median(rates[4]) / np.median(rates[2]):.2f}x the episodes per second")
     t0 = time.perf_counter()
-    _, hist = P.train_policy(envs["train"], prof, args.env, 0, rid, cfg, save=False, progress=False)
+    trees = P.tabulate_trees.uncached(envs["train"], [0, 1, 2, 3], [3, test.sphere.n_azim + 3, 40, 5], progress=False)
     dt = time.perf_counter() - t0
-    print(f"REINFORCE: {args.episodes} episodes in {dt:.2f} s = {args.episodes / dt:.1f} episodes/s "
-          f"({np.median(hist['seconds']):.2f} s per update of {cfg.batch_episodes} episodes)")
+    nodes = sum(t.gru_steps for t in trees)
+    print(f"tree tabulation: {len(trees)} trees, {nodes} nodes in {dt:.2f} s = {nodes / dt:.0f} nodes/s "
+          f"({dt / len(trees):.2f} s per tree, {args.episodes * dt / len(trees) / 60:.1f} min for {args.episodes} trees)")
+    decisions = sum(len(t.levels[d]["iou"]) for t in trees for d in range(len(t.levels) - 1))
+    for obj in P.OBJECTIVES:
+        cfg = P.TreePolicyConfig(objective=obj, steps=40, batch_trees=4, eval_every=40)
+        t0 = time.perf_counter()
+        P.fit_tree_policy(trees, trees, test.sphere, cfg, progress=False)
+        dt = time.perf_counter() - t0
+        print(f"tree policy, {obj}: 40 updates of 4 trees in {dt:.2f} s = {40 * 4 / dt:.0f} trees/s, "
+              f"{40 * 4 * decisions / len(trees) / dt:.0f} decision nodes/s")
 
 
 if __name__ == "__main__":
