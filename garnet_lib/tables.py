@@ -342,8 +342,8 @@ def study_table(rows: list[dict]) -> str:
             for r in rows]
     heads = ["model", "variant", "iterations", "CPU", "training s", "val threshold", "test IoU view 1",
              "test IoU last view", "view 1 at 0.4", "last view at 0.4", "note"]
-    return markdown_table(rows, STUDY_COLUMNS, heads, digits={"train_seconds": 0, "threshold": 1, **{
-        c: 3 for c in STUDY_COLUMNS[6:-1]}})
+    return markdown_table(rows, STUDY_COLUMNS, heads, digits={"iterations": 0, "train_seconds": 0, "threshold": 1,
+                                                              **{c: 3 for c in STUDY_COLUMNS[6:-1]}})
 
 
 def study_deltas(rows: list[dict], column: str = "test_at_chosen") -> list[str]:
