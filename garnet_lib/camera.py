@@ -142,6 +142,14 @@ class ViewSphere:
         e, _ = self.view_coords(view)
         return np.array([0 <= e + de < self.n_elev for de, _ in ACTIONS], dtype=bool)
 
+    def unvisited_moves(self, view: int, visited=()) -> np.ndarray:
+        """``(8,)`` bool: the moves of :data:`ACTIONS` from ``view`` that stay on the sphere
+        (:meth:`action_mask`) and reach a view not in ``visited``: the rule of a walk of distinct
+        views, which the random walks and every policy of notebook 05 follow."""
+        seen = {int(v) for v in visited}
+        mask = self.action_mask(view)
+        return np.array([bool(ok) and self.move(view, k) not in seen for k, ok in enumerate(mask)], dtype=bool)
+
     def distinct_neighbors(self, view: int) -> list[int]:
         """The distinct views other than ``view`` that one move reaches, in first-action order."""
         return list(dict.fromkeys(v for v in self.neighbors(view) if v != int(view)))

@@ -52,11 +52,13 @@ def val_dataset(profile, env: str, seed: int = 0, walks_per_scene: int = VAL_WAL
 PLATEAU_RULE = {"chunk": 250, "tolerance": 0.01, "patience": 2}
 
 
-def held_out_score(model, val_set, batch_size: int = 4) -> dict:
+def held_out_score(model, val_set, batch_size: int = 4, grid: Grid | None = None) -> dict:
     """What :func:`train_until_plateau` measures: ``{"iou": mean IoU after the last view, "threshold":
     the threshold of :data:`garnet_lib.evaluation.THRESHOLD_GRID` that gives it, "iou_view1": mean
-    IoU after view 1 at that threshold}`` on ``val_set`` (the learning curves of notebook 03)."""
-    sweep = threshold_sweep(model, val_set, batch_size=batch_size)
+    IoU after view 1 at that threshold}`` on ``val_set`` (the learning curves of notebook 03); with
+    ``grid``, in the first view's frame for every model, as Table 1 scores them (a world-grid
+    model's probabilities resampled there)."""
+    sweep = threshold_sweep(model, val_set, batch_size=batch_size, grid=grid)
     th = best_threshold(sweep)
     k = list(sweep["thresholds"]).index(th)
     return {"iou": float(sweep["iou"][k, :, -1].mean()), "threshold": th,
@@ -186,6 +188,13 @@ def plateau_record(name: str, profile, env: str, seed: int = 0, overrides: dict 
     return record
 
 
+def kept_threshold(record: dict) -> float:
+    """The val-chosen threshold of a held-out record's kept check (:func:`plateau_record`: its best,
+    or its last for a fixed count): the threshold its model is scored at on test."""
+    at = record["best_at"] if record.get("best_at") is not None else max(record["val_iou"])
+    return float(record["val_threshold"][at])
+
+
 def plateau_model(name: str, profile, env: str, seed: int = 0, overrides: dict | None = None,
                   progress: bool = False, init_from=None, run_dir=None):
     """The model :func:`train_until_plateau` kept for this run (its best checkpoint, or its last for a
@@ -285,7 +294,7 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
                 f"{e}") from e
         first = False
         if target not in scores:
-            measured = held_out_score(model, val_set, prof.train.batch_size)
+            measured = held_out_score(model, val_set, prof.train.batch_size, Grid.from_config(prof.data))
             series["val_iou"][target], series["val_threshold"][target] = measured["iou"], measured["threshold"]
             series["val_iou_view1"][target] = measured["iou_view1"]
             series["seconds"][target] = float(sum(history["seconds"]))
@@ -415,9 +424,13 @@ def run_reconstruction(profile, env: str, models, seed: int = 0, iterations: dic
                                          init_from=init_from)
         out["seconds"][name] = 0.0 if history.get("meta", {}).get("reused") else time.perf_counter() - t0
         model.eval()
-        if val_set is None:
-            val_set = val_dataset(profile, env, seed=seed)
-        chosen = best_threshold(threshold_sweep(model, val_set, batch_size=profile.train.batch_size, grid=grid))
+        record = history.get("meta", {}).get("plateau")
+        if record:  # the kept check's sweep on val_set: the same model, the same frame
+            chosen = kept_threshold(record)
+        else:
+            if val_set is None:
+                val_set = val_dataset(profile, env, seed=seed)
+            chosen = best_threshold(threshold_sweep(model, val_set, batch_size=profile.train.batch_size, grid=grid))
         out["thresholds"][name] = chosen
         score = dict(batch_size=profile.train.batch_size, progress=progress, device=next(model.parameters()).device)
         out["results"][name], world = evaluate_reference(model, test, chosen, grid=grid, also_world=True, **score)

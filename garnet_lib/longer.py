@@ -29,7 +29,7 @@ from .camera import Grid
 from .checkpoints import checkpoint_dir, checkpoints_root, resolve_profile, run_config
 from .claims import Claim, decide, per_view, rule, series_of
 from .evaluation import evaluate_reference
-from .experiments import (TUNING_GRID, baseline_budget, plateau_model, plateau_next, plateau_record,
+from .experiments import (TUNING_GRID, baseline_budget, kept_threshold, plateau_model, plateau_next, plateau_record,
                           train_until_plateau, tune)
 from .metrics import bootstrap_ci
 from .tables import METHOD_LABELS, markdown_table, write_table
@@ -120,15 +120,9 @@ def notebook03_models(profile, env: str, seed: int = 0, over: dict | None = None
     return {m: plateau_model(m, profile, env, seed, over[m] or None) for m in MODELS}
 
 
-def kept_threshold(record: dict) -> float:
-    """The val-chosen threshold of a run's kept check (its best, or its last for a fixed count)."""
-    at = record["best_at"] if record.get("best_at") is not None else max(record["val_iou"])
-    return float(record["val_threshold"][at])
-
-
 def evaluate(runs: dict, test, grid: Grid, batch_size: int, progress: bool = True) -> dict:
     """``{budget: {model: evaluate-result}}`` on ``test``, each model at its own val threshold
-    (:func:`kept_threshold`); ``runs``: ``{budget: {model: (model, history) or None}}``."""
+    (:func:`garnet_lib.experiments.kept_threshold`); ``runs``: ``{budget: {model: (model, history) or None}}``."""
     out = {}
     for b, models in runs.items():
         out[b] = {}

@@ -78,6 +78,16 @@ def test_action_mask_is_the_move_that_move_would_clamp():
         assert mask.sum() == (8 if e == 1 else 5)
 
 
+def test_unvisited_moves_are_the_mask_without_the_views_seen():
+    sphere = ViewSphere()
+    for v in range(sphere.n_views):
+        seen = [v] + sphere.distinct_neighbors(v)[::2]
+        got = sphere.unvisited_moves(v, seen)
+        for k in range(len(ACTIONS)):
+            assert got[k] == (sphere.action_mask(v)[k] and sphere.move(v, k) not in seen)
+        assert (sphere.unvisited_moves(v) == sphere.action_mask(v)).all()
+
+
 def test_a_masked_move_is_refused_not_clamped(env):
     ep = env.reset([0], [3])  # bottom ring: "down" (action 1) leaves the sphere
     with pytest.raises(ValueError, match="leaves the sphere"):

@@ -155,9 +155,9 @@ class ActiveEnv:
 
     def valid_moves(self, view: int, visited) -> np.ndarray:
         """``(8,)`` bool: the moves from ``view`` that stay on the sphere and reach a view not in
-        ``visited`` (the rule every policy and baseline plays by, as random walks do)."""
-        seen = set(int(v) for v in visited)
-        return self.masks[int(view)] & np.array([int(w) not in seen for w in self.moves[int(view)]])
+        ``visited`` (:meth:`ViewSphere.unvisited_moves`: the rule every policy and baseline plays by,
+        as random walks do)."""
+        return self.sphere.unvisited_moves(view, visited)
 
     def action_masks(self, ep: Episodes) -> torch.Tensor:
         """``(B, 8)`` bool: the valid moves from each episode's current view (:meth:`valid_moves`)."""

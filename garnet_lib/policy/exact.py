@@ -54,11 +54,7 @@ def pose_inputs(sphere: ViewSphere, paths: np.ndarray, n_moves: int) -> tuple[np
     pose = np.stack([np.sin(rel), np.cos(rel), np.sin(cur[:, 0]), np.cos(cur[:, 0]), np.sin(first[:, 0])], 1)
     step = np.zeros((n, n_moves), np.float32)
     step[:, min(d1 - 1, n_moves - 1)] = 1
-    valid = np.zeros((n, N_ACTIONS), bool)
-    for i, p in enumerate(paths):
-        seen = set(int(v) for v in p)
-        v = int(p[-1])
-        valid[i] = [bool(sphere.action_mask(v)[a]) and sphere.move(v, a) not in seen for a in range(N_ACTIONS)]
+    valid = np.stack([sphere.unvisited_moves(p[-1], p) for p in paths]).reshape(n, N_ACTIONS)
     return np.concatenate([pose, step, valid], 1).astype(np.float32), valid
 
 
@@ -128,9 +124,10 @@ def best_moves(tree) -> list[np.ndarray]:
     return out
 
 
-def tree_choice(policy: TreePolicyNet, tree, sphere: ViewSphere) -> int:
-    """The path of ``tree`` that ``policy`` plays by arg-max from its root (its index in ``tree.views``)."""
-    inputs = _level_inputs(tree, sphere)
+def tree_choice(policy: TreePolicyNet, tree, sphere: ViewSphere, inputs=None) -> int:
+    """The path of ``tree`` that ``policy`` plays by arg-max from its root (its index in ``tree.views``);
+    ``inputs``: the tree's node inputs, when already computed."""
+    inputs = inputs or _level_inputs(tree, sphere)
     node = 0
     with torch.no_grad():
         for d, (feats, pose, valid) in enumerate(inputs):
@@ -166,9 +163,11 @@ class TreePolicyConfig:
             raise ValueError(f"TreePolicyConfig: lr must be > 0 and weight_decay >= 0, got {self.lr}, {self.weight_decay}")
 
 
-def mean_final_iou(policy: TreePolicyNet, trees: list, sphere: ViewSphere) -> float:
-    """The mean over ``trees`` of the final IoU of ``policy``'s arg-max path."""
-    return float(np.mean([t.ious[tree_choice(policy, t, sphere), -1] for t in trees]))
+def mean_final_iou(policy: TreePolicyNet, trees: list, sphere: ViewSphere, inputs=None) -> float:
+    """The mean over ``trees`` of the final IoU of ``policy``'s arg-max path (``inputs``: each tree's
+    node inputs, when already computed)."""
+    inputs = inputs or [None] * len(trees)
+    return float(np.mean([t.ious[tree_choice(policy, t, sphere, x), -1] for t, x in zip(trees, inputs)]))
 
 
 def fit_tree_policy(train_trees: list, val_trees: list, sphere: ViewSphere, cfg: TreePolicyConfig | None = None,
@@ -185,6 +184,7 @@ def fit_tree_policy(train_trees: list, val_trees: list, sphere: ViewSphere, cfg:
     rng = np.random.default_rng([int(seed), 707])
     n_moves = len(train_trees[0].levels) - 1
     inputs = [_level_inputs(t, sphere) for t in train_trees]
+    val_inputs = [_level_inputs(t, sphere) for t in val_trees]  # once: every check reads them
     feats = torch.cat([x[0] for per in inputs for x in per])
     policy = TreePolicyNet(feats.shape[1], inputs[0][0][1].shape[1], cfg.hidden)
     policy.mean.copy_(feats.mean(0))
@@ -215,7 +215,7 @@ def fit_tree_policy(train_trees: list, val_trees: list, sphere: ViewSphere, cfg:
         hist["seconds"].append(time.perf_counter() - t0)
         if step % cfg.eval_every == 0 or step == cfg.steps:
             policy.eval()
-            score = mean_final_iou(policy, val_trees, sphere)
+            score = mean_final_iou(policy, val_trees, sphere, val_inputs)
             with torch.no_grad():
                 value = float(np.mean([float(tree_value(policy, train_trees[i], sphere, inputs[i])) for i in pick]))
             hist["check_step"].append(step)

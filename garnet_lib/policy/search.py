@@ -61,15 +61,13 @@ def planned_actions(sphere: ViewSphere, first_view: int, plan, n_moves: int | No
     v, seen, out = int(first_view), [int(first_view)], []
     for t in range(n_moves):
         want = plan[min(t, len(plan) - 1)]
-        for a in [want] + _fallbacks(want):
-            w = sphere.move(v, a) if sphere.action_mask(v)[a] else None
-            if w is not None and w not in seen:
-                break
-        else:
+        valid = sphere.unvisited_moves(v, seen)
+        a = next((a for a in [want] + _fallbacks(want) if valid[a]), None)
+        if a is None:
             raise ValueError(f"no valid move from view {v} after {seen}")
         out.append(a)
-        v = w
-        seen.append(w)
+        v = sphere.move(v, a)
+        seen.append(v)
     return out
 
 
