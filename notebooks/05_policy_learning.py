@@ -69,8 +69,10 @@
 #
 # **What differs from the paper and the authors' code** (the paper's policy and reward are kept): the
 # baseline of a group's other episodes instead of a running mean; unscaled advantages; the entropy
-# weight and learning rate of `PolicyConfig` (the authors' are not stated); batches of 16 episodes
-# (groups of 4) instead of 4; fc layers of `policy_fc` (512 on the cpu profile) instead of 4096;
+# weight and learning rate of the parameters cell (the paper states neither; the authors' notes give
+# an entropy weight of 0.01 and learning rates of 1e-4 to 5e-4, and their code an entropy weight of
+# 0.1, a penalty of 0.0005 per move and a discount of 0.99, which are not used here); batches of 16
+# episodes (groups of 4) instead of 4; fc layers of `policy_fc` (512 on the cpu profile) instead of 4096;
 # `budget.policy_episodes` episodes per policy instead of about 40k; visited views masked; and the
 # tree policy, the open-loop row and the exhaustive oracle, which the paper does not have.
 

@@ -426,3 +426,21 @@ def test_make_envs_builds_only_the_splits_asked_for(cache):
 
     envs = make_envs(smoke, build_model("grnn", smoke).eval(), "multi", splits=("val",))
     assert set(envs) == {"val"} and envs["val"].dataset.n_scenes == smoke.data.n_val["multi"]
+
+
+def test_episodes_that_choose_alike_share_their_steps(env):
+    """Four episodes of one start: two pairs choose alike, so a step costs two GRU steps, and each
+    pair's states, images and IoUs are those of one episode played alone (up to fp32 batch order)."""
+    up, right, left = ACTIONS.index((1, 0)), ACTIONS.index((0, 1)), ACTIONS.index((0, -1))
+    ep = env.reset([0] * 4, [MIDDLE_VIEW] * 4)
+    r = env.step(ep, [up, right, up, right])
+    assert ep.gru_steps == 1 + 2
+    assert torch.equal(ep.state[0], ep.state[2]) and torch.equal(ep.rgb[1], ep.rgb[3]) and r[0] == r[2]
+    env.step(ep, [right, right, left, right])   # the first pair splits: (up, right) and (up, left)
+    assert ep.gru_steps == 1 + 2 + 3 and torch.equal(ep.state[1], ep.state[3])
+    alone = env.reset([0], [MIDDLE_VIEW])
+    env.step(alone, [up])
+    env.step(alone, [left])
+    torch.testing.assert_close(ep.state[2], alone.state[0], atol=1e-6, rtol=1e-5)
+    assert ep.ious[2] == pytest.approx(alone.ious[0], abs=1e-3)
+    assert ep.views[2] == alone.views[0]

@@ -20,6 +20,12 @@ N_ACTIONS = len(ACTIONS)
 
 MASKED_LOGIT = -1e9
 
+#: Rows of one GRU step + decode call in :meth:`ActiveEnv.advance` (a larger batch is split).
+#: Measured on a 2-core AMD EPYC (AVX2, fp32, cpu profile, one search tree of 217 nodes): 7.6 s in
+#: chunks of 4 against 11-12 s in chunks of 64 (the states of a large chunk outgrow the caches); the
+#: IoUs were identical.
+ADVANCE_CHUNK = 4
+
 
 def _check_threshold(threshold) -> float:
     if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 < threshold < 1:
@@ -34,7 +40,9 @@ class Episodes:
     ``scenes (B,)``; ``views`` / ``ious``: one list per episode of the views visited (indices of the
     sphere) and the IoU after each; ``state (B, C, S, S, S)``: the GRU memory in the first view's
     frame; ``rgb (B, 3, H, W)``: the current view's image; ``occupancy (B, 1, S, S, S)``: the
-    ground truth in the first view's frame; ``ref_angles (B, 2)`` degrees of the first view.
+    ground truth in the first view's frame; ``ref_angles (B, 2)`` degrees of the first view;
+    ``gru_steps``: the GRU steps taken, one per distinct (scene, path of views) at each step
+    (episodes that start alike and choose alike share their steps).
     """
 
     scenes: np.ndarray
@@ -82,6 +90,9 @@ class ActiveEnv:
         self.masks = np.stack([self.sphere.action_mask(v) for v in range(self.sphere.n_views)])  # (V, 8)
         self.moves = np.array([self.sphere.neighbors(v) for v in range(self.sphere.n_views)])  # (V, 8)
         self.device = next(model.parameters()).device
+        #: One GRU step per distinct (scene, path of views) in :meth:`step` (False: one per episode,
+        #: the loop before; tests/benchmarks/bench_policy.py measures the two side by side).
+        self.share_paths = True
 
     # -- inputs ----------------------------------------------------------------------------------
 
@@ -108,7 +119,12 @@ class ActiveEnv:
 
     def advance(self, x: torch.Tensor, state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """One GRU step for each row: ``x (B, 7, S^3)``, ``state (B, C, S^3)`` or None (first view)
-        -> ``(new state (B, C, S^3), occupancy logits (B, 1, S^3) float32)``."""
+        -> ``(new state (B, C, S^3), occupancy logits (B, 1, S^3) float32)``; rows go through the
+        model :data:`ADVANCE_CHUNK` at a time."""
+        if x.shape[0] > ADVANCE_CHUNK:
+            parts = [self.advance(x[i:i + ADVANCE_CHUNK], None if state is None else state[i:i + ADVANCE_CHUNK])
+                     for i in range(0, x.shape[0], ADVANCE_CHUNK)]
+            return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
         with torch.no_grad(), autocast(self.device, self.amp):
             _, new = self.model.aggregate(x[:, None], state)
             logits = self.model.decode(self.model.memory.read(new), x.shape[0])["occupancy_logits"][:, 0]
@@ -187,11 +203,19 @@ class ActiveEnv:
             raise ValueError(f"action {ACTION_NAMES[actions[b]]} from view {cur[b]} returns to visited view "
                              f"{new_views[b]} (masked); valid: "
                              f"{[ACTION_NAMES[k] for k in np.flatnonzero(self.valid_moves(cur[b], ep.views[b]))]}")
-        xs, imgs = zip(*(self.view_inputs(ep.scenes[b], [new_views[b]], ep.views[b][0]) for b in range(B)))
-        ep.state, logits = self.advance(torch.cat(xs), ep.state)
-        new_iou = self.score(logits, ep.occupancy)
-        ep.rgb = torch.cat(imgs)
-        ep.gru_steps += B
+        # episodes of one scene that have visited the same views in the same order hold the same
+        # state (a group of REINFORCE that chose alike): one GRU step for each distinct path
+        paths = [(int(ep.scenes[b]), *ep.views[b], int(new_views[b])) + (() if self.share_paths else (b,))
+                 for b in range(B)]
+        distinct = list(dict.fromkeys(paths))
+        first = [paths.index(p) for p in distinct]
+        which = torch.as_tensor([distinct.index(p) for p in paths], device=self.device)
+        xs, imgs = zip(*(self.view_inputs(ep.scenes[b], [new_views[b]], ep.views[b][0]) for b in first))
+        state, logits = self.advance(torch.cat(xs), ep.state[first])
+        ep.state = state.index_select(0, which)
+        new_iou = self.score(logits.index_select(0, which), ep.occupancy)
+        ep.rgb = torch.cat(imgs).index_select(0, which.to(imgs[0].device))
+        ep.gru_steps += len(distinct)
         rewards = np.zeros(B, dtype=np.float64)
         for b in range(B):
             rewards[b] = float(new_iou[b]) - ep.ious[b][-1]

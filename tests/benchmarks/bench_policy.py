@@ -9,9 +9,13 @@ and the first test scene.
   batched) against :func:`garnet_lib.testing.brute_force_final_iou` (every trajectory run from
   scratch by ``GRNN.forward``, 4 views each), measured side by side on the same scene and first
   views, one middle-ring and one bottom-ring first view; with their final IoUs compared.
+- The search tree's GRU steps in chunks of :data:`garnet_lib.policy.env.ADVANCE_CHUNK` against
+  chunks of 64 (the default before), side by side, with their IoUs compared.
 - REINFORCE training: :func:`garnet_lib.policy.train_policy` for ``--episodes`` episodes (not
   saved), the notebook's groups of 4 episodes per (scene, first view), whose start is one shared GRU
-  step, against groups of 2 (as many starts as episodes / 2), side by side: episodes per second.
+  step and whose episodes that choose alike share their steps, against the same with one GRU step
+  per episode (the loop before) and against groups of 2 (as many starts as episodes / 2), side by
+  side: episodes per second.
 - The tree policy (:mod:`garnet_lib.policy.exact`): tabulating the search trees (nodes per second)
   and its training by each objective on them (tree nodes per second of the exact objective).
 """
@@ -51,16 +55,37 @@ def main(argv=None) -> None:
               f"({tree.gru_steps} GRU steps + decodes) | brute force {t_brute:.2f} s "
               f"({sum(len(set(v)) for v in tree.views)} GRU steps + decodes) | speed-up {t_brute / t_tree:.2f}x | "
               f"max |IoU difference| {np.abs(tree.ious[:, -1] - brute).max():.2e}")
+    import garnet_lib.policy.env as E
+
+    chunks = {}
+    for chunk in (E.ADVANCE_CHUNK, 64, E.ADVANCE_CHUNK, 64):  # alternated, as below
+        saved, E.ADVANCE_CHUNK = E.ADVANCE_CHUNK, chunk
+        try:
+            t0 = time.perf_counter()
+            tree = P.search_tree(test, 0, test.sphere.n_azim + 3)
+            chunks.setdefault(chunk, []).append((time.perf_counter() - t0, tree.ious))
+        finally:
+            E.ADVANCE_CHUNK = saved
+    (small, a), (big, b) = [(c, v) for c, v in chunks.items()]
+    same = all(np.array_equal(x[1], a[0][1]) for v in chunks.values() for x in v)
+    print(f"search tree, GRU steps and decodes in chunks of {small}: {np.median([t for t, _ in a]):.2f} s, of {big}: "
+          f"{np.median([t for t, _ in b]):.2f} s ({np.median([t for t, _ in b]) / np.median([t for t, _ in a]):.2f}x); "
+          f"identical IoUs: {same}")
     rates = {}
-    for group in (4, 2, 4, 2):  # alternated, so that a drift of the host's speed affects both alike
+    train = envs["train"]
+    # alternated, so that a drift of the host's speed affects each alike: (group, share_paths)
+    for group, share in ((4, True), (4, False), (2, True)) * 2:
         cfg = P.PolicyConfig(episodes=args.episodes, batch_episodes=16, group=group)
+        train.share_paths = share
         t0 = time.perf_counter()
-        _, hist = P.train_policy(envs["train"], prof, args.env, 0, rid, cfg, save=False, progress=False)
-        rates.setdefault(group, []).append(args.episodes / (time.perf_counter() - t0))
-    for group, r in rates.items():
-        print(f"REINFORCE, batches of 16 in groups of {group}: {np.median(r):.2f} episodes/s (runs: "
-              + ", ".join(f"{x:.2f}" for x in r) + ")")
-    print(f"groups of 4 over groups of 2: {np.median(rates[4]) / np.median(rates[2]):.2f}x the episodes per second")
+        _, hist = P.train_policy(train, prof, args.env, 0, rid, cfg, save=False, progress=False)
+        rates.setdefault((group, share), []).append(args.episodes / (time.perf_counter() - t0))
+    train.share_paths = True
+    for (group, share), r in rates.items():
+        print(f"REINFORCE, batches of 16 in groups of {group}, {'one GRU step per distinct path' if share else 'one GRU step per episode'}: "
+              f"{np.median(r):.2f} episodes/s (runs: " + ", ".join(f"{x:.2f}" for x in r) + ")")
+    print(f"groups of 4 over groups of 2: {np.median(rates[4, True]) / np.median(rates[2, True]):.2f}x the episodes per "
+          f"second; shared paths over one step per episode: {np.median(rates[4, True]) / np.median(rates[4, False]):.2f}x")
     t0 = time.perf_counter()
     trees = P.tabulate_trees.uncached(envs["train"], [0, 1, 2, 3], [3, test.sphere.n_azim + 3, 40, 5], progress=False)
     dt = time.perf_counter() - t0
