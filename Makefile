@@ -131,7 +131,9 @@ lab: env lab-config
 	$(VENV)/bin/jupyter lab notebooks
 
 # Opens every notebook in headless Chromium through a throw-away JupyterLab and fails on a page
-# without figures, with a dead widget or with a dialog; screenshots in build/lab-check/.
+# without figures, with a dead widget or with a dialog; then runs notebook 02 (smoke, in a copy) as a
+# reader does, Kernel > Restart Kernel and Run All Cells and Ctrl+S, through Playwright, and checks the
+# saved file and its jupytext pair; screenshots in build/lab-check/.
 lab-check: env lab-config
 	$(PY) tools/lab_check.py
 

@@ -125,3 +125,40 @@ def test_tree_changes_fail_on_artifacts_and_warn_on_other_edits():
     assert any(".virtual_documents" in f for f in fails)
     assert warns == ["git status changed meanwhile:  M garnet_lib/b.py"]
     assert lab_check.tree_changes(before, before) == ([], [])
+
+
+
+def _saved(n_code=3, executed=3, figure=True, error=False):
+    """A saved notebook's JSON (a dict, as JupyterLab writes it): a title and ``n_code`` code cells."""
+    cells = [{"cell_type": "markdown", "metadata": {}, "source": ["# title"]}]
+    for i in range(n_code):
+        outputs = []
+        if figure and i == 0:
+            outputs.append({"output_type": "display_data", "metadata": {},
+                            "data": {"image/png": "iVBORw0KGgo=", "text/plain": ["<Figure>"]}})
+        if error and i == n_code - 1:
+            outputs.append({"output_type": "error", "ename": "ValueError", "evalue": "bad input", "traceback": []})
+        cells.append({"cell_type": "code", "metadata": {}, "source": [f"x = {i}"], "outputs": outputs,
+                      "execution_count": i + 1 if i < executed else None})
+    return {"cells": cells, "metadata": {"jupytext": {"formats": "ipynb,py:percent"}}, "nbformat": 4,
+            "nbformat_minor": 5}
+
+
+def _pair(n_code=3):
+    """Its jupytext pair, the percent-format text JupyterLab's jupytext saves beside it."""
+    return "# %% [markdown]\n# # title\n" + "".join(f"\n# %%\nx = {i}\n" for i in range(n_code))
+
+
+def test_a_saved_run_is_judged_from_the_file_and_its_pair():
+    nb = _saved()
+    stats, problems = lab_check.judge_saved(nb, _pair())
+    assert stats == {"code_cells": 3, "executed": 3, "figures": 1, "errors": 0} and problems == []
+    _, problems = lab_check.judge_saved(_saved(executed=1), _pair())
+    assert problems == ["2 of 3 code cells not executed"]
+    stats, problems = lab_check.judge_saved(_saved(figure=False, error=True), _pair())
+    assert stats["errors"] == 1 and any("ValueError: bad input" in p for p in problems)
+    assert "no figure saved" in problems
+    _, problems = lab_check.judge_saved(nb, _pair(n_code=2))   # the pair kept an older version
+    assert len(problems) == 1 and "out of sync" in problems[0] and "3 against 4 cells" in problems[0]
+    _, problems = lab_check.judge_saved(nb, None)
+    assert problems == ["the jupytext pair (.py) is missing after the save"]

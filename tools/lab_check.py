@@ -22,6 +22,14 @@ server gets a fresh trust database, so the notebooks open untrusted as for a fir
 widget output then shows its text/plain fallback (a frozen "0%|   | 0/24" tqdm bar), which counts
 as a widget error like "Loading widget..." does in a trusted notebook.
 
+Then a reader's run (:func:`run_check`): notebook 02 (cheap under the smoke profile), copied with
+its jupytext pair into a throw-away folder, is opened in a second throw-away JupyterLab and run the
+way a reader runs it, in headless Chromium driven by Playwright (PyPI ``playwright``, launched with
+``executable_path=/usr/bin/chromium``: no browser download): Kernel > "Restart Kernel and Run All
+Cells...", the dialog accepted, Ctrl+S. The saved file must have every code cell executed, a figure
+and no error output, and the ``.py`` that JupyterLab's jupytext saved beside it must hold the same
+cells (:func:`judge_saved`). ``--no-run`` skips it.
+
 Before that the server's REST API must list the notebooks and offer the ``garnet`` kernel. The
 check itself must leave nothing in the working tree (checkpoints, ``.virtual_documents``, workspace
 files, a re-saved notebook): it compares the tree before and after. Exit status 0 when every
@@ -269,10 +277,12 @@ def api(base: str, token: str, path: str, timeout: float = 10.0):
 
 
 class Lab:
-    """A JupyterLab server that writes nothing outside ``tmp``."""
+    """A JupyterLab server that writes nothing outside ``tmp``; ``env``: extra environment of the
+    server and so of its kernels (e.g. ``GARNET_PROFILE``; a value None unsets the variable)."""
 
-    def __init__(self, root: Path, tmp: Path):
+    def __init__(self, root: Path, tmp: Path, env: dict | None = None):
         self.root, self.tmp = root, tmp
+        self.env = dict(env or {})
         self.token = secrets.token_hex(24)
         self.proc = None
         self.port = None
@@ -290,7 +300,8 @@ class Lab:
 
     def start(self, tries: int = 5, timeout: float = 120.0):
         env = dict(os.environ, JUPYTER_RUNTIME_DIR=str(self.tmp / "runtime"),
-                   JP_LSP_VIRTUAL_DIR=str(self.tmp / "virtual_documents"))
+                   JP_LSP_VIRTUAL_DIR=str(self.tmp / "virtual_documents"), **self.env)
+        env = {k: v for k, v in env.items() if v is not None}   # env value None: unset it
         for attempt in range(tries):
             self.port = free_port()
             cmd = [sys.executable, "-m", "jupyterlab", "--no-browser", "--allow-root", "--ip=127.0.0.1",
@@ -350,6 +361,149 @@ def open_in_chromium(chromium: str, url: str, png: Path, tmp: Path, budget_ms: i
     return r.stdout.decode("utf-8", errors="replace")
 
 
+# --------------------------------------------------------------------------- running a notebook
+#: The notebook the run check executes in JupyterLab (cheap under the smoke profile: it renders its own scene).
+RUN_NOTEBOOK = "notebooks/02_unprojection_walkthrough.ipynb"
+RUN_ALL = "Restart Kernel and Run All Cells"
+#: JavaScript: the input prompts of the open notebook's code cells ("[3]:", "[*]:", "[ ]:").
+_PROMPTS_JS = """() => [...document.querySelectorAll('.jp-NotebookPanel:not(.lm-mod-hidden) .jp-CodeCell .jp-InputPrompt')]
+    .map(e => e.textContent.trim())"""
+
+
+def judge_saved(nb: dict, py_text: str | None) -> tuple[dict, list]:
+    """Judge a notebook saved by JupyterLab after "Restart Kernel and Run All Cells": ``nb`` the
+    saved ``.ipynb`` (its JSON), ``py_text`` its jupytext pair as saved beside it (None: missing).
+
+    Returns ``(stats, problems)``: stats ``{"code_cells", "executed", "figures", "errors"}``
+    (figures: outputs with an ``image/png``); a problem for a code cell left unexecuted, for an
+    error output, for no figure, and for a pair whose cells differ from the notebook's
+    (type and source of each cell, read back with jupytext)."""
+    import jupytext
+
+    cells = nb.get("cells", [])
+    code = [c for c in cells if c.get("cell_type") == "code"]
+    outputs = [o for c in code for o in c.get("outputs", [])]
+    stats = {"code_cells": len(code), "executed": sum(c.get("execution_count") is not None for c in code),
+             "figures": sum("image/png" in o.get("data", {}) for o in outputs),
+             "errors": sum(o.get("output_type") == "error" for o in outputs)}
+    problems = []
+    if not code:
+        problems.append("no code cells")
+    elif stats["executed"] < len(code):
+        problems.append(f"{len(code) - stats['executed']} of {len(code)} code cells not executed")
+    if stats["errors"]:
+        first = next(o for o in outputs if o.get("output_type") == "error")
+        problems.append(f"{stats['errors']} error output(s), first: {first.get('ename')}: "
+                        f"{str(first.get('evalue'))[:120]}")
+    if not stats["figures"]:
+        problems.append("no figure saved")
+    if py_text is None:
+        problems.append("the jupytext pair (.py) is missing after the save")
+    else:
+        def key(cs):
+            return [(c["cell_type"], "".join(c["source"]).strip()) for c in cs]
+        paired = jupytext.reads(py_text, fmt="py:percent")
+        a, b = key(cells), key(paired.cells)
+        if a != b:
+            i = next((k for k, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))
+            problems.append(f"the saved .py is out of sync with the .ipynb ({len(b)} against {len(a)} cells, "
+                            f"first difference at cell {i})")
+    return stats, problems
+
+
+def kernel_busy(lab: "Lab") -> bool:
+    """Whether any kernel of the server is busy (REST ``/api/kernels``)."""
+    return any(k.get("execution_state") != "idle" for k in api(lab.base, lab.token, "/api/kernels"))
+
+
+def run_in_lab(chromium: str, lab: "Lab", rel: str, png: Path, timeout: float = 600.0) -> dict:
+    """Do what a reader does in JupyterLab, in headless Chromium driven by Playwright: open ``rel``
+    (a path under ``lab.root``), choose Kernel > "Restart Kernel and Run All Cells...", accept the
+    dialog, wait until every code cell has run (or the kernel is idle with nothing left queued: an
+    error stops the run), save with Ctrl+S and wait until the file is written. Returns
+    ``{"seconds", "prompts"}``; raises RuntimeError with what was missing on the page."""
+    from playwright.sync_api import Error as PlaywrightError, sync_playwright
+
+    path = lab.root / rel
+    before = path.stat().st_mtime_ns
+    url = f"{lab.base}/lab/tree/{urllib.parse.quote(rel)}?token={lab.token}&reset"
+    t0 = time.time()
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium, headless=True,
+                                     args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.set_default_timeout(120_000)
+            page.goto(url, wait_until="domcontentloaded")
+            page.wait_for_selector(".jp-NotebookPanel .jp-CodeCell .jp-InputPrompt")
+            page.locator(".lm-MenuBar-item", has_text="Kernel").first.click()
+            page.locator(".lm-Menu-item:visible", has_text=RUN_ALL).first.click()
+            page.locator(".jp-Dialog .jp-mod-accept").click()   # "Restart Kernel?": the accept button
+            page.wait_for_selector(".jp-Dialog", state="detached")
+            started, idle_since, prompts = time.time(), None, []
+            while True:
+                prompts = page.evaluate(_PROMPTS_JS)
+                numbered = bool(prompts) and all(re.fullmatch(r"\[\d+\]:", p) for p in prompts)
+                queued = any(p == "[*]:" for p in prompts)
+                busy = kernel_busy(lab)
+                if numbered and not busy:
+                    break
+                idle_since = None if (busy or queued) else (idle_since or time.time())
+                if idle_since and time.time() - idle_since > 5 and time.time() - started > 10:
+                    break   # nothing runs and nothing is queued: the run stopped (an error)
+                if time.time() - t0 > timeout:
+                    raise RuntimeError(f"the run did not finish within {timeout:.0f} s (prompts {prompts})")
+                time.sleep(0.5)
+            page.locator(".jp-NotebookPanel:not(.lm-mod-hidden) .jp-Notebook").first.click(position={"x": 5, "y": 5})
+            page.keyboard.press("Control+s")
+            deadline = time.time() + 60
+            while path.stat().st_mtime_ns == before or page.locator(".lm-TabBar-tab.jp-mod-current.jp-mod-dirty").count():
+                if time.time() > deadline:
+                    raise RuntimeError("Ctrl+S did not save the notebook within 60 s")
+                time.sleep(0.3)
+            page.screenshot(path=str(png), full_page=True)
+        except PlaywrightError as e:
+            raise RuntimeError(f"in JupyterLab: {str(e).splitlines()[0]}") from e
+        finally:
+            browser.close()
+    return {"seconds": time.time() - t0, "prompts": prompts}
+
+
+def run_check(chromium: str, out: Path, notebook: str = RUN_NOTEBOOK) -> bool:
+    """Run ``notebook`` (a copy, with its jupytext pair, in a throw-away folder) in JupyterLab under
+    the smoke profile (:func:`run_in_lab`) and judge what was saved (:func:`judge_saved`). Its
+    figures and run costs go to the throw-away folder too; the working tree is untouched."""
+    src = REPO / notebook
+    tmp = Path(tempfile.mkdtemp(prefix="garnet-lab-run-"))
+    root = tmp / "root"
+    rel = Path(notebook)
+    (root / rel.parent).mkdir(parents=True)
+    for f in (src, src.with_suffix(".py")):
+        shutil.copy2(f, root / rel.parent / f.name)
+    env = {"GARNET_PROFILE": "smoke", "GARNET_FIGURES": str(tmp / "figures"),
+           "MPLBACKEND": None}   # None: unset, the kernel's own inline backend, as for a reader
+    (tmp / "lab").mkdir()
+    lab = Lab(root, tmp / "lab", env=env)
+    try:
+        lab.start()
+        res = run_in_lab(chromium, lab, rel.as_posix(), out / f"run-{src.stem}.png")
+        saved = root / rel
+        py = saved.with_suffix(".py")
+        stats, problems = judge_saved(json.loads(saved.read_text()), py.read_text() if py.exists() else None)
+    except RuntimeError as e:
+        print(f"FAIL run {notebook}: {e}\n{lab.log_tail(10)}", flush=True)
+        return False
+    finally:
+        lab.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+    status = "ok  " if not problems else "FAIL"
+    print(f"{status} run {notebook} (smoke, {RUN_ALL}, saved): {stats['executed']} of {stats['code_cells']} "
+          f"code cells executed, {stats['figures']} figures, {stats['errors']} errors, pair in sync: "
+          f"{not any('pair' in p or 'sync' in p for p in problems)} ({res['seconds']:.1f} s)"
+          + ("" if not problems else f" -> {'; '.join(problems)}"), flush=True)
+    return not problems
+
+
 # --------------------------------------------------------------------------- the working tree
 def tree_state(root: Path, notebooks) -> dict:
     """What the check could leave behind: git status, Jupyter artifacts under root, notebook hashes."""
@@ -397,6 +551,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "build" / "lab-check", help="screenshots and DOM dumps")
     ap.add_argument("--budget", type=int, default=25000, help="chromium --virtual-time-budget in ms")
     ap.add_argument("--chromium", default=CHROMIUM)
+    ap.add_argument("--run", default=RUN_NOTEBOOK, metavar="NOTEBOOK",
+                    help=f"a notebook (repo-relative) to run in JupyterLab and save, in a copy (default {RUN_NOTEBOOK})")
+    ap.add_argument("--no-run", action="store_true", help="only open the notebooks; run none")
     args = ap.parse_args(argv)
 
     t_start = time.time()
@@ -463,6 +620,8 @@ def main(argv=None) -> int:
                       "(JupyterLab's autosave would rewrite it in a `make lab` session)")
             if not v.ok:
                 failed.append(rel)
+        if not args.no_run and not run_check(chromium, args.out, args.run):
+            failed.append(f"run {args.run}")
     except (KeyboardInterrupt, Interrupted) as e:
         print(f"lab-check: interrupted ({str(e) or 'Ctrl-C'})", file=sys.stderr)
         return 130
