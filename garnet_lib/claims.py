@@ -351,6 +351,91 @@ def summary_table(folder, out_dir=None, name: str = "results_claims") -> str:
 
 
 # ---------------------------------------------------------------------------------------------
+# The paper's eight claims before and after a round of changes
+# ---------------------------------------------------------------------------------------------
+
+#: The paper's eight claims as the workbook's summary has always named them (C1 to C8): ``(id, text,
+#: keys of CLAIMS that decide it)``. The texts are those of the summary table the earlier runs wrote
+#: (``results_claims.csv``), so that a run's summary can be set beside an older one's.
+CLAIM_GROUPS = (
+    ("C1", "ours beats the 1D-LSTM by a wide margin on two-object scenes at every view", ("lstm_wide_margin",)),
+    ("C2", "LSM is better on the first view of single objects, ours from the second view on",
+     ("lsm_first_view", "ours_after_more_views")),
+    ("C3", "our IoU grows with every view", ("grows_with_views",)),
+    ("C4", "learned depth is slightly below true depth and still above LSM on two-object scenes",
+     ("learnt_below_true_depth", "learnt_depth_above_lsm", "depth_helps_lsm")),
+    ("C5", "the active policy beats random and oneway, stays below the oracle, and overtakes 1-step greedy by the "
+           "fourth view", ("active_random", "active_oneway", "active_oracle", "active_oracle_100", "greedy_view_2",
+                           "active_over_greedy")),
+    ("C6", "segmentation IoU and classification accuracy grow with views; classification is far above the majority "
+           "class", ("occupancy_grows", "segmentation_grows", "classification_grows", "above_majority")),
+    ("C7", "egomotion noise degrades IoU, and training with noise recovers part of it",
+     ("noise_degrades", "noise_graceful", "noise_training")),
+    ("C8", "ours beats the 1D-LSTM on the room sub-scenes", ("rooms_lstm",)),
+)
+#: Where the summary of an earlier run is kept (a copy of the ``results_claims.csv`` that run
+#: wrote, with a ``commit`` column: the commit its notebooks were executed at).
+BEFORE_CSV = "before/results_claims.csv"
+
+
+def _check_groups(claims=CLAIMS) -> None:
+    keys = [k for _, _, ks in CLAIM_GROUPS for k in ks]
+    known = {c.key for c in claims}
+    if sorted(keys) != sorted(known) or len(set(keys)) != len(keys):
+        raise ValueError(f"CLAIM_GROUPS must hold every claim of CLAIMS once: missing "
+                         f"{sorted(known - set(keys))}, unknown or repeated {sorted(k for k in keys if k not in known or keys.count(k) > 1)}")
+
+
+def read_before(path) -> dict:
+    """``{claim text: {"verdict", "evidence", "commit"}}`` of an earlier run's summary (:data:`BEFORE_CSV`)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    missing = {"claim", "verdict", "evidence", "commit"} - set(rows[0] if rows else ())
+    if missing:
+        raise ValueError(f"{path}: an earlier run's summary needs the columns claim, verdict, evidence and commit; "
+                         f"missing {sorted(missing)}")
+    return {r["claim"]: {k: r[k] for k in ("verdict", "evidence", "commit")} for r in rows}
+
+
+def change_rows(recorded: dict, before: dict | None, claims=CLAIMS) -> list[dict]:
+    """One row per claim of :data:`CLAIM_GROUPS`: ``id``, ``claim``, ``paper`` (the paper's
+    differences, each comparison at its view), ``before`` (the earlier run's verdict, ``before``:
+    :func:`read_before`'s, or None), ``after`` (:func:`combine` of this run's recorded verdicts,
+    :func:`read_claims`' ``recorded``), ``evidence`` (this run's mean differences with their 95%
+    intervals and verdicts, each beside the paper's), ``before_evidence``."""
+    _check_groups(claims)
+    by_key = {c.key: c for c in claims}
+    out = []
+    for gid, text, keys in CLAIM_GROUPS:
+        rows = [r for k in keys for r in (recorded.get(by_key[k].table) or []) if r["key"] == k]
+        paper = "; ".join(f"{r['setting']}, {r['comparison']} (view {r['view']}): {_signed(r['paper'], 2)}"
+                          for r in rows if not math.isnan(r["paper"]))
+        ev = "; ".join(f"{r['setting']}, {r['comparison']} (view {r['view']}): {_signed(r['mean'], 2)} "
+                       f"[{_signed(r['lo'], 2)}, {_signed(r['hi'], 2)}] {r['verdict']}" for r in rows)
+        b = (before or {}).get(text)
+        out.append({"id": gid, "claim": text, "paper": paper or "-",
+                    "before": b["verdict"] if b else "-", "after": combine([r["verdict"] for r in rows]) if rows
+                    else "not run", "evidence": ev or "-", "before_evidence": b["evidence"] if b else "-",
+                    "before_commit": b["commit"] if b else "-"})
+    return out
+
+
+def change_table(folder, before_path=None, out_dir=None, name: str = "results_changes") -> str:
+    """The paper's eight claims (:data:`CLAIM_GROUPS`), this run's verdicts (the claims files of
+    ``folder``) beside an earlier run's (``before_path``, default ``folder/`` :data:`BEFORE_CSV`;
+    missing: ``-``) and the paper's numbers: Markdown, and ``<name>.csv``/``.md`` with ``out_dir``."""
+    path = Path(before_path) if before_path is not None else Path(folder) / BEFORE_CSV
+    before = read_before(path) if path.exists() else None
+    rows = change_rows(read_claims(folder), before)
+    cols = ["id", "claim", "before", "after", "paper", "evidence", "before_evidence", "before_commit"]
+    heads = ["", "the paper's claim", "before", "after", "the paper's differences",
+             "after: mean paired difference [95% interval] verdict", "before: evidence", "before: commit"]
+    if out_dir is not None:
+        write_table(rows, cols, out_dir, name, heads)
+    return markdown_table(rows, ["id", "claim", "before", "after"], ["", "the paper's claim", "before", "after"])
+
+
+# ---------------------------------------------------------------------------------------------
 # Each table's results as series (the notebooks' results dicts -> {setting: {key: Series}})
 # ---------------------------------------------------------------------------------------------
 

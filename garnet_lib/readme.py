@@ -45,7 +45,7 @@ SOURCES = {
     "04_merge_threshold": "04_segmentation_clustering", "04_amodal": "04_segmentation_clustering",
     "05_worst_first_view": "05_policy_learning", "05_oneway_val": "05_policy_learning",
     "06_sigma_curves": "06_noise_ablations",
-    "results_claims": "08_results", "results_costs": "08_results",
+    "results_claims": "08_results", "results_costs": "08_results", "results_changes": "08_results",
     "run_costs": "every notebook (each records its own run)",
 }
 
@@ -173,6 +173,13 @@ def _claims(fig: Figures) -> list[str]:
     out = ["**The paper's claims**, as notebook `08_results` recorded them "
            "(`figures/results_claims.md` gives each comparison):", ""]
     out += [f"- {r['claim']} (`{r['table']}`): **{r['verdict']}**" for r in rows]
+    if (fig.folder / "results_changes.csv").exists():  # the eight claims beside an earlier run's verdicts
+        changes = fig.rows("results_changes", "id", "claim", "before", "after", "before_commit")
+        commits = ", ".join(dict.fromkeys(f"`{r['before_commit']}`" for r in changes if r["before_commit"] != "-"))
+        out += ["", f"**The paper's eight claims, before and after** the last round of changes (before: the run "
+                    f"at commit {commits or '-'}; `figures/results_changes.md` gives the evidence, the paper's "
+                    f"differences beside ours):", "", "| | claim | before | after |", "|---|---|---|---|"]
+        out += [f"| {r['id']} | {_cell(r['claim'])} | {_cell(r['before'])} | **{_cell(r['after'])}** |" for r in changes]
     return out
 
 

@@ -24,7 +24,7 @@ from .tables import markdown_table, write_table
 from .utils import atomic_path
 
 RUN_COST_COLUMNS = ["notebook", "profile", "caches", "wall_s", "peak_rss_mb", "peak_child_rss_mb", "cores",
-                    "cpu_s", "steal_pct", "host_tflops", "cpu", "finished_utc", "details"]
+                    "cpu_s", "steal_pct", "host_tflops", "cpu", "finished_utc", "details", "commit"]
 
 
 #: What a notebook run found in the caches it owns (data sets, checkpoints): ``empty`` (it computed
@@ -150,7 +150,9 @@ class RunCost:
     the mean of :func:`host_speed_tflops` at the start and at the end of the run: together they tell
     a run on a throttled host from a slow notebook. ``cpu``: the CPU path the run computed on
     (:func:`garnet_lib.utils.cpu_kind`: ATen's capability, ``+bf16`` where bf16 autocast was native
-    and used by ``"auto"``), since a wall time means little without it.
+    and used by ``"auto"``), since a wall time means little without it. ``commit``: the code's
+    commit (:func:`garnet_lib.utils.code_commit`, ``+dirty`` with uncommitted changes; empty in rows
+    written before the column existed).
     """
 
     def __init__(self, notebook: str, profile: str):
@@ -164,7 +166,7 @@ class RunCost:
     def finish(self, details: str = "", out_dir=None, caches: str = "none") -> dict:
         """Record the run; returns its row. ``caches``: one of :data:`CACHE_STATES` (see
         :func:`cache_state`). ``out_dir`` defaults to :func:`garnet_lib.utils.figures_dir`."""
-        from .utils import cpu_kind, figures_dir
+        from .utils import code_commit, cpu_kind, figures_dir
 
         if caches not in CACHE_STATES:
             raise ValueError(f"caches must be one of {', '.join(CACHE_STATES)}; got {caches!r}")
@@ -179,7 +181,7 @@ class RunCost:
                "steal_pct": "" if steal is None else round(steal, 1), "host_tflops": round(gauge, 2),
                "cpu": cpu_kind(),
                "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
-               "details": details}
+               "details": details, "commit": code_commit()}
         path = Path(out_dir or figures_dir()) / "run_costs.csv"
         rows = read_run_costs(path)
         key = ("notebook", "profile", "caches")
@@ -228,7 +230,7 @@ def ran_seconds(histories) -> list[float]:
 def read_run_costs(path=None) -> list[dict]:
     """The rows of ``run_costs.csv`` (``[]`` if absent); ``caches`` is ``unrecorded`` in rows written
     before that column existed, and a column a row predates (``cpu_s``, ``steal_pct``,
-    ``host_tflops``, ``cpu``) is ``""``."""
+    ``host_tflops``, ``cpu``, ``commit``) is ``""``."""
     from .utils import figures_dir
 
     path = Path(path or figures_dir() / "run_costs.csv")

@@ -149,6 +149,29 @@ def cpu_kind() -> str:
     return label + (" restricted" if cpu_isa_restrictions() else "")
 
 
+#: The files whose state is the workbook's code, for :func:`code_commit` (not the executed
+#: ``.ipynb``, the figures or the caches a run itself writes).
+CODE_PATHS = ("garnet_lib", "tools", "notebooks/*.py", "Makefile", "environment.txt", "pyproject.toml")
+
+
+def code_commit() -> str:
+    """The commit of the code this process runs, for run records: ``git rev-parse --short=12 HEAD``
+    of the repository, with ``+dirty`` when a file of :data:`CODE_PATHS` differs from it (an
+    uncommitted change); ``""`` outside a git checkout (a copied tree, no ``git``)."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                              text=True, timeout=20)
+        if head.returncode != 0:
+            return ""
+        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--untracked-files=no", "--",
+                                *CODE_PATHS], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return head.stdout.strip() + ("+dirty" if dirty.returncode != 0 or dirty.stdout.strip() else "")
+
+
 def autocast(device: torch.device | str, mode: str = "auto"):
     """bf16 autocast context where supported (``mode="auto"``), else a no-op (``"off"`` forces fp32)."""
     device = torch.device(device)

@@ -63,6 +63,20 @@ for name in TABLES:
 display(Markdown(claims.summary_table(figures_dir(), out_dir=figures_dir())))
 
 # %% [markdown] tags=[]
+# ## The paper's eight claims, before and after the last round of changes
+# The summary above names each comparison; the workbook has always reported the paper's claims as
+# eight (C1 to C8, `garnet_lib.claims.CLAIM_GROUPS`). Below, each one's verdict from this run beside
+# the verdict of an earlier run: `figures/before/results_claims.csv` is a copy of the summary that
+# run's notebook 08 wrote, with the commit its notebooks were executed at (before the held-out rule
+# that can stop a run, each model's own threshold, tuning at a third of the cap, and the active
+# policy's masked revisits and leave-one-out baseline). The full file, `figures/results_changes.csv`,
+# also holds each comparison's difference with its interval, the paper's difference beside it, and
+# the earlier run's evidence.
+
+# %% tags=[]
+display(Markdown(claims.change_table(figures_dir(), out_dir=figures_dir())))
+
+# %% [markdown] tags=[]
 # ## The tables, ours beside the paper's
 # Table 1 (notebook 03): IoU after 1-4 views. Table 2 (notebook 07): the room sub-scenes, the stand-in
 # for SUNCG (the paper's rows are SUNCG, ours procedural rooms). Table 3

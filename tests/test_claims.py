@@ -198,3 +198,32 @@ def test_an_older_claims_file_asks_for_its_notebook(tmp_path):
     rows = {r["claim"]: r for r in claims.summary_rows(claims.read_claims(tmp_path))}
     r = rows["ours beats the 1D-LSTM on the room sub-scenes"]
     assert r["verdict"] == "not run" and "rerun 07_room_scenes" in r["evidence"]
+
+
+def test_the_eight_claims_hold_every_claim_once_and_sit_beside_an_earlier_run(tmp_path):
+    """C1 to C8 (claims.CLAIM_GROUPS) cover CLAIMS exactly; the change table reads an earlier run's
+    summary and sets this run's combined verdicts (table 1's claims decided on known gaps) beside it."""
+    keys = [k for _, _, ks in claims.CLAIM_GROUPS for k in ks]
+    assert sorted(keys) == sorted(c.key for c in CLAIMS) and [g for g, _, _ in claims.CLAIM_GROUPS] == \
+        [f"C{i}" for i in range(1, 9)]
+    claims.table1_claims(_table1(np.random.default_rng(2)), out_dir=tmp_path)
+    (tmp_path / "before").mkdir()
+    with open(tmp_path / claims.BEFORE_CSV, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["claim", "table", "verdict", "evidence", "commit"])
+        w.writeheader()
+        w.writerow({"claim": claims.CLAIM_GROUPS[0][1], "table": "table1", "verdict": "not resolved",
+                    "evidence": "view 1: +0.01", "commit": "abc1234"})
+    md = claims.change_table(tmp_path, out_dir=tmp_path)
+    with open(tmp_path / "results_changes.csv", newline="") as f:
+        rows = {r["id"]: r for r in csv.DictReader(f)}
+    assert list(rows) == [f"C{i}" for i in range(1, 9)]
+    c1 = rows["C1"]
+    assert (c1["before"], c1["after"], c1["before_commit"]) == ("not resolved", "holds", "abc1234")
+    assert c1["evidence"].count("multi, ") == 4 and "[+" in c1["evidence"]   # four views, with intervals
+    assert rows["C2"]["after"].startswith("partly") and rows["C2"]["before"] == "-"   # LSM first reversed, later holds
+    assert rows["C5"]["after"] == "not run" and rows["C5"]["paper"] == "-"
+    assert "| C1 |" in md and "not resolved" in md
+    bad = tmp_path / "bad.csv"
+    bad.write_text("claim,verdict\nx,holds\n")
+    with pytest.raises(ValueError, match="commit"):
+        claims.change_table(tmp_path, before_path=bad)

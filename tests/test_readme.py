@@ -157,3 +157,21 @@ def test_check_exits_2_without_markers(tmp_path, capsys):
     path.write_text("# no markers\n")
     assert readme.main(["--figures", str(FIGURES), "--readme", str(path), "--check"]) == 2
     assert "one line" in capsys.readouterr().err
+
+
+def test_the_eight_claims_before_and_after_are_shown_from_their_csv(tmp_path):
+    """Notebook 08's change table (claims.change_table) reaches the section, numbers from its CSV only."""
+    from garnet_lib import claims
+
+    figs = tmp_path / "figures"
+    shutil.copytree(FIGURES, figs, ignore=shutil.ignore_patterns("*.png", "*.ply"))
+    (figs / "results_changes.csv").unlink(missing_ok=True)
+    assert "before and after" not in readme.render(figs)
+    claims.change_table(figs, before_path=FIGURES / claims.BEFORE_CSV, out_dir=figs)
+    text, paths = readme.render_with_sources(figs)
+    assert figs / "results_changes.csv" in paths
+    with open(FIGURES / claims.BEFORE_CSV, newline="") as f:
+        first = next(csv.DictReader(f))
+    assert f"| C1 | {first['claim']} | {first['verdict']} |" in text and f"commit `{first['commit']}`" in text
+    allowed = _allowed_numbers(paths)
+    assert not sorted({n for n in _numbers_outside_code(text) if n not in allowed})

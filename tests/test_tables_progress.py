@@ -93,6 +93,22 @@ def test_run_cost_records_cpu_time_and_steal(tmp_path):
                                       "details\n01_x,cpu,empty,1.0,2.0,3.0,2,t,\n")
     old = runcost.read_run_costs(tmp_path / "old.csv")[0]
     assert old["steal_pct"] == "" and old["cpu_s"] == "" and old["host_tflops"] == "" and old["wall_s"] == "1.0"
+    assert old["commit"] == ""
+
+
+def test_a_run_records_the_commit_of_its_code(tmp_path):
+    """run_costs.csv's commit is git's HEAD of the checkout (``+dirty`` with uncommitted code)."""
+    import subprocess
+
+    from garnet_lib.utils import REPO_ROOT, code_commit
+
+    head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode != 0:
+        pytest.skip("not a git checkout")
+    commit = code_commit()
+    assert head.stdout.startswith(commit.removesuffix("+dirty")) and len(commit.removesuffix("+dirty")) == 12
+    row = runcost.RunCost("01_x", "cpu").finish(out_dir=tmp_path)
+    assert runcost.read_run_costs(tmp_path / "run_costs.csv")[0]["commit"] == row["commit"] == commit
 
 
 def test_host_speed_gauge_counts_its_flops_as_torch_does():
