@@ -204,7 +204,7 @@ def _short(label: str) -> str:
 
 def _others(fig: Figures) -> list[str]:
     out = ["**The other tables** (`figures/<name>.md`, the CSV beside it); *a → b* is ours after the first "
-           "and the last view, the paper's in brackets:", ""]
+           "and the last view, the paper's in parentheses; square brackets hold the interval of the table:", ""]
 
     # notebook 03
     per_cat = []
@@ -258,6 +258,8 @@ def _others(fig: Figures) -> list[str]:
         parts = []
         for r in (r for r in t3 if r["setting"] == setting):
             v = _f(r[f"view{view}"], 1) + (f" ± {_f(r[f'view{view}_std'], 1)}" if r.get(f"view{view}_std") else "")
+            if r.get(f"view{view}_lo"):  # the 95% interval over test scenes (and seeds, for a trained policy)
+                v += f" [{_f(r[f'view{view}_lo'], 1)}, {_f(r[f'view{view}_hi'], 1)}]"
             if r.get(f"paper_view{view}"):
                 v += f" ({_f(r[f'paper_view{view}'], 1)})"
             parts.append(f"{_short(r['method'])} {v}")
