@@ -28,7 +28,11 @@ way a reader runs it, in headless Chromium driven by Playwright (PyPI ``playwrig
 ``executable_path=/usr/bin/chromium``: no browser download): Kernel > "Restart Kernel and Run All
 Cells...", the dialog accepted, Ctrl+S. The saved file must have every code cell executed, a figure
 and no error output, and the ``.py`` that JupyterLab's jupytext saved beside it must hold the same
-cells (:func:`judge_saved`). ``--no-run`` skips it.
+cells (:func:`judge_saved`). ``--no-run`` skips it. Measured on a 2-core AMD EPYC (AVX2): 8.7-9.4 s
+for the run, 8-13 s a notebook for the pages. The pages stay on ``--dump-dom``: a Playwright
+version could wait on the page instead of a virtual-time budget and share one browser, for at most
+about half of the check's time, which does not pay for replacing a check that works and is tested
+offline on DOM fixtures.
 
 Before that the server's REST API must list the notebooks and offer the ``garnet`` kernel. The
 check itself must leave nothing in the working tree (checkpoints, ``.virtual_documents``, workspace
