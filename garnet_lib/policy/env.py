@@ -27,6 +27,14 @@ MASKED_LOGIT = -1e9
 ADVANCE_CHUNK = 4
 
 
+def _distinct(keys: list) -> tuple[list, list[int]]:
+    """``keys`` -> ``(the distinct keys in first-seen order, each key's index among them)``: rows with
+    one key share one GRU step (:meth:`ActiveEnv.reset`, :meth:`ActiveEnv.step`)."""
+    distinct = list(dict.fromkeys(keys))
+    at = {k: i for i, k in enumerate(distinct)}
+    return distinct, [at[k] for k in keys]
+
+
 def _check_threshold(threshold) -> float:
     if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 < threshold < 1:
         raise ValueError(f"threshold must be a probability in (0, 1), got {threshold!r}")
@@ -149,9 +157,8 @@ class ActiveEnv:
         if scenes.shape != first_views.shape or len(scenes) == 0:
             raise ValueError(f"reset needs scenes and first_views of the same length >= 1, got "
                              f"{scenes.shape} and {first_views.shape}")
-        starts = list(dict.fromkeys(zip(scenes.tolist(), first_views.tolist())))
-        which = torch.as_tensor([starts.index(k) for k in zip(scenes.tolist(), first_views.tolist())],
-                                device=self.device)
+        starts, index = _distinct(list(zip(scenes.tolist(), first_views.tolist())))
+        which = torch.as_tensor(index, device=self.device)
         xs, rgbs, occ, ref = [], [], [], []
         for s, v in starts:
             self._check_episode(s, v)
@@ -207,13 +214,13 @@ class ActiveEnv:
         # state (a group of REINFORCE that chose alike): one GRU step for each distinct path
         paths = [(int(ep.scenes[b]), *ep.views[b], int(new_views[b])) + (() if self.share_paths else (b,))
                  for b in range(B)]
-        distinct = list(dict.fromkeys(paths))
+        distinct, index = _distinct(paths)
         first = [paths.index(p) for p in distinct]
-        which = torch.as_tensor([distinct.index(p) for p in paths], device=self.device)
+        which = torch.as_tensor(index, device=self.device)
         xs, imgs = zip(*(self.view_inputs(ep.scenes[b], [new_views[b]], ep.views[b][0]) for b in first))
         state, logits = self.advance(torch.cat(xs), ep.state[first])
         ep.state = state.index_select(0, which)
-        new_iou = self.score(logits.index_select(0, which), ep.occupancy)
+        new_iou = self.score(logits, ep.occupancy[first])[index]  # one IoU per distinct path
         ep.rgb = torch.cat(imgs).index_select(0, which.to(imgs[0].device))
         ep.gru_steps += len(distinct)
         rewards = np.zeros(B, dtype=np.float64)

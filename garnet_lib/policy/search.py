@@ -175,8 +175,9 @@ def search_tree(env: ActiveEnv, scene: int, first_view: int, n_views: int = 4, c
                 features=None) -> SearchTree:
     """Exhaustive search over the valid trajectories from ``first_view`` (no view visited twice),
     sharing GRU states of common prefixes: one GRU step and one decode per tree node; nodes of a
-    level go through the GRU and decoder ``chunk`` at a time, and the states of the last level are
-    not kept. ``features(memory (n, C, S, S, S) float32) -> (n, F)``: recorded for the nodes where a
+    level are gathered ``chunk`` at a time (which bounds the stacked inputs and states; the model
+    itself takes :data:`garnet_lib.policy.env.ADVANCE_CHUNK` rows a call), and the states of the
+    last level are not kept. ``features(memory (n, C, S, S, S) float32) -> (n, F)``: recorded for the nodes where a
     move is decided (:attr:`SearchTree.features`)."""
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
