@@ -54,10 +54,11 @@ reproduce: env sync
 		if [ "$(PROFILE)" = cpu ]; then out=$$nb; figs=$(CURDIR)/figures; \
 		else mkdir -p build/$(PROFILE); out=build/$(PROFILE)/$$(basename $$nb); figs=$(CURDIR)/build/$(PROFILE)/figures; fi; \
 		echo "== $$nb ($(PROFILE)) -> $$out"; \
-		GARNET_PROFILE=$(PROFILE) GARNET_FIGURES=$$figs MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $$nb $$out; \
+		GARNET_PROFILE=$(PROFILE) GARNET_FIGURES=$$figs MPLBACKEND=Agg $(PY) -m papermill --kernel $(KERNEL) $$nb $$out \
+			|| { echo "== $$nb failed: the notebooks after it were not run"; exit 1; }; \
 		if [ "$$out" = "$$nb" ]; then $(VENV)/bin/jupytext --sync $$nb >/dev/null; fi; \
 	done
-	@if [ "$(PROFILE)" = cpu ]; then $(PY) -m garnet_lib.readme; fi
+	@if [ "$(PROFILE)" = cpu ]; then $(PY) -m garnet_lib.estimate --compare && $(PY) -m garnet_lib.readme; fi
 
 # Notebook 09 (ours, LSM and LSM + depth trained until they plateau, at most 8x notebook 03's length), in
 # place on the cpu profile (build/<profile>/ otherwise), after notebook 03. Resumable: LONGER_SECONDS=3600 stops
@@ -73,6 +74,7 @@ longer: env sync
 # README.md's results section, rewritten from figures/*.csv (the cpu run's); --check fails when stale.
 .PHONY: readme
 readme: env
+	$(PY) -m garnet_lib.estimate --compare
 	$(PY) -m garnet_lib.readme
 
 test: env unit nbtest lab-check
@@ -91,10 +93,11 @@ unit-noamx: env
 # iterations of each model, a few scenes of data generation and a few batches of loading here, and
 # prints each notebook's expected wall time from the recorded counts (figures/run_costs.csv and the
 # training tables of the profile's figure folder, as `make reproduce` writes them). Takes a minute or
-# two; writes nothing.
+# two; writes nothing, unless SAVE=PATH names a CSV for its rows (the README sets figures/estimate.csv,
+# saved before the recorded run, beside that run).
 estimate: env
 	@if [ "$(PROFILE)" = cpu ]; then figs=$(CURDIR)/figures; else figs=$(CURDIR)/build/$(PROFILE)/figures; fi; \
-		GARNET_FIGURES=$$figs $(PY) -m garnet_lib.estimate --profile $(PROFILE)
+		GARNET_FIGURES=$$figs $(PY) -m garnet_lib.estimate --profile $(PROFILE) $(if $(SAVE),--save $(SAVE))
 
 nbtest: env
 	GARNET_PROFILE=smoke MPLBACKEND=Agg GARNET_FIGURES=$(CURDIR)/build/smoke-figures \

@@ -20,8 +20,10 @@ profile's real sizes, and rescales:
   tables, loading) is taken as it was recorded (ratio 1).
 
 So ``empty = results + (cached - results) x r + trainings and data here + the rest of (empty -
-cached) x r``. An estimate, not a measurement: the README and notebook 08 put it beside measured
-runs.
+cached) x r``. An estimate, not a measurement. ``--save PATH`` (``make estimate SAVE=PATH``) also
+writes its rows (:func:`write_estimate`, :data:`ESTIMATE_COLUMNS`): the README then sets a saved
+estimate beside the run it was made for (``figures/estimate.csv``, saved before the committed run
+started; :func:`garnet_lib.readme.render`).
 """
 from __future__ import annotations
 
@@ -42,11 +44,17 @@ from .models import build_model
 from .runcost import host_cpu_ticks, host_speed_tflops, read_run_costs, steal_percent
 from .tables import METHOD_LABELS
 from .train import to_channels_last, training_step
-from .utils import bf16_supported, cpu_kind, figures_dir, seed_everything
+from .utils import atomic_path, bf16_supported, code_commit, cpu_kind, figures_dir, seed_everything
 
 #: The models notebook 03 trains, by their label in ``03_training.csv`` / ``03_tuning.csv``.
 TRAINED = {**{METHOD_LABELS[m]: m for m in ("grnn", "grnn_learnt_depth", "lstm", "lsm", "lsm_depth")},
            "depthnet": "depthnet"}
+#: The columns of a saved estimate (:func:`write_estimate`): per notebook the estimated seconds of
+#: each kind of run, then what it was made from (``basis_cpu``: the recorded run's CPU kinds;
+#: ``basis_until``: when the last of the notebook's recorded rows finished; ``basis_ours_s_it``: ours' recorded seconds per iteration there) and where (``cpu``, ``host``,
+#: ``ours_s_it``: ours' seconds per iteration measured here), when (UTC) and at which commit.
+ESTIMATE_COLUMNS = ["notebook", "profile", "empty_s", "cached_s", "results_s", "basis_cpu", "basis_until",
+                    "basis_ours_s_it", "cpu", "ours_s_it", "host", "estimated_utc", "commit"]
 #: The scene counts of the two small splits whose generation is timed (start-up and per scene).
 PROBE_SCENES = (12, 40)
 
@@ -176,7 +184,8 @@ def _seconds_in(details: str, pattern: str) -> float | None:
 def estimate(profile, measured: Measured, figures=None) -> list[dict]:
     """One row per recorded notebook: ``notebook``, ``empty_s``, ``cached_s``, ``results_s`` (this
     machine's estimates; ``None`` where the recorded run lacks that kind) and ``recorded`` (the
-    recorded ``{caches: wall_s}`` and CPU kind), following the module docstring."""
+    recorded ``{caches: wall_s}``, ``recorded_cpu``: its CPU kinds and ``recorded_until``: the
+    latest ``finished_utc`` of its rows), following the module docstring."""
     figures = Path(figures or figures_dir())
     rows = [r for r in read_run_costs(figures / "run_costs.csv") if r["profile"] == profile.name]
     if not rows:
@@ -219,8 +228,15 @@ def estimate(profile, measured: Measured, figures=None) -> list[dict]:
                 empty_here = cached_here0 + extra * ratio
         out.append({"notebook": nb, "empty_s": empty_here, "cached_s": cached_here, "results_s": warm,
                     "recorded": {k: v for k, v in wall.items()},
-                    "recorded_cpu": sorted({v.get("cpu") or "unrecorded" for v in rec.values()})})
+                    "recorded_cpu": sorted({v.get("cpu") or "unrecorded" for v in rec.values()}),
+                    "recorded_until": max(v.get("finished_utc") or "" for v in rec.values())})
     return out
+
+
+#: A notebook without its own estimate of a kind (no such recorded run) counts with the next kind
+#: that has one: its cached run for the empty column, its empty run for the cached ones.
+FALLBACK = {"empty_s": ("empty_s", "cached_s"), "cached_s": ("cached_s", "empty_s"),
+            "results_s": ("results_s", "cached_s", "empty_s")}
 
 
 def format_estimate(profile, measured: Measured, rows: list[dict], recorded_it: float | None = None) -> str:
@@ -239,10 +255,7 @@ def format_estimate(profile, measured: Measured, rows: list[dict], recorded_it: 
                      f"other work scaled by {measured.iteration_s['grnn'] / recorded_it:.2f}")
     lines.append(f"  {'notebook':<30}{'from empty':>11}{'ckpt cached':>12}{'all cached':>11}   recorded (min: "
                  "empty / cached / results) on")
-    # a notebook without its own estimate of a kind (no such recorded run) counts with the next
-    # kind that has one: its cached run for the empty column, its empty run for the cached ones
-    order = {"empty_s": ("empty_s", "cached_s"), "cached_s": ("cached_s", "empty_s"),
-             "results_s": ("results_s", "cached_s", "empty_s")}
+    order = FALLBACK
     tot = {k: 0.0 for k in order}
     for r in rows:
         rec = r["recorded"]
@@ -255,17 +268,137 @@ def format_estimate(profile, measured: Measured, rows: list[dict], recorded_it: 
     return "\n".join(lines)
 
 
+def write_estimate(profile, measured: Measured, rows: list[dict], path, recorded_it: float | None = None) -> Path:
+    """Write :func:`estimate`'s ``rows`` to the CSV ``path`` (:data:`ESTIMATE_COLUMNS`, seconds
+    rounded to 0.1; an empty cell where the recorded run lacks that kind), atomically."""
+    from datetime import datetime, timezone
+
+    when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M")
+    out = [{"notebook": r["notebook"], "profile": profile.name,
+            **{k: "" if r[k] is None else round(r[k], 1) for k in ("empty_s", "cached_s", "results_s")},
+            "basis_cpu": " ".join(r["recorded_cpu"]), "basis_until": r["recorded_until"], "basis_ours_s_it": "" if recorded_it is None else round(recorded_it, 4),
+            "cpu": measured.cpu, "ours_s_it": round(measured.iteration_s["grnn"], 4), "host": measured.host,
+            "estimated_utc": when, "commit": code_commit()} for r in rows]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path, suffix=".csv") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=ESTIMATE_COLUMNS)
+        w.writeheader()
+        w.writerows(out)
+    return path
+
+
+#: The columns of :func:`compare_to_run`'s CSV (``estimate_vs_run.csv``).
+COMPARISON_COLUMNS = ["notebook", "kind", "estimated_s", "measured_s", "estimated_min", "measured_min", "error_pct",
+                      "measured_from"]
+#: The kinds of run an estimate predicts, by their column in ``estimate.csv`` (runcost.CACHE_STATES).
+KIND_COLUMNS = {"empty": "empty_s", "cached": "cached_s", "results": "results_s"}
+
+
+def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_csv: str = "run_segments.csv") -> list[dict]:
+    """A saved estimate (``<figures>/estimate.csv``, :func:`write_estimate`) beside the runs of the
+    same profile on the CPU kind it was made on (``run_costs.csv``) that finished after the recorded
+    rows it rescaled (its ``basis_until``: so never its own basis): one row per notebook and kind of
+    run (``empty``, ``cached``, ``results``; a notebook that owns no cache, ``none``, counts for
+    each, and an estimate missing for a kind falls back as :data:`FALLBACK` says, as ``make
+    estimate``'s total does), then a ``total`` row per kind over the notebooks that have both numbers.
+    ``error_pct`` = 100 (estimated - measured) / measured: positive when the estimate was high;
+    ``*_min``: the seconds in minutes (0.1), as the README shows them.
+
+    A notebook that ran from empty caches over several sittings (``tools/sittings.py``: its
+    run_costs row then reads ``partial``, and covers its last sitting only) is measured by the sum of
+    its sittings' wall seconds in ``<figures>/run_segments.csv`` (the first run after the basis: its
+    sittings up to the first that finished).
+    Returns ``[]`` without a saved estimate."""
+    from .runcost import read_run_costs
+
+    figures = Path(figures or figures_dir())
+    est = _read_csv(figures / estimate_csv)
+    if not est:
+        return []
+    profile, cpu = est[0]["profile"], est[0]["cpu"]
+    since = {e["notebook"]: e["basis_until"] for e in est}
+    runs = [r for r in read_run_costs(figures / "run_costs.csv")
+            if r["profile"] == profile and r["cpu"] == cpu and r["finished_utc"] > since.get(r["notebook"], "~")]
+    sittings: dict = {}
+    for r in _read_csv(figures / segments_csv):
+        if r["profile"] == profile and r["started_utc"][:16] > since.get(r["notebook"], "~"):
+            sittings.setdefault(r["notebook"], []).append(r)
+    out, totals = [], {k: [0.0, 0.0, 0] for k in KIND_COLUMNS}
+    for e in est:
+        nb = e["notebook"]
+        for kind, col in KIND_COLUMNS.items():
+            hit = [r for r in runs if r["notebook"] == nb and r["caches"] in (kind, "none")]
+            measured, source = None, ""
+            if hit:
+                last = max(hit, key=lambda r: r["finished_utc"])
+                measured, source = float(last["wall_s"]), f"run_costs.csv, {last['caches']}, {last['finished_utc']}"
+            segs = []  # the first run after the basis: its sittings up to the one that finished
+            for r in sittings.get(nb, []):
+                segs.append(r)
+                if r["ended"] == "finished":
+                    break
+            if kind == "empty" and len(segs) > 1 and segs[-1]["ended"] == "finished" and \
+                    not any(r["notebook"] == nb and r["caches"] == "empty" for r in runs):
+                measured = round(sum(float(r["wall_s"]) for r in segs), 1)
+                source = f"{len(segs)} sittings summed (run_segments.csv), {segs[0]['started_utc'][:16]} to {segs[-1]['ended_utc'][:16]}"
+            estimated = next((float(e[c]) for c in FALLBACK[col] if e.get(c) not in (None, "")), None)
+            if estimated is None and measured is None:
+                continue
+            error = None if estimated is None or not measured else 100.0 * (estimated - measured) / measured
+            out.append({"notebook": nb, "kind": kind, "estimated_s": estimated, "measured_s": measured,
+                        "estimated_min": None if estimated is None else round(estimated / 60, 1),
+                        "measured_min": None if measured is None else round(measured / 60, 1),
+                        "error_pct": None if error is None else round(error, 1), "measured_from": source})
+            if error is not None:
+                t = totals[kind]
+                t[0], t[1], t[2] = t[0] + estimated, t[1] + measured, t[2] + 1
+    for kind, (e_s, m_s, n) in totals.items():
+        if n:
+            out.append({"notebook": "total", "kind": kind, "estimated_s": round(e_s, 1), "measured_s": round(m_s, 1),
+                        "estimated_min": round(e_s / 60, 1), "measured_min": round(m_s / 60, 1),
+                        "error_pct": round(100.0 * (e_s - m_s) / m_s, 1), "measured_from": f"the {n} notebooks with both"})
+    return out
+
+
+def write_comparison(figures=None, name: str = "estimate_vs_run") -> Path | None:
+    """:func:`compare_to_run` written as ``<figures>/<name>.csv`` (atomically); ``None`` (and nothing
+    written) without a saved estimate."""
+    figures = Path(figures or figures_dir())
+    rows = compare_to_run(figures)
+    if not rows:
+        return None
+    path = figures / f"{name}.csv"
+    with atomic_path(path, suffix=".csv") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COMPARISON_COLUMNS)
+        w.writeheader()
+        w.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in rows)
+    return path
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m garnet_lib.estimate", description=__doc__.splitlines()[0])
     ap.add_argument("--profile", default="cpu")
     ap.add_argument("--repeats", type=int, default=4, help="timed training iterations per model (after one warm-up)")
+    ap.add_argument("--save", type=Path, default=None,
+                    help="also write the estimate's rows to this CSV (e.g. figures/estimate.csv, before a run)")
+    ap.add_argument("--compare", action="store_true",
+                    help="measure nothing: write figures/estimate_vs_run.csv from a saved figures/estimate.csv "
+                         "and the runs recorded after it (compare_to_run)")
     args = ap.parse_args(argv)
+    if args.compare:
+        path = write_comparison()
+        print(f"wrote {path}" if path else f"no saved estimate in {figures_dir() / 'estimate.csv'}: nothing to compare")
+        return 0
     if args.repeats < 1:
         ap.error(f"--repeats must be >= 1, got {args.repeats}")
     profile = get_profile(args.profile)
     measured = measure(profile, repeats=args.repeats)
     rows = estimate(profile, measured)
-    print(format_estimate(profile, measured, rows, recorded_iteration_s(figures_dir())))
+    recorded_it = recorded_iteration_s(figures_dir())
+    print(format_estimate(profile, measured, rows, recorded_it))
+    if args.save is not None:
+        print(f"saved to {write_estimate(profile, measured, rows, args.save, recorded_it)}")
     return 0
 
 

@@ -4,7 +4,10 @@
 as Markdown: Table 1, ours beside the paper's per view; one line per claim of
 ``results_claims.csv`` with its verdict; one line per other table with its key numbers; and each
 notebook's recorded wall time (minutes), host steal (percent) and peak memory (GB) from
-``results_costs.csv``, with the CPU kind of its runs from the ``cpu`` column of ``run_costs.csv``. Every number in the section is a
+``results_costs.csv``, with the CPU kind of its runs from the ``cpu`` column of ``run_costs.csv``;
+where they exist, the sittings of a notebook that ran in several (``run_segments.csv``,
+``tools/sittings.py``) and a saved ``make estimate`` against the run (``estimate.csv``,
+``estimate_vs_run.csv``, :func:`garnet_lib.estimate.compare_to_run`). Every number in the section is a
 CSV cell (rounded for display), a number written inside one, or a count of a CSV's rows; the
 prose around them is fixed text without numbers. The same files give the same bytes.
 
@@ -47,6 +50,9 @@ SOURCES = {
     "06_sigma_curves": "06_noise_ablations",
     "results_claims": "08_results", "results_costs": "08_results", "results_changes": "08_results",
     "run_costs": "every notebook (each records its own run)",
+    "run_segments": "tools/sittings.py segments (from the log of tools/sittings.py run)",
+    "estimate": "make estimate SAVE=figures/estimate.csv (before a run)",
+    "estimate_vs_run": "python -m garnet_lib.estimate --compare (make readme)",
 }
 
 
@@ -87,6 +93,10 @@ class Figures:
         if path not in self.read:
             self.read.append(path)
         return path
+
+    def has(self, stem: str) -> bool:
+        """Whether ``<stem>.csv`` exists (for the optional parts of the section)."""
+        return (self.folder / f"{stem}.csv").exists()
 
     def rows(self, stem: str, *columns: str) -> list[dict]:
         """The rows of ``<stem>.csv`` as dicts of strings; raises when it lacks one of ``columns``."""
@@ -331,7 +341,55 @@ def _costs(fig: Figures) -> list[str]:
     if not any(k.startswith("AVX2") for k in all_kinds):
         notes.append("No run on an `AVX2` CPU (where everything runs in `fp32`) is recorded: there, as on any "
                      "CPU, `make estimate` prints what each notebook will cost before it starts.")
-    return out + ["", " ".join(notes)]
+    return out + ["", " ".join(notes)] + _sittings(fig) + _estimate_vs_run(fig)
+
+
+def _sittings(fig: Figures) -> list[str]:
+    """Each notebook that ran in more than one sitting (``run_segments.csv``), its sittings' times."""
+    if not fig.has("run_segments"):
+        return []
+    by_nb: dict = {}
+    for r in fig.rows("run_segments", "notebook", "started_utc", "wall_min", "ended"):
+        by_nb.setdefault(r["notebook"], []).append(r)
+    split = {nb: rs for nb, rs in by_nb.items() if len(rs) > 1}
+    if not split:
+        return []
+    return ["", "**Sittings.** A run from empty caches that outlasts a sitting resumes from its checkpoints "
+            "(`tools/sittings.py`, `figures/run_segments.csv`); the notebook's row above then covers its last "
+            "sitting only. Its sittings, minutes each: "
+            + "; ".join(f"`{nb}` " + ", ".join(f"{_f(r['wall_min'], 1)} ({_cell(r['ended'])})" for r in rs)
+                        for nb, rs in split.items()) + "."]
+
+
+def _estimate_vs_run(fig: Figures) -> list[str]:
+    """A saved ``make estimate`` (``estimate.csv``) against the run it was made for (``estimate_vs_run.csv``)."""
+    if not (fig.has("estimate") and fig.has("estimate_vs_run")):
+        return []
+    est = fig.rows("estimate", "cpu", "estimated_utc", "commit", "basis_cpu", "basis_ours_s_it", "ours_s_it", "host")
+    rows = fig.rows("estimate_vs_run", "notebook", "kind", "estimated_min", "measured_min", "error_pct")
+    if not est or not rows:
+        return []
+    e = est[0]
+    by_nb: dict = {}
+    for r in rows:
+        by_nb.setdefault(r["notebook"], {})[r["kind"]] = r
+
+    def cell(r):
+        if r is None:
+            return "-"
+        err = f"{float(r['error_pct']):+.1f}%" if r["error_pct"] != "" else "-"
+        return f"{_f(r['estimated_min'], 1)} / {_f(r['measured_min'], 1)} ({err})"
+
+    out = ["", f"**`make estimate` before the run, against it** (`figures/estimate.csv`, saved {e['estimated_utc']} UTC "
+           f"on `{e['cpu']}` at commit `{e['commit'] or 'unrecorded'}`, {_cell(e['host'])}; it rescaled the run "
+           f"recorded on `{e['basis_cpu']}`, where ours took {_f(e['basis_ours_s_it'], 3)} s per iteration, to "
+           f"{_f(e['ours_s_it'], 3)} here; `figures/estimate_vs_run.csv`): estimated / measured minutes, and the "
+           "estimate's error (positive: too high).", "",
+           "| notebook | " + " | ".join(COST_KINDS.values()) + " |", "|---" * (len(COST_KINDS) + 1) + "|"]
+    for nb, kinds in by_nb.items():
+        name = "**total** (of the notebooks with both)" if nb == "total" else f"`{nb}`"
+        out.append(f"| {name} | " + " | ".join(cell(kinds.get(k)) for k in COST_KINDS) + " |")
+    return out
 
 
 def render_with_sources(figures) -> tuple[str, list[Path]]:

@@ -36,6 +36,8 @@ def recorded(tmp_path):
         {"notebook": "04_segmentation_clustering", "profile": "smoke", "caches": "empty", "wall_s": 9, "details": ""},
         {"notebook": "05_policy_learning", "profile": "cpu", "caches": "empty", "wall_s": 50, "details": ""},
     ]
+    for r in cost:
+        r["finished_utc"] = "2026-12-14 05:00"
     _write(tmp_path / "run_costs.csv", RUN_COST_COLUMNS, cost)
     _write(tmp_path / "03_training.csv", ["env", "model", "iterations", "seconds"],
            [{"env": "single", "model": "ours+gt depth", "iterations": 750, "seconds": 225},
@@ -84,3 +86,49 @@ def test_measurements_on_smoke_sized_data(tmp_path):
     its = E.measure_training(smoke, arrays, models=("grnn", "depthnet"), repeats=1)
     assert set(its) == {"grnn", "depthnet"} and all(v > 0 for v in its.values())
     assert list(tmp_path.iterdir()) == []  # the probes' scenes are gone
+
+
+def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
+    """write_estimate then compare_to_run: only later runs on the same CPU kind count; a notebook run
+    from empty over two sittings is measured by their sum; error = (estimated - measured) / measured."""
+    data = {env: (2.0, 0.5) for env in ENVIRONMENTS + (ROOMS,)}
+    measured = E.Measured({"grnn": 0.6, "lsm": 0.9}, data, 1.0, "AVX2", "host speed gauge 90 GFLOP/s")
+    rows = E.estimate(CPU, measured, recorded)
+    E.write_estimate(CPU, measured, rows, recorded / "estimate.csv", 0.3)
+    with open(recorded / "estimate.csv", newline="") as f:
+        saved = list(csv.DictReader(f))
+    assert [r["notebook"] for r in saved] == [r["notebook"] for r in rows] and saved[0]["cpu"] == "AVX2"
+    assert float(saved[0]["empty_s"]) == pytest.approx(rows[0]["empty_s"], abs=0.05)
+    assert saved[0]["basis_until"] == rows[0]["recorded_until"]
+    est = {r["notebook"]: r for r in rows}
+    later = "9999-01-01 00:00"  # after the recorded run the estimate rescaled
+    runs = [{"notebook": "01_data_rendering", "profile": "cpu", "caches": "empty", "wall_s": 100, "cpu": "AVX2",
+             "finished_utc": later},
+            {"notebook": "01_data_rendering", "profile": "cpu", "caches": "cached", "wall_s": 5, "cpu": "AVX512+bf16",
+             "finished_utc": later},  # another CPU kind: not this estimate's
+            {"notebook": "02_unprojection_walkthrough", "profile": "cpu", "caches": "none", "wall_s": 8, "cpu": "AVX2",
+             "finished_utc": "2000-01-01 00:00"},  # before the estimate's basis
+            {"notebook": "03_recurrent_training", "profile": "cpu", "caches": "partial", "wall_s": 900, "cpu": "AVX2",
+             "finished_utc": later}]
+    _write(recorded / "run_costs.csv", RUN_COST_COLUMNS, runs)
+    seg = ["notebook", "profile", "started_utc", "ended_utc", "wall_s", "wall_min", "ended"]
+    _write(recorded / "run_segments.csv", seg,
+           [{"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "wall_s": 1000,
+             "ended": "cut off"},
+            {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "wall_s": 950,
+             "ended": "finished"},
+            {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "wall_s": 60,
+             "ended": "finished"}])  # a later rerun with its caches warm: not the run from empty
+    got = {(r["notebook"], r["kind"]): r for r in E.compare_to_run(recorded)}
+    one = got[("01_data_rendering", "empty")]
+    assert one["measured_s"] == 100 and one["error_pct"] == pytest.approx(100 * (est["01_data_rendering"]["empty_s"] - 100) / 100, abs=0.05)
+    assert got[("01_data_rendering", "cached")]["measured_s"] is None
+    assert got[("02_unprojection_walkthrough", "cached")]["measured_s"] is None
+    three = got[("03_recurrent_training", "empty")]
+    assert three["measured_s"] == 1950 and "2 sittings" in three["measured_from"]
+    total = got[("total", "empty")]
+    assert total["measured_s"] == pytest.approx(2050) and total["estimated_s"] == pytest.approx(
+        est["01_data_rendering"]["empty_s"] + est["03_recurrent_training"]["empty_s"], abs=0.1)
+    assert E.write_comparison(recorded).name == "estimate_vs_run.csv"
+    (recorded / "estimate.csv").unlink()
+    assert E.compare_to_run(recorded) == [] and E.write_comparison(recorded) is None

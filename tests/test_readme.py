@@ -175,3 +175,48 @@ def test_the_eight_claims_before_and_after_are_shown_from_their_csv(tmp_path):
     assert f"| C1 | {first['claim']} | {first['verdict']} |" in text and f"commit `{first['commit']}`" in text
     allowed = _allowed_numbers(paths)
     assert not sorted({n for n in _numbers_outside_code(text) if n not in allowed})
+
+
+def test_sittings_and_a_saved_estimate_reach_the_section_with_numbers_from_their_csvs(tmp_path):
+    """tools/sittings.py's run_segments.csv and a saved estimate with its comparison to the run
+    (garnet_lib.estimate.compare_to_run) are shown when present, every number from a CSV read."""
+    from garnet_lib.estimate import COMPARISON_COLUMNS, ESTIMATE_COLUMNS
+
+    figs = tmp_path / "figures"
+    shutil.copytree(FIGURES, figs, ignore=shutil.ignore_patterns("*.png", "*.ply"))
+    for stem in ("run_segments", "estimate", "estimate_vs_run"):
+        (figs / f"{stem}.csv").unlink(missing_ok=True)
+    plain = readme.render(figs)
+    assert "**Sittings.**" not in plain and "make estimate` before the run" not in plain
+
+    def write(stem, header, rows):
+        with open(figs / f"{stem}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=header)
+            w.writeheader()
+            w.writerows(rows)
+
+    write("run_segments", ["notebook", "profile", "started_utc", "ended_utc", "wall_s", "wall_min", "ended"],
+          [{"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": "2026-12-17 07:46:46",
+            "ended_utc": "2026-12-17 09:36:00", "wall_s": 6554.0, "wall_min": 109.2, "ended": "cut off: by hand"},
+           {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": "2026-12-17 10:13:20",
+            "ended_utc": "2026-12-17 12:13:20", "wall_s": 7200.0, "wall_min": 120.0, "ended": "finished"},
+           {"notebook": "01_data_rendering", "profile": "cpu", "started_utc": "2026-12-17 07:41:11",
+            "ended_utc": "2026-12-17 07:46:20", "wall_s": 309.0, "wall_min": 5.2, "ended": "finished"}])
+    write("estimate", ESTIMATE_COLUMNS,
+          [{"notebook": "03_recurrent_training", "profile": "cpu", "empty_s": 16620.0, "cached_s": 624.0,
+            "results_s": 42.0, "basis_cpu": "AVX512+bf16", "basis_ours_s_it": 0.2771, "cpu": "AVX2",
+            "ours_s_it": 1.7541, "host": "host speed gauge 93 GFLOP/s, steal 1%", "estimated_utc": "2026-12-17 07:30",
+            "commit": "8378e61bb579"}])
+    write("estimate_vs_run", COMPARISON_COLUMNS,
+          [{"notebook": "03_recurrent_training", "kind": "empty", "estimated_s": 16620.0, "measured_s": 13754.0,
+            "estimated_min": 277.0, "measured_min": 229.2, "error_pct": 20.8, "measured_from": "2 sittings summed"},
+           {"notebook": "total", "kind": "empty", "estimated_s": 16620.0, "measured_s": 13754.0,
+            "estimated_min": 277.0, "measured_min": 229.2, "error_pct": 20.8, "measured_from": "the 1 notebooks"}])
+    text, paths = readme.render_with_sources(figs)
+    assert {figs / f"{s}.csv" for s in ("run_segments", "estimate", "estimate_vs_run")} <= set(paths)
+    assert "`03_recurrent_training` 109.2 (cut off: by hand), 120.0 (finished)." in text
+    assert "01_data_rendering` 5.2" not in text  # one sitting: its run_costs row says it all
+    assert "| `03_recurrent_training` | 277.0 / 229.2 (+20.8%) | - | - |" in text
+    assert "ours took 0.277 s per iteration, to 1.754 here" in text
+    allowed = _allowed_numbers(paths)
+    assert not sorted({n for n in _numbers_outside_code(text) if n not in allowed})
