@@ -42,9 +42,9 @@ from .config import ENVIRONMENTS, ROOMS, get_profile, room_config
 from .data import SplitCache, ViewSequenceDataset, collate
 from .models import build_model
 from .runcost import host_cpu_ticks, host_speed_tflops, read_run_costs, steal_percent
-from .tables import METHOD_LABELS
+from .tables import METHOD_LABELS, write_table
 from .train import to_channels_last, training_step
-from .utils import atomic_path, bf16_supported, code_commit, cpu_kind, figures_dir, seed_everything
+from .utils import bf16_supported, code_commit, cpu_kind, figures_dir, seed_everything
 
 #: The models notebook 03 trains, by their label in ``03_training.csv`` / ``03_tuning.csv``.
 TRAINED = {**{METHOD_LABELS[m]: m for m in ("grnn", "grnn_learnt_depth", "lstm", "lsm", "lsm_depth")},
@@ -255,11 +255,10 @@ def format_estimate(profile, measured: Measured, rows: list[dict], recorded_it: 
                      f"other work scaled by {measured.iteration_s['grnn'] / recorded_it:.2f}")
     lines.append(f"  {'notebook':<30}{'from empty':>11}{'ckpt cached':>12}{'all cached':>11}   recorded (min: "
                  "empty / cached / results) on")
-    order = FALLBACK
-    tot = {k: 0.0 for k in order}
+    tot = {k: 0.0 for k in FALLBACK}
     for r in rows:
         rec = r["recorded"]
-        for k, keys in order.items():
+        for k, keys in FALLBACK.items():
             tot[k] += next((r[x] for x in keys if r[x] is not None), 0.0)
         lines.append(f"  {r['notebook']:<30}{m(r['empty_s']):>11}{m(r['cached_s']):>12}{m(r['results_s']):>11}   "
                      f"{m(rec.get('empty'))} / {m(rec.get('cached', rec.get('none')))} / "
@@ -270,7 +269,8 @@ def format_estimate(profile, measured: Measured, rows: list[dict], recorded_it: 
 
 def write_estimate(profile, measured: Measured, rows: list[dict], path, recorded_it: float | None = None) -> Path:
     """Write :func:`estimate`'s ``rows`` to the CSV ``path`` (:data:`ESTIMATE_COLUMNS`, seconds
-    rounded to 0.1; an empty cell where the recorded run lacks that kind), atomically."""
+    rounded to 0.1; an empty cell where the recorded run lacks that kind), atomically, with its
+    Markdown twin beside it (:func:`garnet_lib.tables.write_table`). Returns the CSV's path."""
     from datetime import datetime, timezone
 
     when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M")
@@ -280,12 +280,7 @@ def write_estimate(profile, measured: Measured, rows: list[dict], path, recorded
             "cpu": measured.cpu, "ours_s_it": round(measured.iteration_s["grnn"], 4), "host": measured.host,
             "estimated_utc": when, "commit": code_commit()} for r in rows]
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path, suffix=".csv") as tmp, open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=ESTIMATE_COLUMNS)
-        w.writeheader()
-        w.writerows(out)
-    return path
+    return write_table(out, ESTIMATE_COLUMNS, path.parent, path.stem, digits=4)[0]
 
 
 #: The columns of :func:`compare_to_run`'s CSV (``estimate_vs_run.csv``).
@@ -362,18 +357,14 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
 
 
 def write_comparison(figures=None, name: str = "estimate_vs_run") -> Path | None:
-    """:func:`compare_to_run` written as ``<figures>/<name>.csv`` (atomically); ``None`` (and nothing
+    """:func:`compare_to_run` written as ``<figures>/<name>.csv`` and ``.md``
+    (:func:`garnet_lib.tables.write_table`); returns the CSV's path, or ``None`` (and nothing
     written) without a saved estimate."""
     figures = Path(figures or figures_dir())
     rows = compare_to_run(figures)
     if not rows:
         return None
-    path = figures / f"{name}.csv"
-    with atomic_path(path, suffix=".csv") as tmp, open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COMPARISON_COLUMNS)
-        w.writeheader()
-        w.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in rows)
-    return path
+    return write_table(rows, COMPARISON_COLUMNS, figures, name, digits=1)[0]
 
 
 def main(argv=None) -> int:

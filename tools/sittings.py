@@ -14,8 +14,12 @@ sittings before it are lost to the accounting. This tool keeps them:
   the tool logs the last heartbeat as the moment the previous sitting was cut off.
 - ``segments``: that log as a CSV (:data:`SEGMENT_COLUMNS`), one row per sitting of a notebook: its
   start, its end (``ended``: ``finished``, ``failed`` or ``cut off``, with the log's own words for
-  how the moment is known) and its wall time (seconds, and minutes to 0.1). ``python -m garnet_lib.readme`` adds each notebook's
-  sittings up where ``figures/run_segments.csv`` exists.
+  how the moment is known) and its wall time (seconds, and minutes to 0.1). Where
+  ``figures/run_segments.csv`` exists, ``python -m garnet_lib.estimate --compare`` adds a split
+  notebook's sittings up and the README lists them.
+
+The tool needs only the standard library (and ``git``, ``make``): it runs before the clone's
+``.venv`` exists, so it writes its CSV itself rather than through ``garnet_lib.tables``.
 
 The log lines (``== <UTC> start <notebook>``, ``== <UTC> end <notebook> rc=<code>``, ``== <UTC> cut
 off <how known>``) may also be written by hand, e.g. for a sitting stopped before the heartbeat
