@@ -12,7 +12,7 @@ import torch
 import torch.nn as nn
 
 from ..camera import ACTIONS
-from .unet import LEAK, Net
+from .unet import LEAK, Conv3d, Net
 
 RGB_CHANNELS = (32, 32, 64, 64, 128)
 MEMORY_CHANNELS = (16, 32, 32, 64, 128)
@@ -43,7 +43,7 @@ class PolicyNet(Net):
         self.rgb_branch = nn.Sequential(*layers)
         layers, prev = [], C
         for c in MEMORY_CHANNELS:
-            layers += [nn.Conv3d(prev, c, 3, 2, 1), nn.LeakyReLU(LEAK, inplace=True), nn.BatchNorm3d(c)]
+            layers += [Conv3d(prev, c, 3, 2, 1), nn.LeakyReLU(LEAK, inplace=True), nn.BatchNorm3d(c)]
             prev = c
         self.memory_branch = nn.Sequential(*layers)
         n_rgb = RGB_CHANNELS[-1] * _side(d.image_size, len(RGB_CHANNELS)) ** 2

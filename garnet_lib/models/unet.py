@@ -27,6 +27,7 @@ import torch
 import torch.nn as nn
 
 from ..config import check_grid_size
+from ..utils import cpu_bf16_small_conv_ok
 
 NORMS = ("layer", "group", "batch", "none")
 LEAK = 0.2
@@ -109,12 +110,44 @@ def make_norm(kind: str, channels: int, dims: int) -> nn.Module:
     raise ValueError(f"unknown norm {kind!r}; allowed: {', '.join(NORMS)}")
 
 
+def _fp32_on_this_cpu(conv, x: torch.Tensor) -> bool:
+    """True where ``conv`` (a 3D convolution or transposed convolution) must run in fp32 on ``x``
+    ``(B, C, D, H, W)``: on the CPU, under bf16 autocast, with a kernel at least as large as the
+    input along some axis, where :func:`garnet_lib.utils.cpu_bf16_small_conv_ok` finds oneDNN's
+    bf16 weight gradient wrong."""
+    return (x.device.type == "cpu" and torch.is_autocast_enabled("cpu")
+            and any(k >= s for k, s in zip(conv.kernel_size, x.shape[2:])) and not cpu_bf16_small_conv_ok())
+
+
+class Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` that computes in fp32, outside autocast, where :func:`_fp32_on_this_cpu`: the
+    U-Net's bottleneck (a 3^3 kernel on a 2^3 input) and the policy's last convolutions. These are
+    the smallest convolutions of the networks, so fp32 costs nothing measurable. Elsewhere, and on
+    every CPU whose bf16 gradient is right, it is ``nn.Conv3d`` itself, to the bit."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _fp32_on_this_cpu(self, x):
+            with torch.autocast("cpu", enabled=False):
+                return super().forward(x.float())
+        return super().forward(x)
+
+
+class ConvTranspose3d(nn.ConvTranspose3d):
+    """``nn.ConvTranspose3d`` with :class:`Conv3d`'s fp32 rule (the same oneDNN weight gradient)."""
+
+    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
+        if _fp32_on_this_cpu(self, x):
+            with torch.autocast("cpu", enabled=False):
+                return super().forward(x.float(), output_size)
+        return super().forward(x, output_size)
+
+
 class ConvBlock(nn.Sequential):
     """conv (or transposed conv) -> norm -> leaky ReLU(0.2), in 2 or 3 dimensions."""
 
     def __init__(self, in_ch: int, out_ch: int, kernel: int, stride: int = 1, padding: int = 0,
                  dims: int = 3, norm: str = "group", transpose: bool = False, act: bool = True):
-        conv_cls = {(3, False): nn.Conv3d, (3, True): nn.ConvTranspose3d,
+        conv_cls = {(3, False): Conv3d, (3, True): ConvTranspose3d,
                     (2, False): nn.Conv2d, (2, True): nn.ConvTranspose2d}[(dims, transpose)]
         layers = [conv_cls(in_ch, out_ch, kernel, stride=stride, padding=padding, bias=norm == "none"),
                   make_norm(norm, out_ch, dims)]
