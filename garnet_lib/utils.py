@@ -149,20 +149,23 @@ def cpu_bf16_small_conv_ok() -> bool:
     It is False on an AMD EPYC of family 26 (AVX512-BF16 without AMX) with torch 2.13's oneDNN
     3.12: there the bf16 weight gradient of such convolutions is unrelated to the fp32 one (relative
     error about 1, sometimes inf or NaN; the output and the input gradient are right), while every
-    convolution with a kernel smaller than its input agrees to 0.3%. It is True on AMX and on the
-    AVX2 path. :class:`garnet_lib.models.unet.Conv3d` reads it."""
+    convolution with a kernel smaller than its input agrees to 0.3%. It is True on the AVX2 path
+    (measured with ``ONEDNN_MAX_CPU_ISA=AVX2``). :class:`garnet_lib.models.unet.Conv3d` reads it. The probe runs with gradients on
+    and autocast off, whatever the caller's context (``no_grad``, ``inference_mode``, autocast)."""
     import torch.nn.functional as F
 
-    gen = torch.Generator().manual_seed(0)
-    x = torch.randn(4, 8, 2, 2, 2, generator=gen)
-    w = torch.randn(8, 8, 3, 3, 3, generator=gen) * 0.1
-    g = torch.randn(4, 8, 2, 2, 2, generator=gen)
     grads = []
-    for dt in (torch.bfloat16, torch.float32):
-        for cl in (torch.contiguous_format, torch.channels_last_3d):
-            ww = w.to(dt).contiguous(memory_format=cl).detach().requires_grad_()
-            F.conv3d(x.to(dt).contiguous(memory_format=cl), ww, None, padding=1).backward(g.to(dt))
-            grads.append(ww.grad.float())
+    # the first call may come from anywhere: under no_grad, inference_mode or autocast
+    with torch.inference_mode(False), torch.enable_grad(), torch.autocast("cpu", enabled=False):
+        gen = torch.Generator().manual_seed(0)
+        x = torch.randn(4, 8, 2, 2, 2, generator=gen)
+        w = torch.randn(8, 8, 3, 3, 3, generator=gen) * 0.1
+        g = torch.randn(4, 8, 2, 2, 2, generator=gen)
+        for dt in (torch.bfloat16, torch.float32):
+            for cl in (torch.contiguous_format, torch.channels_last_3d):
+                ww = w.to(dt).contiguous(memory_format=cl).detach().requires_grad_()
+                F.conv3d(x.to(dt).contiguous(memory_format=cl), ww, None, padding=1).backward(g.to(dt))
+                grads.append(ww.grad.float())
     ref = grads[-1]
     return all(bool(torch.isfinite(d).all()) and float((d - ref).norm() / ref.norm()) < 0.05 for d in grads[:2])
 

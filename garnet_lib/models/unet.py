@@ -19,7 +19,8 @@ torch.channels_last_3d)`` converts 5-D weights to ``channels_last_3d`` and 4-D w
 ``channels_last`` (plain ``nn.Module.to`` would refuse a model that mixes 2D and 3D convolutions)
 and makes the forward passes lay their activations out the same way. Everything runs under
 ``torch.autocast("cpu", dtype=torch.bfloat16)``; geometry (projections, sampling coordinates) and
-losses are computed in float32.
+losses are computed in float32. The one exception: on a CPU whose oneDNN gives a wrong bf16 weight
+gradient for a 3D convolution with a kernel as large as its input (:class:`Conv3d`), those run in fp32.
 """
 from __future__ import annotations
 
