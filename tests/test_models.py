@@ -371,6 +371,52 @@ def test_bf16_training_step_runs(gru_state):
     assert logits.shape == (2, 8) and logits.dtype == torch.float32 and torch.isfinite(logits).all()
 
 
+def _grads(model, batch, bf16: bool) -> dict:
+    model.zero_grad(set_to_none=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = model(batch)
+    occupancy_loss(out["occupancy_logits"].float(), target_for(model, batch), 2.0).backward()
+    return {n: p.grad.float().clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize("name", ["grnn", "lstm"])
+def test_bf16_weight_gradients_agree_with_fp32(name):
+    """Every weight gradient of one step under bf16 autocast (channels_last_3d) is the fp32 one within
+    bf16's error, the U-Net's bottleneck (a 3^3 kernel on a 2^3 input) and the 1D-LSTM's small
+    deconvolutions included. On an AVX512-BF16 CPU without AMX, oneDNN's bf16 weight gradient of those
+    is unrelated to the fp32 one (relative error about 1, or not finite) unless
+    ``garnet_lib.models.unet.Conv3d`` computes them in fp32. bf16's own error reaches 0.31 of the norm
+    here (the 1D-LSTM's encoders, through its LSTM), hence the bound of 0.5."""
+    torch.manual_seed(0)
+    prof = get_profile("cpu")  # the smoke profile's bottleneck (fewer channels) does not meet the bug
+    b = synthetic_batch(prof, B=4, T=2)
+    model = build_model(name, prof).to(memory_format=torch.channels_last_3d)
+    ref, got = _grads(model, b, bf16=False), _grads(model, b, bf16=True)
+    assert ref.keys() == got.keys()
+    bad = {n: round(float((got[n] - g).norm() / g.norm()), 3) for n, g in ref.items()
+           if g.norm() > 1e-6 and not (torch.isfinite(got[n]).all() and (got[n] - g).norm() <= 0.5 * g.norm())}
+    assert not bad, f"bf16 weight gradients off by (relative norm): {bad}"
+
+
+def test_small_conv3d_is_nn_conv3d_to_the_bit_elsewhere():
+    """``Conv3d`` and ``ConvTranspose3d`` change nothing where the kernel is smaller than the input
+    (bf16 or not), nor outside autocast; under bf16 on a tiny input they give bf16's numbers, or fp32's
+    where the probe chose fp32."""
+    from garnet_lib.models.unet import Conv3d, ConvTranspose3d
+    from garnet_lib.utils import cpu_bf16_small_conv_ok
+
+    torch.manual_seed(0)
+    for ours, theirs in ((Conv3d(8, 8, 3, padding=1), torch.nn.Conv3d(8, 8, 3, padding=1)),
+                         (ConvTranspose3d(8, 8, 4, 2, 1), torch.nn.ConvTranspose3d(8, 8, 4, 2, 1))):
+        theirs.load_state_dict(ours.state_dict())
+        big, tiny = torch.randn(2, 8, 6, 6, 6), torch.randn(2, 8, 2, 2, 2)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert torch.equal(ours(big), theirs(big))
+            small = ours(tiny)
+        assert torch.equal(ours(tiny), theirs(tiny))
+        assert small.dtype == (torch.bfloat16 if cpu_bf16_small_conv_ok() else torch.float32)
+
+
 def test_two_step_unprojection_model(batch):
     torch.manual_seed(0)
     model = GRNN(SMOKE, unproject_method="two_step")
