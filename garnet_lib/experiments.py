@@ -278,7 +278,7 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
     series = {k: dict(record[k]) if record else {} for k in RECORD_SERIES}  # none, or unreadable: measured again
     scores = series["val_iou"]
     halt, best_at, _ = plateau_stop(scores, chunk, tolerance, max_iterations, rule_patience)
-    first = True
+    first, trained = True, False  # trained: some chunk of this call trained (the run is not read back)
     while True:
         target = halt or plateau_next(scores, chunk, max_iterations)
         if until is not None and (halt is None or halt > int(until)):
@@ -293,6 +293,7 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
                 f"at iteration {target}; its record {record_path.name} has measurements at {sorted(scores)}. "
                 f"{e}") from e
         first = False
+        trained = trained or not history.get("meta", {}).get("reused")
         if target not in scores:
             measured = held_out_score(model, val_set, prof.train.batch_size, Grid.from_config(prof.data))
             series["val_iou"][target], series["val_threshold"][target] = measured["iou"], measured["threshold"]
@@ -309,7 +310,11 @@ def train_until_plateau(name: str, profile, env: str, val_set: ViewSequenceDatas
                            "max_iterations": max_iterations}}
         save_json(record_path, record, indent=1)
         if halt is not None and halt == target:
-            return plateau_model(name, profile, env, seed, overrides, progress, init_from, run_dir)
+            # the kept model is read back from the run store, which marks it reused; a run that trained
+            # in this call is not (its seconds count as this run's training, runcost.ran_seconds)
+            model, history = plateau_model(name, profile, env, seed, overrides, progress, init_from, run_dir)
+            history["meta"]["reused"] = history["meta"].get("reused", False) and not trained
+            return model, history
         if until is not None and target == int(until):
             history.setdefault("meta", {}).update(plateau=plateau_record(name, profile, env, seed, overrides, run_dir))
             return model.eval(), history

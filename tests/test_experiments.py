@@ -205,6 +205,7 @@ def test_the_best_model_is_kept_and_reused_by_notebook_06(tmp_path, monkeypatch)
     record = plateau_record("lsm", prof, "single", overrides=over)
     assert (record["stopped_at"], record["best_at"]) == (4, 2) and len(hist["loss"]) == 4
     assert record["val_iou"] == {1: 0.5, 2: 0.6, 3: 0.55, 4: 0.58} and hist["meta"]["best_at"] == 2
+    assert not hist["meta"]["reused"]  # trained by this call, although its best model was read back
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path / "straight"))  # the same run trained to 2 alone
     two, _ = train_model("lsm", prof, "single", iterations=2, overrides={"train": over}, progress=False)
     monkeypatch.setenv("GARNET_CACHE", str(tmp_path))
@@ -241,6 +242,7 @@ def test_train_until_plateau_resumes_from_its_record(tmp_path, monkeypatch):
                                       progress=False)
     rec = hist["meta"]["plateau"]
     assert len(hist["loss"]) == rec["stopped_at"] and sorted(rec["val_iou"]) == list(range(1, rec["stopped_at"] + 1))
+    assert not hist["meta"].get("reused")  # trained here: notebook 03's cost record counts it as run
     assert all(0.1 <= t <= 0.9 for t in rec["val_threshold"].values())
     path = next(tmp_path.glob("checkpoints/smoke-single-lstm-*/plateau.json"))
     assert {int(k): v for k, v in json.loads(path.read_text())["val_iou"].items()} == rec["val_iou"]
