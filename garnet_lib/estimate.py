@@ -303,7 +303,9 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
     A notebook that ran from empty caches over several sittings (``tools/sittings.py``: its
     run_costs row then reads ``partial``, and covers its last sitting only) is measured by the sum of
     its sittings' wall seconds in ``<figures>/run_segments.csv`` (the first run after the basis: its
-    sittings up to the first that finished).
+    sittings up to the first that finished). So is a notebook of that run with no ``empty`` row at
+    all, from its one sitting: until the fix after f973ff3, notebook 03 recorded a run from empty as
+    ``partial``, counting the trainings that the held-out rule stopped as reused.
     Returns ``[]`` without a saved estimate."""
     from .runcost import read_run_costs
 
@@ -333,10 +335,11 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
                 segs.append(r)
                 if r["ended"] == "finished":
                     break
-            if kind == "empty" and len(segs) > 1 and segs[-1]["ended"] == "finished" and \
+            if kind == "empty" and segs and segs[-1]["ended"] == "finished" and \
                     not any(r["notebook"] == nb and r["caches"] == "empty" for r in runs):
                 measured = round(sum(float(r["wall_s"]) for r in segs), 1)
-                source = f"{len(segs)} sittings summed (run_segments.csv), {segs[0]['started_utc'][:16]} to {segs[-1]['ended_utc'][:16]}"
+                source = (f"{len(segs)} sittings summed (run_segments.csv), " if len(segs) > 1 else
+                          "its sitting (run_segments.csv), ") + f"{segs[0]['started_utc'][:16]} to {segs[-1]['ended_utc'][:16]}"
             estimated = next((float(e[c]) for c in FALLBACK[col] if e.get(c) not in (None, "")), None)
             if estimated is None and measured is None:
                 continue

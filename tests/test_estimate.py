@@ -90,7 +90,8 @@ def test_measurements_on_smoke_sized_data(tmp_path):
 
 def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
     """write_estimate then compare_to_run: only later runs on the same CPU kind count; a notebook run
-    from empty over two sittings is measured by their sum; error = (estimated - measured) / measured."""
+    from empty over two sittings is measured by their sum, one with no empty row by its one sitting;
+    error = (estimated - measured) / measured."""
     data = {env: (2.0, 0.5) for env in ENVIRONMENTS + (ROOMS,)}
     measured = E.Measured({"grnn": 0.6, "lsm": 0.9}, data, 1.0, "AVX2", "host speed gauge 90 GFLOP/s")
     rows = E.estimate(CPU, measured, recorded)
@@ -109,7 +110,9 @@ def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
             {"notebook": "02_unprojection_walkthrough", "profile": "cpu", "caches": "none", "wall_s": 8, "cpu": "AVX2",
              "finished_utc": "2000-01-01 00:00"},  # before the estimate's basis
             {"notebook": "03_recurrent_training", "profile": "cpu", "caches": "partial", "wall_s": 900, "cpu": "AVX2",
-             "finished_utc": later}]
+             "finished_utc": later},
+            {"notebook": "04_segmentation_clustering", "profile": "cpu", "caches": "partial", "wall_s": 70,
+             "cpu": "AVX2", "finished_utc": later}]
     _write(recorded / "run_costs.csv", RUN_COST_COLUMNS, runs)
     seg = ["notebook", "profile", "started_utc", "ended_utc", "wall_s", "wall_min", "ended"]
     _write(recorded / "run_segments.csv", seg,
@@ -118,7 +121,9 @@ def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
             {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "wall_s": 950,
              "ended": "finished"},
             {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "wall_s": 60,
-             "ended": "finished"}])  # a later rerun with its caches warm: not the run from empty
+             "ended": "finished"},  # a later rerun with its caches warm: not the run from empty
+            {"notebook": "04_segmentation_clustering", "profile": "cpu", "started_utc": later + ":00", "wall_s": 71,
+             "ended": "finished"}])  # one sitting, and no empty row: the sitting measures it
     got = {(r["notebook"], r["kind"]): r for r in E.compare_to_run(recorded)}
     one = got[("01_data_rendering", "empty")]
     assert one["measured_s"] == 100 and one["error_pct"] == pytest.approx(100 * (est["01_data_rendering"]["empty_s"] - 100) / 100, abs=0.05)
@@ -126,9 +131,12 @@ def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
     assert got[("02_unprojection_walkthrough", "cached")]["measured_s"] is None
     three = got[("03_recurrent_training", "empty")]
     assert three["measured_s"] == 1950 and "2 sittings" in three["measured_from"]
+    four = got[("04_segmentation_clustering", "empty")]
+    assert four["measured_s"] == 71 and four["measured_from"].startswith("its sitting")
     total = got[("total", "empty")]
-    assert total["measured_s"] == pytest.approx(2050) and total["estimated_s"] == pytest.approx(
-        est["01_data_rendering"]["empty_s"] + est["03_recurrent_training"]["empty_s"], abs=0.1)
+    assert total["measured_s"] == pytest.approx(2121) and total["estimated_s"] == pytest.approx(
+        est["01_data_rendering"]["empty_s"] + est["03_recurrent_training"]["empty_s"]
+        + est["04_segmentation_clustering"]["empty_s"], abs=0.1)
     assert E.write_comparison(recorded).name == "estimate_vs_run.csv"
     (recorded / "estimate.csv").unlink()
     assert E.compare_to_run(recorded) == [] and E.write_comparison(recorded) is None
