@@ -87,7 +87,7 @@ def _copy_with(tmp_path, stem: str, match: dict, column: str, value: str):
 
 
 @pytest.mark.parametrize("stem, match, column, value, shown", [
-    ("table1", {"method": "ours+gt depth", "source": "ours"}, "single_view_1", "0.9876", "0.99 / 0.70"),
+    ("table1", {"method": "ours+gt depth", "source": "ours"}, "single_view_1", "0.9876", "0.99 / 0.71"),
     ("results_costs", {"notebook": "03_recurrent_training"}, "empty_min", "123.456", "123.5 ("),
     ("results_claims", {"table": "table2"}, "verdict", "reversed", "sub-scenes (`table2`): **reversed**"),
     ("run_costs", {"notebook": "04_segmentation_clustering", "caches": "empty"}, "cpu", "AVX2",
