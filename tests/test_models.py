@@ -513,7 +513,8 @@ def _reference_sequence(gru: ConvGRU3d, xs, B, h0=None):
 @pytest.mark.parametrize("with_state", [False, True])
 def test_fused_gru_matches_equations_and_their_gradients(state_dtype, channels_last, with_state):
     """Float32: states and every gradient (inputs, initial state, weights, biases) equal those of the
-    equations written out with F.conv3d, to 1e-5; the first view's sliced-weight convolution included."""
+    equations written out with F.conv3d, to 1e-5 (gradients: 1e-5 + 1e-4 relative); the first view's
+    sliced-weight convolution included."""
     from garnet_lib.models.memory import run_memory_folded
 
     torch.manual_seed(0)
@@ -534,8 +535,10 @@ def test_fused_gru_matches_equations_and_their_gradients(state_dtype, channels_l
     assert got.dtype == torch.float32
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(state, want[-B:], atol=1e-5, rtol=1e-5)
+    # a weight gradient sums about 2000 products, which AVX512 kernels add in another order than the
+    # reference's convolutions: 1.2e-5 apart at 0.18 on an AMD EPYC of family 26, hence rtol 1e-4 here
     for a, b in zip(g_got, g_want):
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
 
 
 @pytest.mark.parametrize("state_dtype", ["compute", "float32"])

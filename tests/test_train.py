@@ -221,6 +221,10 @@ def _ddp_worker(rank, world_size, port, cache, arrays, out_dir):
     with open(os.path.join(out_dir, f"rank{rank}.json"), "w") as f:
         json.dump({"items": hist["items"], "loss": hist["loss"], "params": parameter_digest(model),
                    "pid": os.getpid(), "meta": hist["meta"]}, f)
+    # torch 2.13's gloo sometimes aborts a worker in the interpreter's teardown, after train_model has
+    # returned and destroyed the process group ("terminate called without an active exception", SIGABRT;
+    # 2 of 4 runs on an AMD EPYC of family 26): the worker's work is done and written, so it leaves at once
+    os._exit(0)
 
 
 def _free_port() -> int:
