@@ -460,10 +460,15 @@ def run_in_lab(chromium: str, lab: "Lab", rel: str, png: Path, timeout: float = 
                 time.sleep(0.5)
             page.locator(".jp-NotebookPanel:not(.lm-mod-hidden) .jp-Notebook").first.click(position={"x": 5, "y": 5})
             page.keyboard.press("Control+s")
-            deadline = time.time() + 60
+            deadline, pressed = time.time() + 60, time.time()
             while path.stat().st_mtime_ns == before or page.locator(".lm-TabBar-tab.jp-mod-current.jp-mod-dirty").count():
                 if time.time() > deadline:
                     raise RuntimeError("Ctrl+S did not save the notebook within 60 s")
+                if path.stat().st_mtime_ns != before and time.time() - pressed > 3:
+                    # saved, and dirty again: an output the server had buffered came after the save
+                    # (seen once in JupyterLab's log, "Replaying 1 buffered messages"); save again, as a reader would
+                    page.keyboard.press("Control+s")
+                    pressed = time.time()
                 time.sleep(0.3)
             page.screenshot(path=str(png), full_page=True)
         except PlaywrightError as e:
