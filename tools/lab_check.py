@@ -444,13 +444,16 @@ def run_in_lab(chromium: str, lab: "Lab", rel: str, png: Path, timeout: float = 
             page.locator(".lm-Menu-item:visible", has_text=RUN_ALL).first.click()
             page.locator(".jp-Dialog .jp-mod-accept").click()   # "Restart Kernel?": the accept button
             page.wait_for_selector(".jp-Dialog", state="detached")
-            started, idle_since, prompts = time.time(), None, []
+            started, idle_since, prompts, seen = time.time(), None, [], False
             while True:
                 prompts = page.evaluate(_PROMPTS_JS)
                 numbered = bool(prompts) and all(re.fullmatch(r"\[\d+\]:", p) for p in prompts)
                 queued = any(p == "[*]:" for p in prompts)
                 busy = kernel_busy(lab)
-                if numbered and not busy:
+                # seen: the run has started. Until then the prompts still show the committed run's numbers
+                # and the restarting kernel may read idle: a save then caught 6 of 9 cells run
+                seen = seen or busy or queued
+                if numbered and not busy and seen:
                     break
                 idle_since = None if (busy or queued) else (idle_since or time.time())
                 if idle_since and time.time() - idle_since > 5 and time.time() - started > 10:
