@@ -304,7 +304,7 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
     run_costs row then reads ``partial``, and covers its last sitting only) is measured by the sum of
     its sittings' wall seconds in ``<figures>/run_segments.csv`` (the first run after the basis: its
     sittings up to the first that finished). So is a notebook of that run with no ``empty`` row at
-    all, from its one sitting: until the fix after f973ff3, notebook 03 recorded a run from empty as
+    all, from its one sitting: before 7906e9c, notebook 03 recorded a run from empty as
     ``partial``, counting the trainings that the held-out rule stopped as reused.
     Returns ``[]`` without a saved estimate."""
     from .runcost import read_run_costs

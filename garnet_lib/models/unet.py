@@ -120,27 +120,26 @@ def _fp32_on_this_cpu(conv, x: torch.Tensor) -> bool:
             and any(k >= s for k, s in zip(conv.kernel_size, x.shape[2:])) and not cpu_bf16_small_conv_ok())
 
 
-class Conv3d(nn.Conv3d):
-    """``nn.Conv3d`` that computes in fp32, outside autocast, where :func:`_fp32_on_this_cpu`: the
-    U-Net's bottleneck (a 3^3 kernel on a 2^3 input) and the policy's last convolutions. These are
-    the smallest convolutions of the networks, so fp32 costs nothing measurable. Elsewhere, and on
-    every CPU whose bf16 gradient is right, it is ``nn.Conv3d`` itself, to the bit."""
+class _Fp32WhereBroken:
+    """The forward of :class:`Conv3d` and :class:`ConvTranspose3d`: in fp32, outside autocast, where
+    :func:`_fp32_on_this_cpu`; else the torch class's own forward, to the bit."""
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, *args) -> torch.Tensor:
         if _fp32_on_this_cpu(self, x):
             with torch.autocast("cpu", enabled=False):
-                return super().forward(x.float())
-        return super().forward(x)
+                return super().forward(x.float(), *args)
+        return super().forward(x, *args)
 
 
-class ConvTranspose3d(nn.ConvTranspose3d):
+class Conv3d(_Fp32WhereBroken, nn.Conv3d):
+    """``nn.Conv3d`` that computes in fp32 where :func:`_fp32_on_this_cpu`: the U-Net's bottleneck
+    (a 3^3 kernel on a 2^3 input) and the policy's last convolutions. These are the smallest
+    convolutions of the networks, so fp32 costs nothing measurable. Elsewhere, and on every CPU whose
+    bf16 gradient is right, it is ``nn.Conv3d`` itself."""
+
+
+class ConvTranspose3d(_Fp32WhereBroken, nn.ConvTranspose3d):
     """``nn.ConvTranspose3d`` with :class:`Conv3d`'s fp32 rule (the same oneDNN weight gradient)."""
-
-    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
-        if _fp32_on_this_cpu(self, x):
-            with torch.autocast("cpu", enabled=False):
-                return super().forward(x.float(), output_size)
-        return super().forward(x, output_size)
 
 
 class ConvBlock(nn.Sequential):
