@@ -317,6 +317,15 @@ for env in ENVIRONMENTS:
               f"from view 1 to 4 {pv[-1] - pv[0]:+.2f} (paper {paper[-1] - paper[0]:+.2f})")
 
 # %% [markdown] tags=[]
+# **With more training.** Whether these verdicts are the budget's or the methods' is the question of
+# notebook 09 (`make longer`, hours, so not part of `make reproduce`): ours, LSM and LSM + depth on
+# single objects, each with the setting above, trained until their held-out IoU plateaus or for 8
+# times the lengths of this notebook. It asks whether LSM overtakes ours after view 1, and how far each
+# method's gain from view 1 to view 4 grows. Its executed notebook is `notebooks/09_longer_training.ipynb`,
+# its answers `figures/09_answers.csv` (with intervals, paired on this notebook's test sequences) and its
+# table `figures/09_longer_training.md`; the README's results section quotes the answers.
+
+# %% [markdown] tags=[]
 # ### How much the later views change the 1D-LSTM's prediction
 # In Table 1, compare the 1D-LSTM's IoU across the four views with ours'. A measurement on test
 # sequences: how much its prediction changes after each later view, and how different its final
