@@ -140,5 +140,9 @@ lab: env lab-config
 lab-check: env lab-config
 	$(PY) tools/lab_check.py
 
+# Empties the caches: .cache/ and build/ here, and where $GARNET_CACHE moves the cache, its data,
+# checkpoints and evaluation results (only those three folders: the variable may name a shared parent).
 clean-cache:
 	rm -rf .cache build
+	@if [ -n "$${GARNET_CACHE:-}" ]; then echo "rm -rf $$GARNET_CACHE/{data,checkpoints,results}"; \
+		rm -rf "$$GARNET_CACHE/data" "$$GARNET_CACHE/checkpoints" "$$GARNET_CACHE/results"; fi
