@@ -303,7 +303,17 @@ def _others(fig: Figures) -> list[str]:
                "`03_view_sensitivity`, `05_worst_first_view`, `05_oneway_val`.")
     if (fig.folder / "09_answers.csv").exists():  # the study of more training, run by `make longer` alone
         answers = fig.rows("09_answers", "comparison", "view", "mean", "lo", "hi", "verdict")
-        out.append("- With more training (notebook `09_longer_training`, `make longer`; `figures/09_longer_training.md`): "
+        study = fig.rows("09_longer_training", "model", "budget", "iterations", "kept", "view_1", "view_4")
+        budgets = {}
+        for r in study:
+            budgets.setdefault(r["model"], {})[r["budget"]] = r
+        runs = [f"{m} {b['notebook 03']['kept']} → {b['longer']['kept']} iterations, "
+                f"{_f(b['notebook 03']['view_1'])} / {_f(b['notebook 03']['view_4'])} → "
+                f"{_f(b['longer']['view_1'])} / {_f(b['longer']['view_4'])}"
+                for m, b in budgets.items() if {"notebook 03", "longer"} <= set(b)]
+        out.append("- With more training (notebook `09_longer_training`, `make longer`; `figures/09_longer_training.md`), "
+                   "the model kept and its test IoU after view 1 / view 4, notebook 03's run → the longer one: "
+                   + "; ".join(runs) + ". The answers, paired on the same test sequences: "
                    + "; ".join(f"{r['comparison']} ({r['view']}) {_f(r['mean'], 3)} [{_f(r['lo'], 3)}, "
                                f"{_f(r['hi'], 3)}]: **{r['verdict']}**" for r in answers) + ".")
     return out
@@ -318,7 +328,8 @@ def _costs(fig: Figures) -> list[str]:
     for r in runs:
         kinds.setdefault(r["notebook"], set()).add(r["cpu"] or "unrecorded")
     all_kinds = sorted(set().union(*kinds.values())) if kinds else []
-    empty = sorted(r["finished_utc"] for r in runs if r["caches"] == "empty")
+    listed = {c["notebook"] for c in rows}  # the notebooks of `make reproduce` (not `make longer`'s)
+    empty = sorted(r["finished_utc"] for r in runs if r["caches"] == "empty" and r["notebook"] in listed)
     out = ["**What the recorded runs cost** (`figures/results_costs.md`, from `figures/run_costs.csv`; profile "
            + ", ".join(f"`{p}`" for p in profiles) + "): each notebook's last run of each kind, minutes "
            "(host steal), and its peak memory from empty caches.", "",

@@ -92,6 +92,9 @@ def _copy_with(tmp_path, stem: str, match: dict, column: str, value: str):
     ("results_claims", {"table": "table2"}, "verdict", "reversed", "sub-scenes (`table2`): **reversed**"),
     ("run_costs", {"notebook": "04_segmentation_clustering", "caches": "empty"}, "cpu", "AVX2",
      "`AVX2`, `AVX512+bf16`"),
+    ("09_longer_training", {"model": "LSM", "budget": "longer"}, "kept", "4875", "LSM 750 → 4875 iterations"),
+    ("09_answers", {"comparison": "LSM − ours+gt depth"}, "verdict", "not resolved",
+     "LSM − ours+gt depth (1) -0.277 [-0.301, -0.255]: **not resolved**"),
 ])
 def test_a_changed_csv_value_changes_the_section(tmp_path, stem, match, column, value, shown):
     before = readme.render(FIGURES)
@@ -99,6 +102,12 @@ def test_a_changed_csv_value_changes_the_section(tmp_path, stem, match, column, 
     after = readme.render(_copy_with(tmp_path, stem, match, column, value))
     assert after != before
     assert shown in after
+
+
+def test_the_from_empty_dates_are_those_of_make_reproduce_not_make_longer(tmp_path):
+    figs = _copy_with(tmp_path, "run_costs", {"notebook": "09_longer_training", "caches": "empty"},
+                      "finished_utc", "2027-01-01 00:00")
+    assert "2027-01-01" not in readme.render(figs)
 
 
 def test_the_avx2_pointer_goes_when_an_avx2_run_is_recorded(tmp_path):
