@@ -348,6 +348,10 @@ def _costs(fig: Figures) -> list[str]:
                      "those of the notebook that had the most.")
     if empty:
         notes.append(f"The runs from empty caches finished between {empty[0]} and {empty[-1]} UTC.")
+    for r in fig.rows("run_costs", "notebook", "profile", "caches", "wall_s", "peak_rss_mb", "cpu", "finished_utc"):
+        if r["notebook"] not in listed and r["profile"] in profiles and r["caches"] == "empty":
+            notes.append(f"Not in the table: `{r['notebook']}` (`make longer`), from empty, {_f(r['wall_s'], 0)} s "
+                         f"on `{r['cpu']}`, peak {_f(r['peak_rss_mb'], 0)} MB, finished {r['finished_utc']} UTC.")
     notes.append("CPU kinds recorded: " + (", ".join(f"`{k}`" for k in all_kinds) or "none") + ".")
     if not any(k.startswith("AVX2") for k in all_kinds):
         notes.append("No run on an `AVX2` CPU (where everything runs in `fp32`) is recorded: there, as on any "
