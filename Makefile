@@ -130,8 +130,9 @@ lab-config:
 	@echo '{"@jupyterlab/apputils-extension:notification": {"fetchNews": "false", "checkForUpdates": false}}' \
 		> $(LAB_APP)/settings/overrides.d/garnet.json
 
+# As root (a container, these machines) Jupyter refuses to start without --allow-root.
 lab: env lab-config
-	$(VENV)/bin/jupyter lab notebooks
+	$(VENV)/bin/jupyter lab $$(if [ "$$(id -u)" = 0 ]; then echo --allow-root; fi) notebooks
 
 # Opens every notebook in headless Chromium through a throw-away JupyterLab and fails on a page
 # without figures, with a dead widget or with a dialog; then runs notebook 02 (smoke, in a copy) as a
