@@ -78,7 +78,7 @@ def main() -> None:
         for r in range(args.rounds):
             b_all += bare(args.steps)
             _, h = train_model(args.model, p, env=args.env, iterations=args.steps * (r + 1), progress=False,
-                               arrays=arrays)
+                               arrays=arrays, extend=r > 0)  # continue the finished run on purpose
             l_all += h["seconds"][-args.steps:]
             print(f"round {r}: bare step {np.median(b_all[-args.steps:]):.3f} s, "
                   f"train_model {np.median(l_all[-args.steps:]):.3f} s")
