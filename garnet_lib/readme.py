@@ -304,13 +304,11 @@ def _others(fig: Figures) -> list[str]:
     if (fig.folder / "09_answers.csv").exists():  # the study of more training, run by `make longer` alone
         answers = fig.rows("09_answers", "comparison", "view", "mean", "lo", "hi", "verdict")
         study = fig.rows("09_longer_training", "model", "budget", "iterations", "kept", "view_1", "view_4")
-        budgets = {}
+        budgets = {}  # model: its rows in the CSV's order, notebook 03's budget first (longer.BUDGETS)
         for r in study:
-            budgets.setdefault(r["model"], {})[r["budget"]] = r
-        runs = [f"{m} {b['notebook 03']['kept']} → {b['longer']['kept']} iterations, "
-                f"{_f(b['notebook 03']['view_1'])} / {_f(b['notebook 03']['view_4'])} → "
-                f"{_f(b['longer']['view_1'])} / {_f(b['longer']['view_4'])}"
-                for m, b in budgets.items() if {"notebook 03", "longer"} <= set(b)]
+            budgets.setdefault(r["model"], []).append(r)
+        runs = [f"{m} {rs[0]['kept']} → {rs[-1]['kept']} iterations, {_f(rs[0]['view_1'])} / {_f(rs[0]['view_4'])} → "
+                f"{_f(rs[-1]['view_1'])} / {_f(rs[-1]['view_4'])}" for m, rs in budgets.items() if len(rs) > 1]
         out.append("- With more training (notebook `09_longer_training`, `make longer`; `figures/09_longer_training.md`), "
                    "the model kept and its test IoU after view 1 / view 4, notebook 03's run → the longer one: "
                    + "; ".join(runs) + ". The answers, paired on the same test sequences: "
@@ -322,7 +320,7 @@ def _others(fig: Figures) -> list[str]:
 def _costs(fig: Figures) -> list[str]:
     cols = ["notebook"] + [f"{k}_{c}" for k in COST_KINDS for c in ("min", "gb", "steal")]
     rows = fig.rows("results_costs", *cols)
-    runs = fig.rows("run_costs", "notebook", "profile", "caches", "cpu", "finished_utc")
+    runs = fig.rows("run_costs", "notebook", "profile", "caches", "cpu", "finished_utc", "wall_s", "peak_rss_mb")
     profiles = sorted({r["profile"] for r in runs if r["notebook"] in {c["notebook"] for c in rows}})
     kinds = {}
     for r in runs:
@@ -348,9 +346,9 @@ def _costs(fig: Figures) -> list[str]:
                      "those of the notebook that had the most.")
     if empty:
         notes.append(f"The runs from empty caches finished between {empty[0]} and {empty[-1]} UTC.")
-    for r in fig.rows("run_costs", "notebook", "profile", "caches", "wall_s", "peak_rss_mb", "cpu", "finished_utc"):
+    for r in runs:
         if r["notebook"] not in listed and r["profile"] in profiles and r["caches"] == "empty":
-            notes.append(f"Not in the table: `{r['notebook']}` (`make longer`), from empty, {_f(r['wall_s'], 0)} s "
+            notes.append(f"Not in the table: `{r['notebook']}` (not part of `make reproduce`), from empty, {_f(r['wall_s'], 0)} s "
                          f"on `{r['cpu']}`, peak {_f(r['peak_rss_mb'], 0)} MB, finished {r['finished_utc']} UTC.")
     notes.append("CPU kinds recorded: " + (", ".join(f"`{k}`" for k in all_kinds) or "none") + ".")
     if not any(k.startswith("AVX2") for k in all_kinds):

@@ -110,7 +110,7 @@ def test_the_from_empty_dates_are_those_of_make_reproduce_not_make_longer(tmp_pa
     text = readme.render(figs)
     between = re.search(r"The runs from empty caches finished between [^.]*\.", text).group(0)
     assert "2027-01-01" not in between
-    assert "`09_longer_training` (`make longer`), from empty, " in text and "finished 2027-01-01 00:00 UTC" in text
+    assert "`09_longer_training` (not part of `make reproduce`), from empty, " in text and "finished 2027-01-01 00:00 UTC" in text
 
 
 def test_the_avx2_pointer_goes_when_an_avx2_run_is_recorded(tmp_path):
