@@ -2,8 +2,8 @@
 
 Every trained thing of the workbook goes through this module: reconstruction models, depthnets and
 segmentation fine-tunes (:func:`garnet_lib.train.train_model`), the baselines' held-out records
-(:func:`garnet_lib.experiments.train_until_plateau`) and policies
-(:func:`garnet_lib.policy.train_policy`).
+(:func:`garnet_lib.experiments.train_until_plateau`), policies
+(:func:`garnet_lib.policy.train_policy`) and tree policies (:func:`garnet_lib.policy.fit_tree_policies`).
 
 Identity
     A reconstruction run is identified by :func:`run_config`: the profile (every field but
@@ -12,13 +12,15 @@ Identity
     (:data:`garnet_lib.camera.WALK_RULE`), the world size, the data (the cache folder's name, which
     carries :data:`garnet_lib.data.GENERATOR_VERSION`, or the digest of arrays passed in) and, for a
     run started from other checkpoints, their identities. A policy's identity is
-    :func:`garnet_lib.policy.policy_run_config` (``"kind": "policy"``). Its hash names the folder.
+    :func:`garnet_lib.policy.policy_run_config` (``"kind": "policy"``), a set of tree policies'
+    :func:`garnet_lib.policy.tree_policy_run_config` (``"kind": "tree-policy"``). Its hash names the folder.
 Paths
     :func:`checkpoint_dir` is the one place a run's folder is built,
     ``<cache_root()>/checkpoints/<profile>-<env>-<model or kind>-<hash>/``, and :func:`run_file` the
     one place a file in it is named: ``checkpoint.pt`` (:data:`CHECKPOINT_FILE`) and ``history.json``
     of a reconstruction run, ``policy.pt`` (:data:`POLICY_FILE`) of a policy, ``plateau.json``
-    (:data:`PLATEAU_FILE`) of a held-out record.
+    (:data:`PLATEAU_FILE`) of a held-out record, ``tree_policy.pt`` (:data:`TREE_POLICY_FILE`) of the tree
+    policies fitted on one reconstruction's search trees.
 Writing
     Every file is written to a temporary name and renamed (:func:`save_state`, :func:`save_json`),
     so an interrupted write never leaves a truncated file under the real name.
@@ -67,6 +69,7 @@ HISTORY_FILE = "history.json"
 POLICY_FILE = "policy.pt"
 PLATEAU_FILE = "plateau.json"
 BEST_FILE = "best.pt"
+TREE_POLICY_FILE = "tree_policy.pt"
 #: The keys every stored training state has (:func:`read_state`).
 STATE_KEYS = frozenset({"model", "optimizer", "iteration", "history", "config", "hash", "done"})
 
@@ -156,8 +159,8 @@ def checkpoint_dir(cfg: dict) -> Path:
 
 def run_file(cfg: dict, name: str = CHECKPOINT_FILE) -> Path:
     """The file ``name`` (:data:`CHECKPOINT_FILE`, :data:`HISTORY_FILE`, :data:`POLICY_FILE`,
-    :data:`PLATEAU_FILE`, :data:`BEST_FILE`) of the run identified by ``cfg``, in its :func:`checkpoint_dir`."""
-    if name not in (CHECKPOINT_FILE, HISTORY_FILE, POLICY_FILE, PLATEAU_FILE, BEST_FILE):
+    :data:`PLATEAU_FILE`, :data:`BEST_FILE`, :data:`TREE_POLICY_FILE`) of the run identified by ``cfg``, in its :func:`checkpoint_dir`."""
+    if name not in (CHECKPOINT_FILE, HISTORY_FILE, POLICY_FILE, PLATEAU_FILE, BEST_FILE, TREE_POLICY_FILE):
         raise ValueError(f"run_file: unknown file {name!r} of a run folder")
     return checkpoint_dir(cfg) / name
 

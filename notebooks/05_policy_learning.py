@@ -172,24 +172,24 @@ viz.save(viz.reward_curves({env: {s: h for s, (_, h) in policies[env].items()} f
 # %% [markdown] tags=[]
 # ## The tree policy (beyond the paper)
 # The search trees of `budget.policy_tree_scenes` training scenes (from `budget.policy_tree_first_views`
-# first views each) and of the val scenes are tabulated once (cached, shared by every seed). Both
+# first views each) and of the val scenes are tabulated once (shared by every seed). Both
 # objectives are fitted with the first seed and scored on the val trees (the mean final IoU of the
-# policy's arg-max paths); the better one trains the three seeds. The training curves follow.
+# policy's arg-max paths); the better one trains the three seeds. The fitted policies are kept in
+# the run store beside the REINFORCE checkpoints (`policy.fit_tree_policies`): a later run reads them
+# back without tabulating a training tree again. The training curves follow.
 
 # %% tags=[]
 tree_policies, tree_fit = {}, {}
 for env in ENVS:
-    train_env = policy.make_envs(profile, recon[env][0], env, splits=("train",))["train"]
-    train_trees = policy.split_trees(train_env, budget.policy_tree_scenes, budget.policy_tree_first_views, N_VIEWS, SEED)
-    del train_env
-    val_trees = policy.split_trees(envs[env]["val"], budget.policy_val_scenes, budget.policy_val_first_views, N_VIEWS,
-                                   SEED + 1)
-    tree_fit[env] = policy.train_tree_policies(train_trees, val_trees, envs[env]["val"].sphere, POLICY_SEEDS, tree_cfg)
+    tree_fit[env] = policy.fit_tree_policies(
+        profile, recon[env][0], env, recon[env][1], envs[env]["val"], POLICY_SEEDS, tree_cfg,
+        train_scenes=budget.policy_tree_scenes, train_first_views=budget.policy_tree_first_views,
+        val_scenes=budget.policy_val_scenes, val_first_views=budget.policy_val_first_views, n_views=N_VIEWS, seed=SEED)
     tree_policies[env] = tree_fit[env]["policies"]
-    print(f"{env}: {len(train_trees)} training trees, {len(val_trees)} val trees; val IoU of the first seed by objective: "
+    print(f"{env}: {tree_fit[env]['trees']['train']} training trees, {tree_fit[env]['trees']['val']} val trees; "
+          "val IoU of the first seed by objective: "
           + ", ".join(f"{o} {v:.4f}" for o, v in tree_fit[env]["val_iou"].items())
           + f"; chosen: {tree_fit[env]['objective']}")
-    del train_trees, val_trees
 viz.save(viz.tree_policy_curves({env: {s: h for s, (_, h) in tree_policies[env].items()} for env in ENVS}),
          "05_tree_policy_curves.png")
 
@@ -356,8 +356,9 @@ for i in range(min(TRAJECTORY_EPISODES, len(res_m["scene"]))):
         + f", IoU {res_m['iou'][name][i, -1]:.2f}" for name in ["oneway", res_m["active"][0]] + res_m["tree"][:1]))
 
 # %% tags=[]
-cost.finish_runs(runcost.ran_seconds(h for env in ENVS for _, h in policies[env].values()),
-                 sum(len(policies[env]) for env in ENVS), what="policies",
+cost.finish_runs(runcost.ran_seconds(h for env in ENVS for _, h in policies[env].values())
+                 + [tree_fit[env]["seconds"] for env in ENVS if not tree_fit[env]["reused"]],
+                 sum(len(policies[env]) for env in ENVS) + len(ENVS), what="policies and tree-policy fits",
                  details=f"{cfg.episodes} episodes each, {sum(len(r['scene']) for r in results.values())} test episodes "
                          f"({budget.policy_test_scenes} scenes x {budget.policy_first_views} first views x {len(ENVS)} envs)")
 print(cost)

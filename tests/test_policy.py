@@ -289,6 +289,50 @@ def test_a_tree_policy_learns_the_trees_it_is_trained_on(env):
     assert pol.choose_path(trees[0], env.sphere) == choice
 
 
+def test_tree_policies_are_stored_and_read_back_without_a_training_tree(env, cache, monkeypatch):
+    from garnet_lib.policy import notebook as NB
+
+    loads = []
+
+    def fake_make_envs(profile, model, env_name, amp="auto", splits=("train", "val", "test")):
+        loads.append(splits)
+        return {"train": env}
+
+    monkeypatch.setattr(NB, "make_envs", fake_make_envs)
+    cfg = P.TreePolicyConfig(steps=8, batch_trees=2, eval_every=4, hidden=16)
+    kw = dict(train_scenes=2, train_first_views=1, val_scenes=1, val_first_views=1, n_views=3, seed=0,
+              progress=False)
+    first = P.fit_tree_policies(PROFILE, env.model, "multi", "abc@1", env, [0, 1], cfg, **kw)
+    assert not first["reused"] and loads == [("train",)] and first["trees"] == {"train": 2, "val": 1}
+    run = P.tree_policy_run_config(PROFILE, "multi", "abc@1", cfg, [0, 1], env.threshold,
+                                   {"train": [2, 1, 0], "val": [1, 1, 1], "n_views": 3})
+    path = P.tree_policy_path(run)
+    assert path.exists() and path.parent.name.startswith("smoke-multi-tree-policy-")
+    again = P.fit_tree_policies(PROFILE, env.model, "multi", "abc@1", env, [0, 1], cfg, **kw)
+    assert again["reused"] and loads == [("train",)]  # neither the training split nor a tree again
+    assert again["objective"] == first["objective"] and again["val_iou"] == first["val_iou"]
+    tree = P.search_tree(env, 0, MIDDLE_VIEW, 3, features=P.memory_features)
+    for s in (0, 1):
+        (p1, h1), (p2, h2) = first["policies"][s], again["policies"][s]
+        assert h1 == h2 and all(torch.equal(v, p2.state_dict()[k]) for k, v in p1.state_dict().items())
+        assert p1.choose_path(tree, env.sphere) == p2.choose_path(tree, env.sphere)
+    # another reconstruction is another identity: a fit of its own, never the stored one
+    other = P.fit_tree_policies(PROFILE, env.model, "multi", "abc@2", env, [0, 1], cfg, **kw)
+    assert not other["reused"] and len(loads) == 2
+    # a file whose stored identity differs from its folder's is refused
+    state = torch.load(path, weights_only=True)
+    state["config"] = dict(state["config"], seeds=[5])
+    torch.save(state, path)
+    with pytest.raises(CheckpointMismatchError, match="tree policies"):
+        P.fit_tree_policies(PROFILE, env.model, "multi", "abc@1", env, [0, 1], cfg, **kw)
+    # a truncated file is moved aside with a warning and the fit runs again
+    path.write_bytes(b"not a torch file")
+    with pytest.warns(RuntimeWarning, match="unreadable"):
+        redo = P.fit_tree_policies(PROFILE, env.model, "multi", "abc@1", env, [0, 1], cfg, **kw)
+    assert not redo["reused"] and path.with_name(path.name + ".corrupt").exists()
+    assert redo["objective"] == first["objective"] and redo["val_iou"] == first["val_iou"]
+
+
 # -- REINFORCE ------------------------------------------------------------------------------------
 
 def test_reinforce_finds_the_best_arm_of_a_toy_bandit():

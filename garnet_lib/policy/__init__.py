@@ -58,7 +58,11 @@ Checkpoints (:func:`train_policy`)
     updates and at the end, atomically, with everything a resumed training needs to give the very
     same bytes; loaded with ``weights_only=True``; reused only when finished and its stored identity
     and length equal the request (:class:`garnet_lib.checkpoints.CheckpointMismatchError` otherwise).
-    The tree policy trains in seconds from the cached trees and is not stored.
+    The tree policies of one reconstruction (every seed, both objectives' choice, their histories)
+    are stored the same way by :func:`fit_tree_policies`:
+    ``cache_root()/checkpoints/<profile>-<env>-tree-policy-<hash>/tree_policy.pt``, the hash of
+    :func:`tree_policy_run_config` (also the episodes of the training and val trees); once stored,
+    neither the training split nor a training search tree is touched again.
 """
 from .env import MASKED_LOGIT, N_ACTIONS, ActiveEnv, Episodes, masked_distribution, rollout
 from .reinforce import (POLICY_CHECKPOINT_EVERY, POLICY_VERSION, PolicyConfig, leave_one_out,
@@ -69,8 +73,9 @@ from .search import (BASELINES, ONEWAY_DIRECTIONS, POOL, SearchTree, best_open_l
                      planned_actions, policy_chooser, search_tree, tabulate_trees, worst_first_view)
 from .exact import (OBJECTIVES, TreePolicyConfig, TreePolicyNet, best_moves, fit_tree_policy, mean_final_iou,
                     pose_inputs, tree_choice, tree_value)
-from .notebook import (evaluate_test, make_envs, reconstruction_model, split_trees, train_policies,
-                       train_tree_policies, val_oneway)
+from .notebook import (TREE_POLICY_VERSION, evaluate_test, fit_tree_policies, make_envs, reconstruction_model,
+                       split_trees, train_policies, train_tree_policies, tree_policy_path, tree_policy_run_config,
+                       val_oneway)
 from .tables import (SEEDED, TABLE3_LABELS, TABLE3_METHODS, oneway_table, paper_table3, table3_claims,
                      table3_markdown, table3_rows, worst_first_view_table)
 
@@ -81,7 +86,8 @@ __all__ = ["MASKED_LOGIT", "N_ACTIONS", "ActiveEnv", "Episodes", "masked_distrib
            "choose_oneway", "evaluate_policies", "first_views", "fixed_chooser", "memory_features", "oneway_actions",
            "percent_increase", "planned_actions", "policy_chooser", "search_tree", "tabulate_trees",
            "worst_first_view", "OBJECTIVES", "TreePolicyConfig", "TreePolicyNet", "best_moves", "fit_tree_policy",
-           "mean_final_iou", "pose_inputs", "tree_choice", "tree_value", "evaluate_test", "make_envs",
+           "mean_final_iou", "pose_inputs", "tree_choice", "tree_value", "TREE_POLICY_VERSION", "evaluate_test",
+           "fit_tree_policies", "make_envs", "tree_policy_path", "tree_policy_run_config",
            "reconstruction_model", "split_trees", "train_policies", "train_tree_policies", "val_oneway", "SEEDED",
            "TABLE3_LABELS", "TABLE3_METHODS", "oneway_table", "paper_table3", "table3_claims", "table3_markdown",
            "table3_rows", "worst_first_view_table"]

@@ -3,15 +3,28 @@
 See :mod:`garnet_lib.policy` for the method as a whole."""
 from __future__ import annotations
 
+import dataclasses
+import json
+import time
+
 import numpy as np
 import torch
 
-from ..data import ViewSequenceDataset
+from ..checkpoints import TREE_POLICY_FILE, load_checkpoint, run_file, save_state
+from ..config import config_hash
+from ..data import ViewSequenceDataset, dataset_dir
 
 from .env import ActiveEnv
-from .exact import OBJECTIVES, TreePolicyConfig, fit_tree_policy
+from .exact import OBJECTIVES, TreePolicyConfig, TreePolicyNet, fit_tree_policy
 from .reinforce import PolicyConfig, reconstruction_id, train_policy
-from .search import choose_oneway, evaluate_policies, first_views, tabulate_trees
+from .search import POOL, choose_oneway, evaluate_policies, first_views, tabulate_trees
+
+#: Bump when the tree policy's training or its trees change in a way its stored identity would not show.
+TREE_POLICY_VERSION = 1
+
+#: What every stored set of tree policies (:func:`fit_tree_policies`) holds.
+_TREE_POLICY_KEYS = frozenset({"config", "hash", "done", "objective", "val_iou", "trees", "n_features", "n_pose",
+                               "policies", "history", "seconds"})
 
 
 def reconstruction_model(profile, env_name: str) -> tuple[torch.nn.Module, str]:
@@ -85,6 +98,78 @@ def train_tree_policies(train_trees: list, val_trees: list, sphere, seeds, cfg: 
     for s in seeds[1:]:
         out[s] = fit_tree_policy(train_trees, val_trees, sphere, c, s, progress)
     return {"policies": out, "objective": chosen, "val_iou": scores}
+
+
+def tree_policy_run_config(profile, env_name: str, recon_id: str, cfg: TreePolicyConfig, seeds, threshold: float,
+                           episodes: dict) -> dict:
+    """The identity of the tree policies of :func:`fit_tree_policies` (hashed into their folder's
+    name): the profile, the environment, the reconstruction checkpoint (``"<hash>@<iterations>"``),
+    the data, the IoU threshold, :class:`TreePolicyConfig`, the seeds, the episodes of the training
+    and val trees (``episodes``: ``{"train": [scenes, first views per scene, seed], "val": [...],
+    "n_views": n}``), :data:`garnet_lib.policy.POOL` and :data:`TREE_POLICY_VERSION`."""
+    return json.loads(json.dumps({
+        "kind": "tree-policy", "version": TREE_POLICY_VERSION, "profile": profile.to_dict(), "env": env_name,
+        "reconstruction": str(recon_id), "data": dataset_dir(profile.name, profile.data, 0).name,
+        "threshold": float(threshold), "tree_policy": dataclasses.asdict(cfg), "seeds": [int(s) for s in seeds],
+        "episodes": episodes, "pool": int(POOL)}, sort_keys=True, default=str))
+
+
+def tree_policy_path(run: dict):
+    """The file of the tree policies ``run`` (:func:`tree_policy_run_config`) in the run store:
+    ``cache_root()/checkpoints/<profile>-<env>-tree-policy-<hash>/tree_policy.pt``."""
+    return run_file(run, TREE_POLICY_FILE)
+
+
+def fit_tree_policies(profile, model, env_name: str, recon_id: str, val_env: ActiveEnv, seeds,
+                      cfg: TreePolicyConfig | None = None, *, train_scenes: int, train_first_views: int,
+                      val_scenes: int, val_first_views: int, n_views: int = 4, seed: int = 0,
+                      retrain: bool = False, progress: bool = True) -> dict:
+    """Notebook 05's tree policies of ``env_name``, kept in the run store like any trained run.
+
+    When :func:`tree_policy_path` holds a finished set for this identity
+    (:func:`tree_policy_run_config`), it is read back (``weights_only``) and neither the training
+    split nor a search tree is touched. Otherwise: the search trees of the first ``train_scenes``
+    training scenes from ``train_first_views`` first views each (seed ``seed``; the training split
+    of ``model``'s data is loaded for it, then freed) and of ``val_scenes`` scenes of ``val_env``'s
+    split (seed ``seed + 1``), :func:`train_tree_policies` on them, and the result is written
+    atomically. A stored set of another identity raises
+    :class:`garnet_lib.checkpoints.CheckpointMismatchError`; ``retrain`` overwrites it.
+
+    Returns :func:`train_tree_policies`' dict plus ``"trees": {"train": n, "val": n}`` (how many
+    trees trained and checked it), ``"seconds"`` (the fit's, trees included, when it ran) and
+    ``"reused"``."""
+    cfg = cfg or TreePolicyConfig()
+    seeds = [int(s) for s in seeds]
+    episodes = {"train": [int(train_scenes), int(train_first_views), int(seed)],
+                "val": [int(val_scenes), int(val_first_views), int(seed) + 1], "n_views": int(n_views)}
+    run = tree_policy_run_config(profile, env_name, recon_id, cfg, seeds, val_env.threshold, episodes)
+    h = config_hash(run)
+    path = tree_policy_path(run)
+    state = None if retrain else load_checkpoint(path, run, h, required=_TREE_POLICY_KEYS, what="tree policies")
+    if state is not None and state["done"]:
+        pols = {}
+        for s in seeds:
+            net = TreePolicyNet(int(state["n_features"]), int(state["n_pose"]), cfg.hidden)
+            net.load_state_dict(state["policies"][str(s)])
+            pols[s] = (net.eval(), state["history"][str(s)])
+        return {"policies": pols, "objective": state["objective"], "val_iou": dict(state["val_iou"]),
+                "trees": dict(state["trees"]), "seconds": float(state["seconds"]), "reused": True}
+    t0 = time.perf_counter()
+    train_env = make_envs(profile, model, env_name, val_env.amp, splits=("train",))["train"]
+    train_trees = split_trees(train_env, train_scenes, train_first_views, n_views, seed, progress)
+    del train_env
+    val_trees = split_trees(val_env, val_scenes, val_first_views, n_views, seed + 1, progress)
+    out = train_tree_policies(train_trees, val_trees, val_env.sphere, seeds, cfg, progress)
+    out["trees"] = {"train": len(train_trees), "val": len(val_trees)}
+    out["seconds"] = time.perf_counter() - t0
+    net = out["policies"][seeds[0]][0]
+    save_state(path, {"format": 1, "config": run, "hash": h, "done": True, "objective": out["objective"],
+                      "val_iou": out["val_iou"], "trees": out["trees"], "n_features": int(net.mean.shape[0]),
+                      "n_pose": int(net.net[0].in_features - net.mean.shape[0]),
+                      "policies": {str(s): p.state_dict() for s, (p, _) in out["policies"].items()},
+                      "history": {str(s): h_ for s, (_, h_) in out["policies"].items()}, "seconds": out["seconds"]})
+    out["reused"] = False
+    return out
 
 
 def evaluate_test(env: ActiveEnv, n_scenes: int, per_scene: int, policies: dict, oneway: int, n_views: int = 4,
