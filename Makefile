@@ -94,7 +94,8 @@ unit-noamx: env
 # prints each notebook's expected wall time from the recorded counts (figures/run_costs.csv and the
 # training tables of the profile's figure folder, as `make reproduce` writes them). Takes a minute or
 # two; writes nothing, unless SAVE=PATH names a CSV for its rows (the README sets figures/estimate.csv,
-# saved before the recorded run, beside that run).
+# saved before the recorded run, beside that run; figures/estimate_on_<kind>.csv, one made on a CPU kind
+# that no recorded run used, as that kind's estimated costs).
 estimate: env
 	@if [ "$(PROFILE)" = cpu ]; then figs=$(CURDIR)/figures; else figs=$(CURDIR)/build/$(PROFILE)/figures; fi; \
 		GARNET_FIGURES=$$figs $(PY) -m garnet_lib.estimate --profile $(PROFILE) $(if $(SAVE),--save $(SAVE))

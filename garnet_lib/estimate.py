@@ -41,7 +41,7 @@ import torch
 from .config import ENVIRONMENTS, ROOMS, get_profile, room_config
 from .data import SplitCache, ViewSequenceDataset, collate
 from .models import build_model
-from .runcost import host_cpu_ticks, host_speed_tflops, read_run_costs, steal_percent
+from .runcost import LONGER_NOTEBOOKS, host_cpu_ticks, host_speed_tflops, read_run_costs, steal_percent
 from .tables import METHOD_LABELS, write_table
 from .train import to_channels_last, training_step
 from .utils import bf16_supported, code_commit, cpu_kind, figures_dir, seed_everything
@@ -52,9 +52,12 @@ TRAINED = {**{METHOD_LABELS[m]: m for m in ("grnn", "grnn_learnt_depth", "lstm",
 #: The columns of a saved estimate (:func:`write_estimate`): per notebook the estimated seconds of
 #: each kind of run, then what it was made from (``basis_cpu``: the recorded run's CPU kinds;
 #: ``basis_until``: when the last of the notebook's recorded rows finished; ``basis_ours_s_it``: ours' recorded seconds per iteration there) and where (``cpu``, ``host``,
-#: ``ours_s_it``: ours' seconds per iteration measured here), when (UTC) and at which commit.
+#: ``ours_s_it``: ours' seconds per iteration measured here), when (UTC) and at which commit, then the
+#: estimates in minutes (0.1, as the README shows them). After the notebooks, a ``total`` row (the sums
+#: of :func:`estimate_totals`), written since 2026-12-24: an estimate saved before has neither.
 ESTIMATE_COLUMNS = ["notebook", "profile", "empty_s", "cached_s", "results_s", "basis_cpu", "basis_until",
-                    "basis_ours_s_it", "cpu", "ours_s_it", "host", "estimated_utc", "commit"]
+                    "basis_ours_s_it", "cpu", "ours_s_it", "host", "estimated_utc", "commit",
+                    "empty_min", "cached_min", "results_min"]
 #: The scene counts of the two small splits whose generation is timed (start-up and per scene).
 PROBE_SCENES = (12, 40)
 
@@ -237,6 +240,17 @@ def estimate(profile, measured: Measured, figures=None) -> list[dict]:
 #: that has one: its cached run for the empty column, its empty run for the cached ones.
 FALLBACK = {"empty_s": ("empty_s", "cached_s"), "cached_s": ("cached_s", "empty_s"),
             "results_s": ("results_s", "cached_s", "empty_s")}
+#: The ``notebook`` of a saved estimate's last row, the sums over its notebooks.
+TOTAL = "total"
+
+
+def estimate_totals(rows: list[dict]) -> dict:
+    """``{empty_s, cached_s, results_s}``: the sums of :func:`estimate`'s ``rows`` over the notebooks
+    of ``make reproduce`` (not :data:`garnet_lib.runcost.LONGER_NOTEBOOKS`), each notebook without
+    an estimate of a kind counted with the next kind that has one (:data:`FALLBACK`)."""
+    rows = [r for r in rows if r["notebook"] not in LONGER_NOTEBOOKS]
+    return {k: sum(next((r[x] for x in keys if r[x] is not None), 0.0) for r in rows) for k, keys in FALLBACK.items()}
+
 
 
 def format_estimate(profile, measured: Measured, rows: list[dict], recorded_it: float | None = None) -> str:
@@ -255,15 +269,13 @@ def format_estimate(profile, measured: Measured, rows: list[dict], recorded_it: 
                      f"other work scaled by {measured.iteration_s['grnn'] / recorded_it:.2f}")
     lines.append(f"  {'notebook':<30}{'from empty':>11}{'ckpt cached':>12}{'all cached':>11}   recorded (min: "
                  "empty / cached / results) on")
-    tot = {k: 0.0 for k in FALLBACK}
+    tot = estimate_totals(rows)
     for r in rows:
         rec = r["recorded"]
-        for k, keys in FALLBACK.items():
-            tot[k] += next((r[x] for x in keys if r[x] is not None), 0.0)
         lines.append(f"  {r['notebook']:<30}{m(r['empty_s']):>11}{m(r['cached_s']):>12}{m(r['results_s']):>11}   "
                      f"{m(rec.get('empty'))} / {m(rec.get('cached', rec.get('none')))} / "
                      f"{m(rec.get('results', rec.get('none')))} on {', '.join(r['recorded_cpu'])}")
-    lines.append(f"  {'total':<30}{m(tot['empty_s']):>11}{m(tot['cached_s']):>12}{m(tot['results_s']):>11}")
+    lines.append(f"  {'total (make reproduce)':<30}{m(tot['empty_s']):>11}{m(tot['cached_s']):>12}{m(tot['results_s']):>11}")
     return "\n".join(lines)
 
 
@@ -274,11 +286,19 @@ def write_estimate(profile, measured: Measured, rows: list[dict], path, recorded
     from datetime import datetime, timezone
 
     when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M")
-    out = [{"notebook": r["notebook"], "profile": profile.name,
-            **{k: "" if r[k] is None else round(r[k], 1) for k in ("empty_s", "cached_s", "results_s")},
-            "basis_cpu": " ".join(r["recorded_cpu"]), "basis_until": r["recorded_until"], "basis_ours_s_it": "" if recorded_it is None else round(recorded_it, 4),
-            "cpu": measured.cpu, "ours_s_it": round(measured.iteration_s["grnn"], 4), "host": measured.host,
-            "estimated_utc": when, "commit": code_commit()} for r in rows]
+    kinds = ("empty_s", "cached_s", "results_s")
+
+    def seconds_and_minutes(r):
+        return {**{k: "" if r[k] is None else round(r[k], 1) for k in kinds},
+                **{k[:-2] + "_min": "" if r[k] is None else round(r[k] / 60, 1) for k in kinds}}
+
+    common = {"profile": profile.name, "basis_ours_s_it": "" if recorded_it is None else round(recorded_it, 4),
+              "cpu": measured.cpu, "ours_s_it": round(measured.iteration_s["grnn"], 4), "host": measured.host,
+              "estimated_utc": when, "commit": code_commit()}
+    out = [{"notebook": r["notebook"], **common, **seconds_and_minutes(r),
+            "basis_cpu": " ".join(r["recorded_cpu"]), "basis_until": r["recorded_until"]} for r in rows]
+    out.append({"notebook": TOTAL, **common, **seconds_and_minutes(estimate_totals(rows)),
+                "basis_cpu": " ".join(sorted({c for r in rows for c in r["recorded_cpu"]})), "basis_until": ""})
     path = Path(path)
     return write_table(out, ESTIMATE_COLUMNS, path.parent, path.stem, digits=4)[0]
 
@@ -310,7 +330,7 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
     from .runcost import read_run_costs
 
     figures = Path(figures or figures_dir())
-    est = _read_csv(figures / estimate_csv)
+    est = [e for e in _read_csv(figures / estimate_csv) if e["notebook"] != TOTAL]
     if not est:
         return []
     profile, cpu = est[0]["profile"], est[0]["cpu"]

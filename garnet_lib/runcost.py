@@ -241,6 +241,9 @@ def read_run_costs(path=None) -> list[dict]:
                  "caches": r.get("caches") or "unrecorded"} for r in csv.DictReader(f)]
 
 
+#: The notebooks that ``make longer`` executes and ``make reproduce`` does not (the Makefile's
+#: ``LONGER``): their recorded runs are kept out of a total of ``make reproduce``.
+LONGER_NOTEBOOKS = ("09_longer_training",)
 #: The kinds of run :func:`cost_rows` sets side by side (:data:`CACHE_STATES`).
 COST_KINDS = ("empty", "cached", "results")
 

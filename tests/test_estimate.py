@@ -98,7 +98,7 @@ def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
     E.write_estimate(CPU, measured, rows, recorded / "estimate.csv", 0.3)
     with open(recorded / "estimate.csv", newline="") as f:
         saved = list(csv.DictReader(f))
-    assert [r["notebook"] for r in saved] == [r["notebook"] for r in rows] and saved[0]["cpu"] == "AVX2"
+    assert [r["notebook"] for r in saved] == [r["notebook"] for r in rows] + ["total"] and saved[0]["cpu"] == "AVX2"
     assert float(saved[0]["empty_s"]) == pytest.approx(rows[0]["empty_s"], abs=0.05)
     assert saved[0]["basis_until"] == rows[0]["recorded_until"]
     est = {r["notebook"]: r for r in rows}
@@ -140,3 +140,41 @@ def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
     assert E.write_comparison(recorded).name == "estimate_vs_run.csv"
     (recorded / "estimate.csv").unlink()
     assert E.compare_to_run(recorded) == [] and E.write_comparison(recorded) is None
+
+
+def test_a_saved_estimate_ends_in_its_total_over_make_reproduce_with_minutes(recorded):
+    """The saved total row sums the notebooks of make reproduce (not make longer's notebook 09), a
+    notebook without an estimate of a kind counted with the next kind that has one; every estimate
+    also in minutes to 0.1; compare_to_run does not take the total row for a notebook."""
+    with open(recorded / "run_costs.csv", newline="") as f:
+        cost = list(csv.DictReader(f))
+    cost.append({**cost[0], "notebook": "09_longer_training", "caches": "empty", "wall_s": "4000"})
+    _write(recorded / "run_costs.csv", RUN_COST_COLUMNS, cost)
+    data = {env: (2.0, 0.5) for env in ENVIRONMENTS + (ROOMS,)}
+    measured = E.Measured({"grnn": 0.6, "lsm": 0.9}, data, 1.0, "AVX2")
+    rows = E.estimate(CPU, measured, recorded)
+    by = {r["notebook"]: r for r in rows}
+    assert by["09_longer_training"]["empty_s"] == pytest.approx(4000 * 2)  # in the rows, out of the total
+    mine = [r for r in rows if r["notebook"] != "09_longer_training"]
+    # by hand: 02 has no empty estimate (its cached one counts), 05 no cached one (its empty one counts)
+    want = {"empty_s": sum(r["empty_s"] if r["empty_s"] is not None else r["cached_s"] for r in mine),
+            "cached_s": sum(r["cached_s"] if r["cached_s"] is not None else r["empty_s"] for r in mine),
+            "results_s": sum(next(r[k] for k in ("results_s", "cached_s", "empty_s") if r[k] is not None) for r in mine)}
+    assert E.estimate_totals(rows) == pytest.approx(want)
+    E.write_estimate(CPU, measured, rows, recorded / "estimate.csv", 0.3)
+    with open(recorded / "estimate.csv", newline="") as f:
+        saved = list(csv.DictReader(f))
+    total = saved[-1]
+    assert total["notebook"] == "total" and total["cpu"] == "AVX2"
+    for k, v in want.items():
+        assert float(total[k]) == pytest.approx(v, abs=0.05)
+        assert float(total[k[:-2] + "_min"]) == pytest.approx(round(v / 60, 1))
+    for r in saved[:-1]:
+        for k in ("empty", "cached", "results"):
+            assert (r[f"{k}_min"] == "") == (r[f"{k}_s"] == "")
+            if r[f"{k}_s"]:
+                assert float(r[f"{k}_min"]) == pytest.approx(round(float(r[f"{k}_s"]) / 60, 1))
+    assert "total" not in {r["notebook"] for r in E.compare_to_run(recorded) if r["kind"] == "empty"
+                           and not r["measured_from"].startswith("the ")}
+    text = E.format_estimate(CPU, measured, rows, 0.3)
+    assert f"{want['empty_s'] / 60:.1f}" in text.splitlines()[-1]

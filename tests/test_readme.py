@@ -232,3 +232,68 @@ def test_sittings_and_a_saved_estimate_reach_the_section_with_numbers_from_their
     assert "ours took 0.277 s per iteration, to 1.754 here" in text
     allowed = _allowed_numbers(paths)
     assert not sorted({n for n in _numbers_outside_code(text) if n not in allowed})
+
+
+def test_an_estimate_on_another_cpu_kind_and_timed_commands_reach_the_section(tmp_path):
+    """A saved estimate on a CPU kind no run used (``estimate_on_*.csv``, with its total row) and the
+    commands timed by tools/timed.py (``command_costs.csv``) are listed when present, every number from
+    a CSV read, rows in file order; without them the section says nothing of them."""
+    import importlib.util
+
+    from garnet_lib.estimate import ESTIMATE_COLUMNS
+
+    spec = importlib.util.spec_from_file_location("timed", REPO_ROOT / "tools" / "timed.py")
+    timed = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(timed)
+    figs = tmp_path / "figures"
+    shutil.copytree(FIGURES, figs, ignore=shutil.ignore_patterns("*.png", "*.ply"))
+    for p in list(figs.glob(f"{readme.OTHER_KIND_ESTIMATE}*.csv")) + [figs / "command_costs.csv"]:
+        p.unlink(missing_ok=True)
+    plain = readme.render(figs)
+    assert "**Estimated on another CPU kind**" not in plain and "**Commands timed**" not in plain
+
+    def write(stem, header, rows):
+        with open(figs / f"{stem}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=header)
+            w.writeheader()
+            w.writerows(rows)
+
+    common = {"profile": "cpu", "basis_cpu": "AVX512+bf16", "basis_until": "2026-12-24 12:36", "basis_ours_s_it": 0.3291,
+              "cpu": "AVX9", "ours_s_it": 1.4286, "host": "host speed gauge 136 GFLOP/s, steal 0%",
+              "estimated_utc": "2026-12-24 19:00", "commit": "0123456789ab"}
+    write("estimate_on_avx9", ESTIMATE_COLUMNS,
+          [{**common, "notebook": "03_recurrent_training", "empty_s": 16554.0, "cached_s": 606.0, "results_s": 24.0,
+            "empty_min": 275.9, "cached_min": 10.1, "results_min": 0.4},
+           {**common, "notebook": "02_unprojection_walkthrough", "empty_s": "", "cached_s": 2.3, "results_s": 2.3,
+            "empty_min": "", "cached_min": 0.0, "results_min": 0.0},
+           {**common, "notebook": "09_longer_training", "empty_s": 17742.0, "cached_s": "", "results_s": "",
+            "empty_min": 295.7, "cached_min": "", "results_min": ""},
+           {**common, "notebook": "total", "empty_s": 16556.3, "cached_s": 608.3, "results_s": 26.3,
+            "empty_min": 275.9, "cached_min": 10.1, "results_min": 0.4}])
+    write("command_costs", timed.COLUMNS,
+          [{"command": "make test", "tree": "fresh clone", "commit": "0123456789ab", "cpu": "AVX9",
+            "cpu_model": "AMD EPYC (family 25)", "wall_s": 731.0, "wall_min": 12.2, "peak_rss_mb": 4137,
+            "peak_rss_gb": 4.0, "rc": 0, "finished_utc": "2026-12-24 19:30"},
+           {"command": "make reproduce PROFILE=smoke", "tree": "fresh clone", "commit": "0123456789ab", "cpu": "",
+            "cpu_model": "", "wall_s": 190.0, "wall_min": 3.2, "peak_rss_mb": 2150, "peak_rss_gb": 2.1, "rc": 2,
+            "finished_utc": "2026-12-24 19:40"}])
+    text, paths = readme.render_with_sources(figs)
+    assert {figs / "estimate_on_avx9.csv", figs / "command_costs.csv"} <= set(paths)
+    assert "`make estimate` on `AVX9`, where no run is recorded" in text
+    assert "ours took 0.329 s per iteration, to 1.429 there" in text
+    assert "| `03_recurrent_training` | 275.9 | 10.1 | 0.4 |" in text
+    assert "| `02_unprojection_walkthrough` | - | 0.0 | 0.0 |" in text
+    assert "| `09_longer_training` (`make longer`) | 295.7 | - | - |" in text
+    assert "| **total** (`make reproduce`) | 275.9 | 10.1 | 0.4 |" in text
+    assert "(one made on such a CPU is below)" not in text  # AVX9 is not AVX2
+    assert ("| `make test` | fresh clone | `0123456789ab` | AVX9 (AMD EPYC (family 25)) | 12.2 | 4.0 | 0 | "
+            "2026-12-24 19:30 |") in text
+    assert "| `make reproduce PROFILE=smoke` | fresh clone | `0123456789ab` | unrecorded (unrecorded) | 3.2 | 2.1 | 2 |" in text
+    assert text.index("`make test`") < text.index("`make reproduce PROFILE=smoke` |")
+    allowed = _allowed_numbers(paths)
+    assert not sorted({n for n in _numbers_outside_code(text) if n not in allowed})
+    src = figs / "estimate_on_avx9.csv"
+    (figs / "estimate_on_avx2.csv").write_text(src.read_text().replace("AVX9", "AVX2"))
+    src.unlink()
+    if "No run on an `AVX2` CPU" in text:
+        assert "(one made on such a CPU is below)" in readme.render(figs)
