@@ -1,6 +1,7 @@
 """The README's results section (``garnet_lib.readme``): generated from ``figures/``, never stale, no
 typed numbers, and ``--check`` exits 1 on a stale README."""
 import csv
+import functools
 import re
 import shutil
 
@@ -37,6 +38,14 @@ def _allowed_numbers(paths) -> set[str]:
         allowed |= {f"{abs(v):.{d}f}" for d in range(4)}
     longest = max(sum(1 for _ in open(p)) for p in paths)
     return allowed | {str(i) for i in range(longest + 1)}
+
+
+def _write_csv(folder, stem: str, header: list[str], rows: list[dict]) -> None:
+    """Write ``<folder>/<stem>.csv`` with ``header`` and ``rows``."""
+    with open(folder / f"{stem}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=header)
+        w.writeheader()
+        w.writerows(rows)
 
 
 def _numbers_outside_code(text: str) -> list[str]:
@@ -201,12 +210,7 @@ def test_sittings_and_a_saved_estimate_reach_the_section_with_numbers_from_their
     plain = readme.render(figs)
     assert "**Sittings.**" not in plain and "make estimate` before the run" not in plain
 
-    def write(stem, header, rows):
-        with open(figs / f"{stem}.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=header)
-            w.writeheader()
-            w.writerows(rows)
-
+    write = functools.partial(_write_csv, figs)
     write("run_segments", ["notebook", "profile", "started_utc", "ended_utc", "wall_s", "wall_min", "ended"],
           [{"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": "2026-12-17 07:46:46",
             "ended_utc": "2026-12-17 09:36:00", "wall_s": 6554.0, "wall_min": 109.2, "ended": "cut off: by hand"},
@@ -252,15 +256,10 @@ def test_an_estimate_on_another_cpu_kind_and_timed_commands_reach_the_section(tm
     plain = readme.render(figs)
     assert "**Estimated on another CPU kind**" not in plain and "**Commands timed**" not in plain
 
-    def write(stem, header, rows):
-        with open(figs / f"{stem}.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=header)
-            w.writeheader()
-            w.writerows(rows)
-
     common = {"profile": "cpu", "basis_cpu": "AVX512+bf16", "basis_until": "2026-12-24 12:36", "basis_ours_s_it": 0.3291,
               "cpu": "AVX9", "ours_s_it": 1.4286, "host": "host speed gauge 136 GFLOP/s, steal 0%",
               "estimated_utc": "2026-12-24 19:00", "commit": "0123456789ab"}
+    write = functools.partial(_write_csv, figs)
     write("estimate_on_avx9", ESTIMATE_COLUMNS,
           [{**common, "notebook": "03_recurrent_training", "empty_s": 16554.0, "cached_s": 606.0, "results_s": 24.0,
             "empty_min": 275.9, "cached_min": 10.1, "results_min": 0.4},
