@@ -252,7 +252,6 @@ def estimate_totals(rows: list[dict]) -> dict:
     return {k: sum(next((r[x] for x in keys if r[x] is not None), 0.0) for r in rows) for k, keys in FALLBACK.items()}
 
 
-
 def format_estimate(profile, measured: Measured, rows: list[dict], recorded_it: float | None = None) -> str:
     """The table ``make estimate`` prints (minutes)."""
     def m(x):

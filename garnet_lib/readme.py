@@ -7,7 +7,9 @@ notebook's recorded wall time (minutes), host steal (percent) and peak memory (G
 ``results_costs.csv``, with the CPU kind of its runs from the ``cpu`` column of ``run_costs.csv``;
 where they exist, the sittings of a notebook that ran in several (``run_segments.csv``,
 ``tools/sittings.py``) and a saved ``make estimate`` against the run (``estimate.csv``,
-``estimate_vs_run.csv``, :func:`garnet_lib.estimate.compare_to_run`). Every number in the section is a
+``estimate_vs_run.csv``, :func:`garnet_lib.estimate.compare_to_run`), each estimate saved on another
+CPU kind (``estimate_on_<kind>.csv``, :data:`OTHER_KIND_ESTIMATE`) and the README's commands timed in
+clones (``command_costs.csv``, ``tools/timed.py``). Every number in the section is a
 CSV cell (rounded for display), a number written inside one, or a count of a CSV's rows; the
 prose around them is fixed text without numbers. The same files give the same bytes.
 
