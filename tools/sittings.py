@@ -1,8 +1,8 @@
 """``make reproduce`` over several sittings, and what each notebook's sittings cost in all.
 
 On a slow machine ``make reproduce`` from empty caches outlasts one sitting (a 2-core AVX2 machine:
-the README's results section gives `make estimate`'s hours there). Stopped, it loses only the notebook it was running: that notebook's
-trainings resume from their last checkpoints next time. But the notebook's own record in
+the README's results section gives `make estimate`'s hours there). Stopped, it loses only the
+notebook it was running: that notebook's trainings resume from their last checkpoints next time. But the notebook's own record in
 ``figures/run_costs.csv`` then covers its last sitting only (``caches`` reads ``partial``), and the
 sittings before it are lost to the accounting. This tool keeps them:
 
