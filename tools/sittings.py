@@ -2,9 +2,9 @@
 
 On a slow machine ``make reproduce`` from empty caches outlasts one sitting (a 2-core AVX2 machine:
 the README's results section gives `make estimate`'s hours there). Stopped, it loses only the
-notebook it was running: that notebook's trainings resume from their last checkpoints next time. But the notebook's own record in
-``figures/run_costs.csv`` then covers its last sitting only (``caches`` reads ``partial``), and the
-sittings before it are lost to the accounting. This tool keeps them:
+notebook it was running: that notebook's trainings resume from their last checkpoints next time. But
+the notebook's own record in ``figures/run_costs.csv`` then covers its last sitting only (``caches``
+reads ``partial``), and the sittings before it are lost to the accounting. This tool keeps them:
 
 - ``run``: the notebooks of ``make reproduce`` (then ``--longer``'s notebook 09), one at a time, with
   the Makefile's own papermill command, in place, then ``jupytext --sync``. A notebook that finished is
