@@ -333,7 +333,8 @@ def _others(fig: Figures) -> list[str]:
 def _costs(fig: Figures) -> list[str]:
     cols = ["notebook"] + [f"{k}_{c}" for k in COST_KINDS for c in ("min", "gb", "steal")]
     rows = fig.rows("results_costs", *cols)
-    runs = fig.rows("run_costs", "notebook", "profile", "caches", "cpu", "finished_utc", "wall_s", "peak_rss_mb")
+    runs = fig.rows("run_costs", "notebook", "profile", "caches", "cpu", "finished_utc", "wall_s", "peak_rss_mb",
+                    "commit")
     profiles = sorted({r["profile"] for r in runs if r["notebook"] in {c["notebook"] for c in rows}})
     kinds = {}
     for r in runs:
@@ -359,6 +360,7 @@ def _costs(fig: Figures) -> list[str]:
                      "those of the notebook that had the most.")
     if empty:
         notes.append(f"The runs from empty caches finished between {empty[0]} and {empty[-1]} UTC.")
+    notes += _run_commits(runs, listed, profiles)
     for r in runs:
         if r["notebook"] not in listed and r["profile"] in profiles and r["caches"] == "empty":
             notes.append(f"Not in the table: `{r['notebook']}` (not part of `make reproduce`), from empty, {_f(r['wall_s'], 0)} s "
@@ -372,6 +374,29 @@ def _costs(fig: Figures) -> list[str]:
                      + (" (one made on such a CPU is below)." if avx2 else "."))
     return (out + ["", " ".join(notes)] + _sittings(fig) + _estimate_vs_run(fig) + _other_kind_estimates(fig, all_kinds)
             + _commands(fig))
+
+
+def _run_commits(runs: list[dict], listed: set, profiles: list[str]) -> list[str]:
+    """The commits of the runs in the costs table (the code each measured), per kind of run, each with
+    its notebooks (``"all"`` where one commit holds for every notebook of that kind)."""
+    by_kind = {}
+    for r in runs:
+        if r["notebook"] in listed and r["profile"] in profiles and r["caches"] in COST_KINDS:
+            by_kind.setdefault(r["caches"], {}).setdefault(r["commit"] or "unrecorded", []).append(r["notebook"])
+    if not by_kind:
+        return []
+    parts = []
+    for k in COST_KINDS:
+        if k not in by_kind:
+            continue
+        commits = by_kind[k]
+        if len(commits) == 1:
+            parts.append(f"{COST_KINDS[k]} `{next(iter(commits))}` (all)")
+        else:
+            parts.append(f"{COST_KINDS[k]} " + ", ".join(
+                f"`{c}` (" + ", ".join(f"`{n.split('_')[0]}`" for n in sorted(nbs)) + ")"
+                for c, nbs in sorted(commits.items(), key=lambda item: sorted(item[1]))))
+    return ["Their commits, the code each run measured: " + "; ".join(parts) + "."]
 
 
 def _other_kind_estimates(fig: Figures, recorded_kinds: list[str]) -> list[str]:

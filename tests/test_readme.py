@@ -122,6 +122,20 @@ def test_the_from_empty_dates_are_those_of_make_reproduce_not_make_longer(tmp_pa
     assert "`09_longer_training` (not part of `make reproduce`), from empty, " in text and "finished 2027-01-01 00:00 UTC" in text
 
 
+def test_each_kind_of_run_shows_its_commits_with_their_notebooks(tmp_path):
+    with open(FIGURES / "run_costs.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["profile"] == "cpu"]
+    empty = {r["commit"] for r in rows if r["caches"] == "empty" and r["notebook"] != "09_longer_training"}
+    figs = _copy_with(tmp_path, "run_costs", {"notebook": "05_policy_learning", "caches": "empty"}, "commit", "abcdef")
+    said = re.search(r"Their commits, the code each run measured: from empty caches ([^;]*);", readme.render(figs)).group(1)
+    assert "`abcdef` (`05`)" in said
+    assert all(f"`{c}`" in said for c in empty)
+    others = sorted(r["notebook"][:2] for r in rows if r["caches"] == "empty" and r["notebook"] != "09_longer_training"
+                    and r["notebook"] != "05_policy_learning")
+    if len(empty) == 1:  # the other notebooks' one commit, listed with its notebooks now that it is not all
+        assert f"`{next(iter(empty))}` (" + ", ".join(f"`{n}`" for n in others) + ")" in said
+
+
 def test_the_avx2_pointer_goes_when_an_avx2_run_is_recorded(tmp_path):
     if "No run on an `AVX2` CPU" not in readme.render(FIGURES):
         pytest.skip("the committed run already records an AVX2 run")
