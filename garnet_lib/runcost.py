@@ -248,6 +248,17 @@ LONGER_NOTEBOOKS = ("09_longer_training",)
 COST_KINDS = ("empty", "cached", "results")
 
 
+def kind_row(rows: list[dict], kind: str) -> dict | None:
+    """The one of a notebook's ``run_costs.csv`` ``rows`` that stands for ``kind`` (one of
+    :data:`COST_KINDS`): its latest run of that kind or of ``none`` (a notebook that owns no cache
+    fills every kind); for ``results``, its latest ``cached`` run where it never recorded one.
+    ``None`` when there is none."""
+    hit = [r for r in rows if r.get("caches") in (kind, "none")]
+    if kind == "results" and not hit:
+        hit = [r for r in rows if r.get("caches") == "cached"]
+    return max(hit, key=lambda r: r["finished_utc"]) if hit else None
+
+
 def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
     """One row per notebook of one profile's ``run_costs.csv`` rows
     (:func:`read_run_costs`), in notebook order, and a total row.
@@ -273,10 +284,7 @@ def cost_rows(run_costs: list[dict], order=None) -> list[dict]:
         rows = by_nb[n]
         row = {"notebook": n, "profile": rows[0]["profile"]}
         for kind in COST_KINDS:
-            hit = [r for r in rows if r.get("caches") in (kind, "none")]
-            if kind == "results" and not hit:
-                hit = [r for r in rows if r.get("caches") == "cached"]
-            r = max(hit, key=lambda r: r["finished_utc"]) if hit else None
+            r = kind_row(rows, kind)
             row[kind + "_min"] = float(r["wall_s"]) / 60.0 if r else None
             row[kind + "_gb"] = max(float(r["peak_rss_mb"]), float(r["peak_child_rss_mb"])) / 1024.0 if r else None
             row[kind + "_steal"] = float(r["steal_pct"]) if r and r.get("steal_pct") not in (None, "") else None

@@ -130,6 +130,8 @@ def test_each_kind_of_run_shows_its_commits_with_their_notebooks(tmp_path):
     said = re.search(r"Their commits, the code each run measured: from empty caches ([^;]*);", readme.render(figs)).group(1)
     assert "`abcdef` (`05`)" in said
     assert all(f"`{c}`" in said for c in empty)
+    # a notebook that owns no cache (`none`) fills the table's column from that run, so its commit is named too
+    assert all(f"`{r['commit']}`" in said for r in rows if r["caches"] == "none")
     others = sorted(r["notebook"][:2] for r in rows if r["caches"] == "empty" and r["notebook"] != "09_longer_training"
                     and r["notebook"] != "05_policy_learning")
     if len(empty) == 1:  # the other notebooks' one commit, listed with its notebooks now that it is not all
