@@ -52,6 +52,7 @@ SOURCES = {
     "05_worst_first_view": "05_policy_learning", "05_oneway_val": "05_policy_learning",
     "06_sigma_curves": "06_noise_ablations",
     "results_claims": "08_results", "results_costs": "08_results", "results_changes": "08_results",
+    "cross_kind": "08_results (from the snapshots under figures/kinds/, python -m garnet_lib.crosskind)",
     "run_costs": "every notebook (each records its own run)",
     "run_segments": "tools/sittings.py segments (from the log of tools/sittings.py run)",
     "estimate": "make estimate SAVE=figures/estimate.csv (before a run)",
@@ -203,6 +204,25 @@ def _claims(fig: Figures) -> list[str]:
                     f"at commit {commits or '-'}; `figures/results_changes.md` gives the evidence, the paper's "
                     f"differences beside ours):", "", "| | claim | before | after |", "|---|---|---|---|"]
         out += [f"| {r['id']} | {_cell(r['claim'])} | {_cell(r['before'])} | **{_cell(r['after'])}** |" for r in changes]
+    return out
+
+
+def _cross_kind(fig: Figures) -> list[str]:
+    """This run's tables against a snapshot of a run on another CPU kind (``cross_kind.csv``, notebook 08)."""
+    if not fig.has("cross_kind"):
+        return []
+    rows = fig.rows("cross_kind", "table", "this_kind", "other_kind", "other_commits", "numbers", "overlap",
+                    "within", "largest_difference", "largest_at", "comparisons", "same_verdict", "verdicts_differ")
+    out = ["**The same tables on another CPU kind.** Trainings round differently on each kind, so the numbers "
+           "cannot agree to the digit; `figures/cross_kind.md` (notebook 08, `garnet_lib.crosskind`) sets this "
+           "run's tables beside a snapshot of a run on another kind (`figures/kinds/<kind>/`), number by number "
+           "(`figures/cross_kind_cells.csv`) and claim by claim (`figures/cross_kind_claims.csv`):", "",
+           "| table | this run | other run (commits) | numbers with intervals | intervals overlap | "
+           "each within the other's | largest difference (where) | claim comparisons with the same verdict | "
+           "verdicts that differ (other → this) |", "|---|---|---|---|---|---|---|---|---|"]
+    out += [f"| {r['table']} | {r['this_kind']} | {r['other_kind']} (`{r['other_commits']}`) | {r['numbers']} | "
+            f"{r['overlap']} | {r['within']} | {_f(r['largest_difference'])} ({_cell(r['largest_at'])}) | "
+            f"{r['same_verdict']} of {r['comparisons']} | {_cell(r['verdicts_differ'])} |" for r in rows]
     return out
 
 
@@ -494,8 +514,8 @@ def _estimate_vs_run(fig: Figures) -> list[str]:
 def render_with_sources(figures) -> tuple[str, list[Path]]:
     """The section (Markdown, ``\\n`` line ends, ending in one) and the files it was read from."""
     fig = Figures(figures)
-    blocks = [_table1(fig), _claims(fig), _others(fig), _costs(fig)]
-    text = "\n\n".join("\n".join(b) for b in blocks) + "\n"
+    blocks = [_table1(fig), _claims(fig), _cross_kind(fig), _others(fig), _costs(fig)]
+    text = "\n\n".join("\n".join(b) for b in blocks if b) + "\n"
     return text, list(fig.read)
 
 

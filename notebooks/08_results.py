@@ -36,7 +36,7 @@ import os
 
 from IPython.display import Markdown, display
 
-from garnet_lib import claims, runcost, viz
+from garnet_lib import claims, crosskind, runcost, viz
 from garnet_lib.utils import figures_dir
 
 # %% tags=["parameters"]
@@ -75,6 +75,22 @@ display(Markdown(claims.summary_table(figures_dir(), out_dir=figures_dir())))
 
 # %% tags=[]
 display(Markdown(claims.change_table(figures_dir(), out_dir=figures_dir())))
+
+# %% [markdown] tags=[]
+# ## The same tables on another CPU kind
+# On the same CPU kind, the same seed gives the same bytes. Across kinds it cannot: trainings round
+# differently (bf16 where the CPU has it, fp32 on AVX2 alone) and Open3D's ray casting differs in
+# the last bits, so the checkpoints differ and so do the numbers. What a reader may expect is
+# agreement within the tables' 95% intervals, and the same verdicts. Before the figures folder was
+# given over to a run on another kind, that run's tables were kept under `figures/kinds/<kind>/`
+# (`python -m garnet_lib.crosskind snapshot`, with its `run_costs.csv`, which names its commits).
+# Below, per table: how many of the numbers that have an interval in both runs have overlapping
+# intervals, how many lie each within the other's interval, the largest difference, and how many of
+# the claims' comparisons reach the same verdict (`figures/cross_kind_cells.csv` and
+# `figures/cross_kind_claims.csv` hold every one).
+
+# %% tags=[]
+display(Markdown(crosskind.agreement(figures_dir(), out_dir=figures_dir(), profile=PROFILE)))
 
 # %% [markdown] tags=[]
 # ## The tables, ours beside the paper's

@@ -56,7 +56,7 @@ def test_layers_import_downward_only():
     order = ["config", "utils", "evalcache", "progress", "camera", "shapes", "scenes", "render", "voxels", "rooms", "data",
              "unproject", "carving", "models", "checkpoints", "train", "metrics", "tables", "claims",
              "runcost", "evaluation", "segmentation",
-             "experiments", "policy", "noise_study", "longer", "estimate", "readme", "viz_unproject", "viz", "testing"]
+             "experiments", "policy", "noise_study", "longer", "estimate", "crosskind", "readme", "viz_unproject", "viz", "testing"]
     rank = {f"garnet_lib.{m}": i for i, m in enumerate(order)}
 
     def layer(mod):
