@@ -3,7 +3,7 @@ import csv
 
 import pytest
 
-from garnet_lib import crosskind
+from garnet_lib import crosskind, readme
 from garnet_lib.crosskind import MixedKinds, agreement, cell_rows, claim_rows, run_kind, snapshot
 from garnet_lib.runcost import RUN_COST_COLUMNS
 from garnet_lib.tables import read_table
@@ -19,11 +19,11 @@ def _write(path, header, rows):
         w.writerows(rows)
 
 
-def _run_costs(folder, kind, commit="abc", finished="2026-12-24 10:00", extra=()):
+def _run_costs(folder, kind, commit="abc", finished="2026-12-24 10:00", extra=(), wall_s="1"):
     rows = []
     for nb in sorted(set(crosskind.TABLE_SOURCES.values())):
         r = {c: "" for c in RUN_COST_COLUMNS}
-        r.update(notebook=nb, profile="cpu", caches="empty", wall_s="1", peak_rss_mb="1", peak_child_rss_mb="1",
+        r.update(notebook=nb, profile="cpu", caches="empty", wall_s=wall_s, peak_rss_mb="1", peak_child_rss_mb="1",
                  cpu=kind, finished_utc=finished, commit=commit)
         rows.append([r[c] for c in RUN_COST_COLUMNS])
     _write(folder / "run_costs.csv", RUN_COST_COLUMNS, rows + [list(e) for e in extra])
@@ -95,7 +95,7 @@ def test_run_kind_is_the_latest_run_of_each_tables_notebook(tmp_path):
 
 def test_snapshot_then_agreement_end_to_end(tmp_path):
     bf16, avx2 = tmp_path / "bf16", tmp_path / "avx2"
-    _run_costs(bf16, "AVX512+bf16", commit="c1")
+    _run_costs(bf16, "AVX512+bf16", commit="c1", wall_s="60")
     _tables(bf16, lstm=(0.40, 0.35, 0.45, 0.40, 0.36, 0.44), ours=(0.70, 0.68, 0.72, 0.71, 0.69, 0.73))
     _run_costs(avx2, "AVX2", commit="c2")
     # the LSTM moves within its interval, ours out of it on view 1 (intervals apart) and its AUC's
@@ -122,6 +122,16 @@ def test_snapshot_then_agreement_end_to_end(tmp_path):
     cells = read_table(avx2, "cross_kind_cells")
     assert len(cells) == 4 + 4 and {r["other_kind"] for r in cells} == {"AVX512+bf16"}
 
+    # the README's two blocks: the summary row, and what the snapshot's run cost (5 notebooks x 60 s)
+    fig = readme.Figures(avx2)
+    assert "| table1 | AVX2 | AVX512+bf16 (`c1`) | 4 | 3 | 2 | -0.10 (ours+gt depth · ours, view_1) | 0 of 1 |" \
+        in "\n".join(readme._cross_kind(fig))
+    costs = " ".join(readme._snapshot_costs(fig, sorted(set(crosskind.TABLE_SOURCES.values()))))
+    assert "**The run on `AVX512+bf16`**" in costs and "at commit `c1`" in costs
+    assert "from empty caches 5.0 min (5 notebooks" in costs
+    _run_costs(avx2, "AVX512+bf16")  # now this run is on the bf16 snapshot's kind: only the AVX2 one is listed
+    costs = " ".join(readme._snapshot_costs(readme.Figures(avx2), ["03_recurrent_training"]))
+    assert "**The run on `AVX2`**" in costs and "AVX512+bf16" not in costs
 
 def test_snapshot_needs_every_table(tmp_path):
     _run_costs(tmp_path, "AVX2")
@@ -130,3 +140,4 @@ def test_snapshot_needs_every_table(tmp_path):
     with pytest.raises(FileNotFoundError, match="table3_claims.csv"):
         snapshot(tmp_path)
     assert not (tmp_path / "kinds").exists()
+
