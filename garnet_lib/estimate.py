@@ -41,7 +41,7 @@ import torch
 from .config import ENVIRONMENTS, ROOMS, get_profile, room_config
 from .data import SplitCache, ViewSequenceDataset, collate
 from .models import build_model
-from .runcost import LONGER_NOTEBOOKS, host_cpu_ticks, host_speed_tflops, read_run_costs, steal_percent
+from .runcost import LONGER_NOTEBOOKS, host_cpu_ticks, host_speed_tflops, recorded_runs, steal_percent
 from .tables import METHOD_LABELS, write_table
 from .train import to_channels_last, training_step
 from .utils import bf16_supported, code_commit, cpu_kind, figures_dir, seed_everything
@@ -190,7 +190,7 @@ def estimate(profile, measured: Measured, figures=None) -> list[dict]:
     recorded ``{caches: wall_s}``, ``recorded_cpu``: its CPU kinds and ``recorded_until``: the
     latest ``finished_utc`` of its rows), following the module docstring."""
     figures = Path(figures or figures_dir())
-    rows = [r for r in read_run_costs(figures / "run_costs.csv") if r["profile"] == profile.name]
+    rows = [r for r in recorded_runs(figures / "run_costs.csv") if r["profile"] == profile.name]
     if not rows:
         raise FileNotFoundError(f"no recorded {profile.name} run in {figures / 'run_costs.csv'}: run "
                                 f"`make reproduce PROFILE={profile.name}` once (an estimate rescales a recorded run)")
@@ -217,7 +217,10 @@ def estimate(profile, measured: Measured, figures=None) -> list[dict]:
                            for env in ENVIRONMENTS for s in ("train", "test", "val"))
                 empty_here = cached_here0 + here
             elif nb.startswith("03_"):  # every recorded training, at this machine's seconds per iteration
-                trained_s = _seconds_in(details, r"trainings ran \((\d+(?:\.\d+)?) s\)") or \
+                # a run over several sittings (runcost.with_sittings): its details give the last sitting's
+                # trainings only, so the recorded trainings' own seconds stand for them
+                trained_s = (None if rec["empty"].get("sittings") else
+                             _seconds_in(details, r"trainings ran \((\d+(?:\.\d+)?) s\)")) or \
                     sum(r["seconds"] or 0.0 for r in runs)
                 here = sum(r["iterations"] * measured.iteration_s[r["model"]] for r in runs)
                 empty_here = cached_here0 + here + max(extra - trained_s, 0.0) * ratio
@@ -326,15 +329,13 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
     all, from its one sitting: before 7906e9c, notebook 03 recorded a run from empty as
     ``partial``, counting the trainings that the held-out rule stopped as reused.
     Returns ``[]`` without a saved estimate."""
-    from .runcost import read_run_costs
-
     figures = Path(figures or figures_dir())
     est = [e for e in _read_csv(figures / estimate_csv) if e["notebook"] != TOTAL]
     if not est:
         return []
     profile, cpu = est[0]["profile"], est[0]["cpu"]
     since = {e["notebook"]: e["basis_until"] for e in est}
-    runs = [r for r in read_run_costs(figures / "run_costs.csv")
+    runs = [r for r in recorded_runs(figures / "run_costs.csv")
             if r["profile"] == profile and r["cpu"] == cpu and r["finished_utc"] > since.get(r["notebook"], "~")]
     sittings: dict = {}
     for r in _read_csv(figures / segments_csv):
@@ -349,6 +350,8 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
             if hit:
                 last = max(hit, key=lambda r: r["finished_utc"])
                 measured, source = float(last["wall_s"]), f"run_costs.csv, {last['caches']}, {last['finished_utc']}"
+                if last.get("sittings"):  # a run over several sittings, as runcost.with_sittings sums them
+                    source = f"{last['sittings']} sittings summed (run_segments.csv), to {last['finished_utc']}"
             segs = []  # the first run after the basis: its sittings up to the one that finished
             for r in sittings.get(nb, []):
                 segs.append(r)

@@ -241,6 +241,95 @@ def read_run_costs(path=None) -> list[dict]:
                  "caches": r.get("caches") or "unrecorded"} for r in csv.DictReader(f)]
 
 
+#: The log of a run over several sittings, beside ``run_costs.csv`` (``tools/sittings.py segments``).
+SEGMENTS_CSV = "run_segments.csv"
+#: How far a ``partial`` row's ``finished_utc`` (to the minute) may lie from the end its sittings
+#: logged (to the second, after papermill has written the notebook) for the two to be one run.
+SITTING_MATCH_S = 180
+
+
+def sitting_runs(segments: list[dict]) -> list[dict]:
+    """Each run of a notebook that ``tools/sittings.py`` split over more than one sitting, from the
+    rows of ``run_segments.csv`` in log order (``notebook``, ``profile``, ``started_utc``,
+    ``ended_utc``, ``wall_s``, ``ended``): ``notebook``, ``profile``, ``sittings`` (how many),
+    ``wall_s`` (their sum), ``started_utc`` (the first's start), ``ended_utc`` (the end of the one
+    that finished). A run still going (cut off, no finished sitting after it) is left out, and so
+    are sittings that a failed one ends (that run did not finish)."""
+    out, open_ = [], {}
+    for r in segments:
+        key = (r["notebook"], r["profile"])
+        open_.setdefault(key, []).append(r)
+        if r["ended"] == "finished":
+            segs = open_.pop(key)
+            if len(segs) > 1:
+                out.append({"notebook": key[0], "profile": key[1], "sittings": len(segs),
+                            "wall_s": round(sum(float(x["wall_s"]) for x in segs), 1),
+                            "started_utc": segs[0]["started_utc"], "ended_utc": segs[-1]["ended_utc"]})
+        elif r["ended"] == "failed":
+            open_.pop(key)
+    return out
+
+
+def _utc(stamp: str) -> datetime | None:
+    """A UTC stamp of ``run_costs.csv`` (to the minute) or of ``run_segments.csv`` (to the second);
+    ``None`` for a cell that is neither (empty: a hand-written row)."""
+    for fmt, n in (("%Y-%m-%d %H:%M:%S", 19), ("%Y-%m-%d %H:%M", 16)):
+        try:
+            return datetime.strptime((stamp or "")[:n], fmt)
+        except ValueError:
+            continue
+    return None
+
+
+def _near(a: str, b: str, seconds: float) -> bool:
+    ta, tb = _utc(a), _utc(b)
+    return ta is not None and tb is not None and abs((ta - tb).total_seconds()) <= seconds
+
+
+def with_sittings(run_costs: list[dict], segments: list[dict]) -> list[dict]:
+    """``run_costs`` rows (:func:`read_run_costs`) as the runs they stand for: a notebook's ``partial``
+    row that is the last sitting of a run split over several (:func:`sitting_runs`; its
+    ``finished_utc`` within :data:`SITTING_MATCH_S` of that run's end) becomes that run from empty
+    caches, which the earlier sittings filled: ``caches`` ``empty``, ``wall_s`` the sittings' sum,
+    ``sittings`` their number (an extra key), ``details`` saying so. Its memory, CPU time, steal and
+    host gauge stay the last sitting's: the earlier sittings recorded none. An older ``empty`` row of
+    the notebook and profile gives way to it (one row per kind, as in the file); a newer one stays,
+    and the sittings' row stays ``partial``. The file itself is never rewritten."""
+    runs = sitting_runs(segments)
+    out = [dict(r) for r in run_costs]
+    for p in [r for r in out if r["caches"] == "partial"]:
+        hit = [s for s in runs if (s["notebook"], s["profile"]) == (p["notebook"], p["profile"])
+               and _near(s["ended_utc"], p["finished_utc"], SITTING_MATCH_S)]
+        if not hit:
+            continue
+        s = hit[-1]
+        older = [r for r in out if (r["notebook"], r["profile"], r["caches"]) == (p["notebook"], p["profile"], "empty")]
+        if any(r["finished_utc"] > p["finished_utc"] for r in older):
+            continue
+        out = [r for r in out if r not in older]
+        p.update(caches="empty", wall_s=str(s["wall_s"]), sittings=s["sittings"],
+                 details=f"{s['sittings']} sittings from {s['started_utc'][:16]} to {s['ended_utc'][:16]} UTC summed "
+                         f"({SEGMENTS_CSV}); memory, CPU time, steal and gauge are the last sitting's, whose "
+                         f"own record reads: " + (p["details"] or "-"))
+    return out
+
+
+def recorded_runs(path=None) -> list[dict]:
+    """:func:`read_run_costs` of ``path`` (default the figures folder's ``run_costs.csv``) through
+    :func:`with_sittings` of the :data:`SEGMENTS_CSV` beside it, where there is one: the runs that the
+    costs tables, the estimate and the README count. (A notebook's own record, :meth:`RunCost.finish`,
+    reads and writes the file as it is.)"""
+    from .utils import figures_dir
+
+    path = Path(path or figures_dir() / "run_costs.csv")
+    rows = read_run_costs(path)
+    seg = path.parent / SEGMENTS_CSV
+    if not seg.exists():
+        return rows
+    with open(seg, newline="") as f:
+        return with_sittings(rows, list(csv.DictReader(f)))
+
+
 #: The notebooks that ``make longer`` executes and ``make reproduce`` does not (the Makefile's
 #: ``LONGER``): their recorded runs are kept out of a total of ``make reproduce``.
 LONGER_NOTEBOOKS = ("09_longer_training",)

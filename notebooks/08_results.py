@@ -124,7 +124,11 @@ print("not drawn yet:", ", ".join(missing) if missing else "none")
 # (`garnet_lib.evalcache`: results keyed by the networks' weights, the test data, `EVAL_VERSION` and
 # the library versions, so any change of these recomputes them), *partial* when it did some of each. The table
 # keeps each notebook's last run of each kind side by side; a notebook that owns no cache (02, 08)
-# fills every kind, and one that evaluates nothing (01) has its *cached* run as its *results* one. The *total* row adds up the
+# fills every kind, and one that evaluates nothing (01) has its *cached* run as its *results* one. A
+# run from empty caches that took several sittings (`tools/sittings.py`: each resumed from the
+# checkpoints the one before had written, so the last records *partial*) counts as one run from empty
+# caches: the wall times of its sittings summed (`figures/run_segments.csv`), the memory and steal of
+# the last, the only one that recorded them (`garnet_lib.runcost.recorded_runs`). The *total* row adds up the
 # notebooks that have a row of that kind, so it is not one fresh-clone measurement, and a `-` marks a
 # kind not recorded with this column yet. The aims are the whole `cpu` profile under 120 minutes
 # from a fresh clone, under 10 with checkpoints cached, and every notebook under 4 GB. This machine is
@@ -139,8 +143,9 @@ print("not drawn yet:", ", ".join(missing) if missing else "none")
 # the others: half the gauge means about twice the time for the same work.
 
 # %% tags=[]
-display(Markdown(runcost.costs_table(runcost.read_run_costs(), PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
-total = runcost.cost_rows([r for r in runcost.read_run_costs() if r["profile"] == PROFILE], NOTEBOOK_ORDER)[-1]
+runs = runcost.recorded_runs()  # run_costs.csv, a run over several sittings as one (run_segments.csv)
+display(Markdown(runcost.costs_table(runs, PROFILE, order=NOTEBOOK_ORDER, out_dir=figures_dir())))
+total = runcost.cost_rows([r for r in runs if r["profile"] == PROFILE], NOTEBOOK_ORDER)[-1]
 n_nb = len(NOTEBOOK_ORDER)
 for kind, aim, what in (("empty", 120, "from empty caches"), ("cached", 10, "checkpoints cached, evaluations computed"),
                         ("results", 10, "checkpoints and evaluations cached")):

@@ -303,3 +303,64 @@ def test_table1_shows_thresholds_and_runs_still_improving(tmp_path):
     md = (tmp_path / "table1.md").read_text()
     assert "| 0.60 | - |" in md and "LSM (single) reached its cap of 750 iterations with its held-out IoU still" in md
     assert "single_threshold" in (tmp_path / "table1.csv").read_text().splitlines()[0]
+
+
+def _seg(nb, start, end, wall, ended="finished"):
+    return {"notebook": nb, "profile": "cpu", "started_utc": start, "ended_utc": end, "wall_s": str(wall),
+            "wall_min": "", "ended": ended}
+
+
+def _cost(nb, caches, finished, wall="1.0", cpu="AVX2", details=""):
+    return {**{c: "" for c in runcost.RUN_COST_COLUMNS}, "notebook": nb, "profile": "cpu", "caches": caches,
+            "wall_s": wall, "peak_rss_mb": "100", "peak_child_rss_mb": "10", "cpu": cpu,
+            "finished_utc": finished, "details": details}
+
+
+SEGMENTS = [_seg("03_a", "2026-12-25 00:00:00", "2026-12-25 00:01:40", 100, "cut off: last heartbeat"),
+            _seg("03_a", "2026-12-25 00:10:00", "2026-12-25 00:13:20", 200, "cut off: last heartbeat"),
+            _seg("03_a", "2026-12-25 00:20:00", "2026-12-25 00:21:10", 70),  # 3 sittings, 370 s
+            _seg("04_b", "2026-12-25 00:21:10", "2026-12-25 00:22:10", 60),  # one sitting
+            _seg("05_c", "2026-12-25 00:22:10", "2026-12-25 00:23:10", 60, "failed"),
+            _seg("05_c", "2026-12-25 00:24:00", "2026-12-25 00:25:00", 60),  # a failed sitting ends its run
+            _seg("06_d", "2026-12-25 00:25:00", "2026-12-25 00:26:00", 60, "cut off: last heartbeat")]  # still going
+
+
+def test_sitting_runs_are_the_sittings_up_to_one_that_finished():
+    runs = runcost.sitting_runs(SEGMENTS)
+    assert runs == [{"notebook": "03_a", "profile": "cpu", "sittings": 3, "wall_s": 370.0,
+                     "started_utc": "2026-12-25 00:00:00", "ended_utc": "2026-12-25 00:21:10"}]
+
+
+def test_a_run_over_sittings_counts_as_one_run_from_empty_caches(tmp_path):
+    rows = [_cost("03_a", "empty", "2026-12-24 10:00", wall="5000.0", cpu="AVX512+bf16"),  # an older run
+            _cost("03_a", "cached", "2026-12-24 11:00", wall="160.0", cpu="AVX512+bf16"),
+            _cost("03_a", "partial", "2026-12-25 00:21", wall="69.0", details="5 of 20 trainings ran (60 s)"),
+            _cost("06_d", "partial", "2026-12-25 00:26")]
+    out = runcost.with_sittings(rows, SEGMENTS)
+    by = {(r["notebook"], r["caches"]): r for r in out}
+    assert sorted(by) == [("03_a", "cached"), ("03_a", "empty"), ("06_d", "partial")]  # the older empty gives way
+    a = by[("03_a", "empty")]
+    assert float(a["wall_s"]) == 370.0 and a["sittings"] == 3 and a["cpu"] == "AVX2" and a["peak_rss_mb"] == "100"
+    assert a["details"].startswith("3 sittings from 2026-12-25 00:00 to 2026-12-25 00:21 UTC summed")
+    assert a["details"].endswith("5 of 20 trainings ran (60 s)")
+    assert rows[2]["caches"] == "partial"  # the rows given are not changed
+    total = runcost.cost_rows(out, ["03_a", "06_d"])[-1]
+    assert total["empty_min"] == pytest.approx(370 / 60) and total["empty_count"] == 1
+    # a newer run from empty wins over the sittings; a partial row that ended elsewhere is another run
+    newer = [rows[1], _cost("03_a", "empty", "2026-12-25 02:00", wall="4000.0"), rows[2]]
+    assert sorted(r["caches"] for r in runcost.with_sittings(newer, SEGMENTS)) == ["cached", "empty", "partial"]
+    late = [dict(rows[2], finished_utc="2026-12-25 00:30")]
+    assert runcost.with_sittings(late, SEGMENTS)[0]["caches"] == "partial"
+    # recorded_runs reads the segments beside run_costs.csv, and leaves the file as it is
+    with open(tmp_path / "run_costs.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=runcost.RUN_COST_COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    assert runcost.recorded_runs(tmp_path / "run_costs.csv") == rows
+    with open(tmp_path / runcost.SEGMENTS_CSV, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(SEGMENTS[0]))
+        w.writeheader()
+        w.writerows(SEGMENTS)
+    before = (tmp_path / "run_costs.csv").read_bytes()
+    assert [r["caches"] for r in runcost.recorded_runs(tmp_path / "run_costs.csv")] == ["cached", "empty", "partial"]
+    assert (tmp_path / "run_costs.csv").read_bytes() == before
