@@ -7,7 +7,8 @@ reader may expect instead is agreement within the tables' 95% bootstrap interval
 scenes), and the same verdict for each of the paper's claims. This module measures it.
 
 - :func:`snapshot`: a copy of the tables a run wrote (:data:`TABLE_FILES`: ``table1.csv`` ...
-  ``table5.csv`` and their ``<table>_claims.csv``) and of its ``run_costs.csv``, under
+  ``table5.csv`` and their ``<table>_claims.csv``), of its ``run_costs.csv`` and, where present, of
+  its sittings' log and its estimate (:data:`OPTIONAL_FILES`), under
   ``figures/`` :data:`KINDS_DIR` ``/<cpu kind>/``, taken before the figures folder is given over to a
   run on another kind. The kind is read from ``run_costs.csv`` (:func:`run_kind`), never assumed.
 - :func:`cell_rows`: every number that has an interval in both runs' copy of a table (columns ``c``
@@ -40,6 +41,10 @@ KINDS_DIR = "kinds"
 TABLES = tuple(sorted(TABLE_SOURCES))
 #: The files a snapshot copies, besides ``run_costs.csv``.
 TABLE_FILES = tuple(f"{t}{s}.csv" for t in TABLES for s in ("", "_claims"))
+#: What a snapshot also keeps where the run wrote it: the log of its sittings (which
+#: :func:`garnet_lib.runcost.recorded_runs` reads beside its ``run_costs.csv``) and the estimate made
+#: for it, with the comparison of the two.
+OPTIONAL_FILES = ("run_segments.csv", "estimate.csv", "estimate.md", "estimate_vs_run.csv", "estimate_vs_run.md")
 #: The columns that identify one comparison of a claims file.
 CLAIM_KEY = ("key", "setting", "comparison", "view")
 
@@ -83,8 +88,8 @@ def _kind_folder(kind: str) -> str:
 
 
 def snapshot(figures=None, profile: str = "cpu") -> Path:
-    """Copy :data:`TABLE_FILES` and ``run_costs.csv`` of ``figures`` (default: the figures folder)
-    to ``<figures>/kinds/<kind>/``, the kind being :func:`run_kind`'s; an earlier snapshot of that
+    """Copy :data:`TABLE_FILES` and ``run_costs.csv`` of ``figures`` (default: the figures folder),
+    and those of :data:`OPTIONAL_FILES` it has, to ``<figures>/kinds/<kind>/``, the kind being :func:`run_kind`'s; an earlier snapshot of that
     kind is replaced whole (written beside it, then renamed). Returns the folder.
 
     Raises ``FileNotFoundError`` naming a missing table, :class:`MixedKinds` for mixed runs."""
@@ -98,7 +103,7 @@ def snapshot(figures=None, profile: str = "cpu") -> Path:
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    for f in TABLE_FILES + ("run_costs.csv",):
+    for f in TABLE_FILES + ("run_costs.csv",) + tuple(f for f in OPTIONAL_FILES if (figures / f).exists()):
         shutil.copyfile(figures / f, tmp / f)
     if dest.exists():
         shutil.rmtree(dest)

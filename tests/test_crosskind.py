@@ -103,9 +103,10 @@ def test_snapshot_then_agreement_end_to_end(tmp_path):
     _tables(avx2, lstm=(0.41, 0.36, 0.46, 0.41, 0.37, 0.45), ours=(0.60, 0.58, 0.62, 0.68, 0.66, 0.70),
             verdict="not resolved", claim=(0.05, -0.05, 0.15))
     assert agreement(avx2).startswith("No snapshot")
+    (bf16 / "run_segments.csv").write_text("notebook,profile,started_utc,ended_utc,wall_s,wall_min,ended\n")
     dest = snapshot(bf16)
     assert dest == bf16 / "kinds" / "AVX512+bf16"
-    assert sorted(p.name for p in dest.iterdir()) == sorted(crosskind.TABLE_FILES + ("run_costs.csv",))
+    assert sorted(p.name for p in dest.iterdir()) == sorted(crosskind.TABLE_FILES + ("run_costs.csv", "run_segments.csv"))
     (avx2 / "kinds").mkdir()
     dest.rename(avx2 / "kinds" / dest.name)
     snapshot(avx2)  # this run's own kind: kept, and skipped by the comparison
