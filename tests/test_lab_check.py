@@ -162,3 +162,48 @@ def test_a_saved_run_is_judged_from_the_file_and_its_pair():
     assert len(problems) == 1 and "out of sync" in problems[0] and "3 against 4 cells" in problems[0]
     _, problems = lab_check.judge_saved(nb, None)
     assert problems == ["the jupytext pair (.py) is missing after the save"]
+
+
+class _FakeLab:
+    """Stands for JupyterLab in run_check (no server): the run itself is faked below."""
+
+    def __init__(self, root, tmp, env=None):
+        self.root = root
+
+    def start(self):
+        pass
+
+    def stop(self):
+        pass
+
+    def log_tail(self, n=30):
+        return "(server log)"
+
+
+LOST = "cells queued but the kernel idle for 30 s: the page's connection to the kernel was lost (prompts [])"
+
+
+@pytest.mark.parametrize("failures, passes, retried", [
+    ([LOST], True, True),                              # lost once: tried again, and said so
+    ([LOST, LOST], False, True),                       # lost twice: the check fails
+    (["the run did not finish within 600 s"], False, False),  # any other failure is final
+])
+def test_a_lost_kernel_connection_is_tried_once_more(monkeypatch, capsys, tmp_path, failures, passes, retried):
+    """run_check on the committed notebook 02 (executed, its pair beside it), with the JupyterLab run
+    replaced by one that fails as given, then leaves the copy as it was (saved)."""
+    calls = []
+
+    def fake_run(chromium, lab, rel, png, timeout=600.0):
+        calls.append(rel)
+        if len(calls) <= len(failures):
+            raise RuntimeError(failures[len(calls) - 1])
+        return {"seconds": 1.0, "prompts": []}
+
+    monkeypatch.setattr(lab_check, "Lab", _FakeLab)
+    monkeypatch.setattr(lab_check, "run_in_lab", fake_run)
+    assert lab_check.run_check("chromium", tmp_path) is passes
+    out = capsys.readouterr().out
+    assert len(calls) == (min(len(failures) + 1, lab_check.RUN_TRIES) if failures[0] == LOST else 1)
+    assert ("try 1 of 2" in out) is retried
+    assert ("tried again after: cells queued" in out) is (passes and retried)
+    assert out.count("FAIL run") == (0 if passes else 1)

@@ -369,6 +369,11 @@ def open_in_chromium(chromium: str, url: str, png: Path, tmp: Path, budget_ms: i
 #: The notebook the run check executes in JupyterLab (cheap under the smoke profile: it renders its own scene).
 RUN_NOTEBOOK = "notebooks/02_unprojection_walkthrough.ipynb"
 RUN_ALL = "Restart Kernel and Run All Cells"
+#: Seconds with cells queued on the page and the kernel idle after which the run counts as lost.
+STALL_S = 30.0
+#: Tries of the run check, each in a fresh JupyterLab and browser: a lost kernel connection (a race
+#: in the server, not in the notebook) is tried again once, and said so; any other failure is final.
+RUN_TRIES = 2
 #: JavaScript: the input prompts of the open notebook's code cells ("[3]:", "[*]:", "[ ]:").
 _PROMPTS_JS = """() => [...document.querySelectorAll('.jp-NotebookPanel:not(.lm-mod-hidden) .jp-CodeCell .jp-InputPrompt')]
     .map(e => e.textContent.trim())"""
@@ -444,12 +449,19 @@ def run_in_lab(chromium: str, lab: "Lab", rel: str, png: Path, timeout: float = 
             page.locator(".lm-Menu-item:visible", has_text=RUN_ALL).first.click()
             page.locator(".jp-Dialog .jp-mod-accept").click()   # "Restart Kernel?": the accept button
             page.wait_for_selector(".jp-Dialog", state="detached")
-            started, idle_since, prompts, seen = time.time(), None, [], False
+            started, idle_since, stalled_since, prompts, seen = time.time(), None, None, [], False
             while True:
                 prompts = page.evaluate(_PROMPTS_JS)
                 numbered = bool(prompts) and all(re.fullmatch(r"\[\d+\]:", p) for p in prompts)
                 queued = any(p == "[*]:" for p in prompts)
                 busy = kernel_busy(lab)
+                # cells queued on the page while the kernel sits idle: the page's requests never reached it
+                # (seen once: jupyter_server misread the reconnected kernel websocket's first binary message,
+                # "struct.error: unpack requires a buffer", after "Replacing stale connection")
+                stalled_since = (stalled_since or time.time()) if queued and not busy else None
+                if stalled_since and time.time() - stalled_since > STALL_S:
+                    raise RuntimeError(f"cells queued but the kernel idle for {STALL_S:.0f} s: the page's "
+                                       f"connection to the kernel was lost (prompts {prompts})")
                 # seen: the run has started. Until then the prompts still show the committed run's numbers
                 # and the restarting kernel may read idle: a save then caught 6 of 9 cells run
                 seen = seen or busy or queued
@@ -484,34 +496,47 @@ def run_in_lab(chromium: str, lab: "Lab", rel: str, png: Path, timeout: float = 
 def run_check(chromium: str, out: Path, notebook: str = RUN_NOTEBOOK) -> bool:
     """Run ``notebook`` (a copy, with its jupytext pair, in a throw-away folder) in JupyterLab under
     the smoke profile (:func:`run_in_lab`) and judge what was saved (:func:`judge_saved`). Its
-    figures and run costs go to the throw-away folder too; the working tree is untouched."""
+    figures and run costs go to the throw-away folder too; the working tree is untouched. A run whose
+    kernel connection was lost (:data:`STALL_S`) is tried once more (:data:`RUN_TRIES`) in a fresh
+    JupyterLab, on a fresh copy, and the printed line says so; any other failure fails the check."""
     src = REPO / notebook
     tmp = Path(tempfile.mkdtemp(prefix="garnet-lab-run-"))
     root = tmp / "root"
     rel = Path(notebook)
     (root / rel.parent).mkdir(parents=True)
-    for f in (src, src.with_suffix(".py")):
-        shutil.copy2(f, root / rel.parent / f.name)
     env = {"GARNET_PROFILE": "smoke", "GARNET_FIGURES": str(tmp / "figures"),
            "MPLBACKEND": None}   # None: unset, the kernel's own inline backend, as for a reader
-    (tmp / "lab").mkdir()
-    lab = Lab(root, tmp / "lab", env=env)
+    retried = ""
     try:
-        lab.start()
-        res = run_in_lab(chromium, lab, rel.as_posix(), out / f"run-{src.stem}.png")
+        for attempt in range(1, RUN_TRIES + 1):
+            for f in (src, src.with_suffix(".py")):  # a fresh copy each try
+                shutil.copy2(f, root / rel.parent / f.name)
+            shutil.rmtree(tmp / "lab", ignore_errors=True)
+            (tmp / "lab").mkdir()
+            lab = Lab(root, tmp / "lab", env=env)
+            try:
+                lab.start()
+                res = run_in_lab(chromium, lab, rel.as_posix(), out / f"run-{src.stem}.png")
+                break
+            except RuntimeError as e:
+                lost = "connection to the kernel was lost" in str(e)
+                if not lost or attempt == RUN_TRIES:
+                    print(f"FAIL run {notebook}: {e}\n{lab.log_tail(10)}", flush=True)
+                    return False
+                retried = f"; tried again after: {e}"
+                print(f"lab-check: run {notebook}, try {attempt} of {RUN_TRIES}: {e}; trying again in a fresh "
+                      f"JupyterLab\n{lab.log_tail(10)}", flush=True)
+            finally:
+                lab.stop()
         saved = root / rel
         py = saved.with_suffix(".py")
         stats, problems = judge_saved(json.loads(saved.read_text()), py.read_text() if py.exists() else None)
-    except RuntimeError as e:
-        print(f"FAIL run {notebook}: {e}\n{lab.log_tail(10)}", flush=True)
-        return False
     finally:
-        lab.stop()
         shutil.rmtree(tmp, ignore_errors=True)
     status = "ok  " if not problems else "FAIL"
     print(f"{status} run {notebook} (smoke, {RUN_ALL}, saved): {stats['executed']} of {stats['code_cells']} "
           f"code cells executed, {stats['figures']} figures, {stats['errors']} errors, pair in sync: "
-          f"{not any('pair' in p or 'sync' in p for p in problems)} ({res['seconds']:.1f} s)"
+          f"{not any('pair' in p or 'sync' in p for p in problems)} ({res['seconds']:.1f} s{retried})"
           + ("" if not problems else f" -> {'; '.join(problems)}"), flush=True)
     return not problems
 
