@@ -41,7 +41,8 @@ import torch
 from .config import ENVIRONMENTS, ROOMS, get_profile, room_config
 from .data import SplitCache, ViewSequenceDataset, collate
 from .models import build_model
-from .runcost import LONGER_NOTEBOOKS, host_cpu_ticks, host_speed_tflops, recorded_runs, steal_percent
+from .runcost import (LONGER_NOTEBOOKS, SEGMENTS_CSV, host_cpu_ticks, host_speed_tflops, recorded_runs,
+                      steal_percent)
 from .tables import METHOD_LABELS, write_table
 from .train import to_channels_last, training_step
 from .utils import bf16_supported, code_commit, cpu_kind, figures_dir, seed_everything
@@ -312,7 +313,7 @@ COMPARISON_COLUMNS = ["notebook", "kind", "estimated_s", "measured_s", "estimate
 KIND_COLUMNS = {"empty": "empty_s", "cached": "cached_s", "results": "results_s"}
 
 
-def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_csv: str = "run_segments.csv") -> list[dict]:
+def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_csv: str = SEGMENTS_CSV) -> list[dict]:
     """A saved estimate (``<figures>/estimate.csv``, :func:`write_estimate`) beside the runs of the
     same profile on the CPU kind it was made on (``run_costs.csv``) that finished after the recorded
     rows it rescaled (its ``basis_until``: so never its own basis): one row per notebook and kind of
