@@ -42,7 +42,7 @@ from .config import ENVIRONMENTS, ROOMS, get_profile, room_config
 from .data import SplitCache, ViewSequenceDataset, collate
 from .models import build_model
 from .runcost import (LONGER_NOTEBOOKS, SEGMENTS_CSV, host_cpu_ticks, host_speed_tflops, recorded_runs,
-                      steal_percent)
+                      sitting_runs, steal_percent)
 from .tables import METHOD_LABELS, write_table
 from .train import to_channels_last, training_step
 from .utils import bf16_supported, code_commit, cpu_kind, figures_dir, seed_everything
@@ -325,8 +325,8 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
 
     A notebook that ran from empty caches over several sittings (``tools/sittings.py``: its
     run_costs row then reads ``partial``, and covers its last sitting only) is measured by the sum of
-    its sittings' wall seconds in ``<figures>/run_segments.csv`` (the first run after the basis: its
-    sittings up to the first that finished). So is a notebook of that run with no ``empty`` row at
+    its sittings' wall seconds in ``<figures>/run_segments.csv`` (the first run after the basis that
+    finished, as :func:`garnet_lib.runcost.sitting_runs` sums it). So is a notebook of that run with no ``empty`` row at
     all, from its one sitting: before 7906e9c, notebook 03 recorded a run from empty as
     ``partial``, counting the trainings that the held-out rule stopped as reused.
     Returns ``[]`` without a saved estimate."""
@@ -338,10 +338,11 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
     since = {e["notebook"]: e["basis_until"] for e in est}
     runs = [r for r in recorded_runs(figures / "run_costs.csv")
             if r["profile"] == profile and r["cpu"] == cpu and r["finished_utc"] > since.get(r["notebook"], "~")]
-    sittings: dict = {}
-    for r in _read_csv(figures / segments_csv):
-        if r["profile"] == profile and r["started_utc"][:16] > since.get(r["notebook"], "~"):
-            sittings.setdefault(r["notebook"], []).append(r)
+    first_run: dict = {}  # per notebook, the first run from its sittings after the basis that finished
+    after = [r for r in _read_csv(figures / segments_csv)
+             if r["profile"] == profile and r["started_utc"][:16] > since.get(r["notebook"], "~")]
+    for s in sitting_runs(after, min_sittings=1):
+        first_run.setdefault(s["notebook"], s)
     out, totals = [], {k: [0.0, 0.0, 0] for k in KIND_COLUMNS}
     for e in est:
         nb = e["notebook"]
@@ -353,16 +354,11 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
                 measured, source = float(last["wall_s"]), f"run_costs.csv, {last['caches']}, {last['finished_utc']}"
                 if last.get("sittings"):  # a run over several sittings, as runcost.with_sittings sums them
                     source = f"{last['sittings']} sittings summed (run_segments.csv), to {last['finished_utc']}"
-            segs = []  # the first run after the basis: its sittings up to the one that finished
-            for r in sittings.get(nb, []):
-                segs.append(r)
-                if r["ended"] == "finished":
-                    break
-            if kind == "empty" and segs and segs[-1]["ended"] == "finished" and \
-                    not any(r["notebook"] == nb and r["caches"] == "empty" for r in runs):
-                measured = round(sum(float(r["wall_s"]) for r in segs), 1)
-                source = (f"{len(segs)} sittings summed (run_segments.csv), " if len(segs) > 1 else
-                          "its sitting (run_segments.csv), ") + f"{segs[0]['started_utc'][:16]} to {segs[-1]['ended_utc'][:16]}"
+            s = first_run.get(nb)
+            if kind == "empty" and s and not any(r["notebook"] == nb and r["caches"] == "empty" for r in runs):
+                measured = s["wall_s"]
+                source = (f"{s['sittings']} sittings summed (run_segments.csv), " if s["sittings"] > 1 else
+                          "its sitting (run_segments.csv), ") + f"{s['started_utc'][:16]} to {s['ended_utc'][:16]}"
             estimated = next((float(e[c]) for c in FALLBACK[col] if e.get(c) not in (None, "")), None)
             if estimated is None and measured is None:
                 continue

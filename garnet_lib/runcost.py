@@ -248,20 +248,22 @@ SEGMENTS_CSV = "run_segments.csv"
 SITTING_MATCH_S = 180
 
 
-def sitting_runs(segments: list[dict]) -> list[dict]:
-    """Each run of a notebook that ``tools/sittings.py`` split over more than one sitting, from the
-    rows of ``run_segments.csv`` in log order (``notebook``, ``profile``, ``started_utc``,
-    ``ended_utc``, ``wall_s``, ``ended``): ``notebook``, ``profile``, ``sittings`` (how many),
-    ``wall_s`` (their sum), ``started_utc`` (the first's start), ``ended_utc`` (the end of the one
-    that finished). A run still going (cut off, no finished sitting after it) is left out, and so
-    are sittings that a failed one ends (that run did not finish)."""
+def sitting_runs(segments: list[dict], min_sittings: int = 2) -> list[dict]:
+    """Each run of a notebook that ``tools/sittings.py`` split over at least ``min_sittings``
+    sittings (default: more than one), from the rows of ``run_segments.csv`` in log order
+    (``notebook``, ``profile``, ``started_utc``, ``ended_utc``, ``wall_s``, ``ended``):
+    ``notebook``, ``profile``, ``sittings`` (how many), ``wall_s`` (their sum), ``started_utc`` (the
+    first's start), ``ended_utc`` (the end of the one that finished). A run still going (cut off, no
+    finished sitting after it) is left out, and so are sittings that a failed one ends (that run did
+    not finish). The one place where sittings are summed: :func:`with_sittings` and
+    :func:`garnet_lib.estimate.compare_to_run` both read them from here."""
     out, open_ = [], {}
     for r in segments:
         key = (r["notebook"], r["profile"])
         open_.setdefault(key, []).append(r)
         if r["ended"] == "finished":
             segs = open_.pop(key)
-            if len(segs) > 1:
+            if len(segs) >= min_sittings:
                 out.append({"notebook": key[0], "profile": key[1], "sittings": len(segs),
                             "wall_s": round(sum(float(x["wall_s"]) for x in segs), 1),
                             "started_utc": segs[0]["started_utc"], "ended_utc": segs[-1]["ended_utc"]})

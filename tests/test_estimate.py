@@ -116,13 +116,13 @@ def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
     _write(recorded / "run_costs.csv", RUN_COST_COLUMNS, runs)
     seg = ["notebook", "profile", "started_utc", "ended_utc", "wall_s", "wall_min", "ended"]
     _write(recorded / "run_segments.csv", seg,
-           [{"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "wall_s": 1000,
+           [{"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "ended_utc": later + ":00", "wall_s": 1000,
              "ended": "cut off"},
-            {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "wall_s": 950,
+            {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "ended_utc": later + ":00", "wall_s": 950,
              "ended": "finished"},
-            {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "wall_s": 60,
+            {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "ended_utc": later + ":00", "wall_s": 60,
              "ended": "finished"},  # a later rerun with its caches warm: not the run from empty
-            {"notebook": "04_segmentation_clustering", "profile": "cpu", "started_utc": later + ":00", "wall_s": 71,
+            {"notebook": "04_segmentation_clustering", "profile": "cpu", "started_utc": later + ":00", "ended_utc": later + ":00", "wall_s": 71,
              "ended": "finished"}])  # one sitting, and no empty row: the sitting measures it
     got = {(r["notebook"], r["kind"]): r for r in E.compare_to_run(recorded)}
     one = got[("01_data_rendering", "empty")]

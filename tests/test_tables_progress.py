@@ -329,6 +329,10 @@ def test_sitting_runs_are_the_sittings_up_to_one_that_finished():
     runs = runcost.sitting_runs(SEGMENTS)
     assert runs == [{"notebook": "03_a", "profile": "cpu", "sittings": 3, "wall_s": 370.0,
                      "started_utc": "2026-12-25 00:00:00", "ended_utc": "2026-12-25 00:21:10"}]
+    ones = runcost.sitting_runs(SEGMENTS, min_sittings=1)  # also the runs of one sitting, as the estimate counts them
+    assert [(r["notebook"], r["sittings"], r["wall_s"], r["started_utc"]) for r in ones] == [
+        ("03_a", 3, 370.0, "2026-12-25 00:00:00"), ("04_b", 1, 60.0, "2026-12-25 00:21:10"),
+        ("05_c", 1, 60.0, "2026-12-25 00:24:00")]  # the failed sitting is no part of 05_c's run
 
 
 def test_a_run_over_sittings_counts_as_one_run_from_empty_caches(tmp_path):
