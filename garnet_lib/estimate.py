@@ -326,8 +326,9 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
     A notebook that ran from empty caches over several sittings (``tools/sittings.py``: its
     run_costs row then reads ``partial``, and covers its last sitting only) is measured by the sum of
     its sittings' wall seconds in ``<figures>/run_segments.csv`` (the first run after the basis that
-    finished, as :func:`garnet_lib.runcost.sitting_runs` sums it). So is a notebook of that run with no ``empty`` row at
-    all, from its one sitting: before 7906e9c, notebook 03 recorded a run from empty as
+    finished, as :func:`garnet_lib.runcost.sitting_runs` sums it). So is a notebook of that run with
+    no ``empty`` or ``none`` row at all, from its one sitting (a notebook's own ``none`` row, which
+    leaves out the kernel's start, comes first): before 7906e9c, notebook 03 recorded a run from empty as
     ``partial``, counting the trainings that the held-out rule stopped as reused.
     Returns ``[]`` without a saved estimate."""
     figures = Path(figures or figures_dir())
@@ -355,7 +356,7 @@ def compare_to_run(figures=None, estimate_csv: str = "estimate.csv", segments_cs
                 if last.get("sittings"):  # a run over several sittings, as runcost.with_sittings sums them
                     source = f"{last['sittings']} sittings summed (run_segments.csv), to {last['finished_utc']}"
             s = first_run.get(nb)
-            if kind == "empty" and s and not any(r["notebook"] == nb and r["caches"] == "empty" for r in runs):
+            if kind == "empty" and s and measured is None:  # no row of its own (only ``partial``): its sittings
                 measured = s["wall_s"]
                 source = (f"{s['sittings']} sittings summed (run_segments.csv), " if s["sittings"] > 1 else
                           "its sitting (run_segments.csv), ") + f"{s['started_utc'][:16]} to {s['ended_utc'][:16]}"

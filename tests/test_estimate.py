@@ -112,7 +112,9 @@ def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
             {"notebook": "03_recurrent_training", "profile": "cpu", "caches": "partial", "wall_s": 900, "cpu": "AVX2",
              "finished_utc": later},
             {"notebook": "04_segmentation_clustering", "profile": "cpu", "caches": "partial", "wall_s": 70,
-             "cpu": "AVX2", "finished_utc": later}]
+             "cpu": "AVX2", "finished_utc": later},
+            {"notebook": "05_policy_learning", "profile": "cpu", "caches": "none", "wall_s": 40, "cpu": "AVX2",
+             "finished_utc": later}]  # its own row: its sitting (kernel start and all) does not replace it
     _write(recorded / "run_costs.csv", RUN_COST_COLUMNS, runs)
     seg = ["notebook", "profile", "started_utc", "ended_utc", "wall_s", "wall_min", "ended"]
     _write(recorded / "run_segments.csv", seg,
@@ -123,7 +125,9 @@ def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
             {"notebook": "03_recurrent_training", "profile": "cpu", "started_utc": later + ":00", "ended_utc": later + ":00", "wall_s": 60,
              "ended": "finished"},  # a later rerun with its caches warm: not the run from empty
             {"notebook": "04_segmentation_clustering", "profile": "cpu", "started_utc": later + ":00", "ended_utc": later + ":00", "wall_s": 71,
-             "ended": "finished"}])  # one sitting, and no empty row: the sitting measures it
+             "ended": "finished"},  # one sitting, and no empty row: the sitting measures it
+            {"notebook": "05_policy_learning", "profile": "cpu", "started_utc": later + ":00", "ended_utc": later + ":00",
+             "wall_s": 45, "ended": "finished"}])
     got = {(r["notebook"], r["kind"]): r for r in E.compare_to_run(recorded)}
     one = got[("01_data_rendering", "empty")]
     assert one["measured_s"] == 100 and one["error_pct"] == pytest.approx(100 * (est["01_data_rendering"]["empty_s"] - 100) / 100, abs=0.05)
@@ -133,10 +137,12 @@ def test_a_saved_estimate_is_set_beside_the_runs_recorded_after_it(recorded):
     assert three["measured_s"] == 1950 and "2 sittings" in three["measured_from"]
     four = got[("04_segmentation_clustering", "empty")]
     assert four["measured_s"] == 71 and four["measured_from"].startswith("its sitting")
+    five = got[("05_policy_learning", "empty")]
+    assert five["measured_s"] == 40 and five["measured_from"].startswith("run_costs.csv, none")
     total = got[("total", "empty")]
-    assert total["measured_s"] == pytest.approx(2121) and total["estimated_s"] == pytest.approx(
+    assert total["measured_s"] == pytest.approx(2161) and total["estimated_s"] == pytest.approx(
         est["01_data_rendering"]["empty_s"] + est["03_recurrent_training"]["empty_s"]
-        + est["04_segmentation_clustering"]["empty_s"], abs=0.1)
+        + est["04_segmentation_clustering"]["empty_s"] + est["05_policy_learning"]["empty_s"], abs=0.1)
     assert E.write_comparison(recorded).name == "estimate_vs_run.csv"
     (recorded / "estimate.csv").unlink()
     assert E.compare_to_run(recorded) == [] and E.write_comparison(recorded) is None
