@@ -17,7 +17,8 @@ scenes), and the same verdict for each of the paper's claims. This module measur
 - :func:`claim_rows`: every comparison of ``<table>_claims.csv`` in both runs, with both verdicts.
 - :func:`agreement`: both for every snapshot of another kind, written as ``cross_kind_cells.csv``,
   ``cross_kind_claims.csv`` and the per-table summary ``cross_kind.csv``/``.md`` (read by notebook 08
-  and the README).
+  and the README), and what each of those runs cost (:func:`snapshot_cost_rows`,
+  ``cross_kind_costs.csv``/``.md``, read by the README).
 
 Layer: after the tables, claims and run records it reads (:mod:`garnet_lib.tables`,
 :mod:`garnet_lib.runcost`), before :mod:`garnet_lib.readme`.
@@ -31,7 +32,7 @@ import sys
 from pathlib import Path
 
 from .claims import TABLE_SOURCES
-from .runcost import read_run_costs
+from .runcost import COST_KINDS, LONGER_NOTEBOOKS, cost_rows, read_run_costs, recorded_runs
 from .tables import markdown_table, read_table, write_table
 from .utils import figures_dir
 
@@ -228,6 +229,31 @@ def snapshots(figures) -> list[Path]:
     return sorted(p for p in root.iterdir() if p.is_dir() and not p.name.endswith(".tmp")) if root.exists() else []
 
 
+#: The columns of ``cross_kind_costs.csv`` (:func:`snapshot_cost_rows`).
+COST_COLUMNS = ["kind", "commits", "run_costs"] + [f"{k}_{c}" for k in COST_KINDS for c in ("min", "count", "gb")]
+
+
+def snapshot_cost_rows(figures, this_kind: str, profile: str = "cpu") -> list[dict]:
+    """What the run of each snapshot of a kind other than ``this_kind`` cost, one row per snapshot:
+    ``kind``, ``commits`` (its tables', space-separated), ``run_costs`` (the file read, relative to
+    ``figures``), and per kind of run (:data:`garnet_lib.runcost.COST_KINDS`) the total of
+    :func:`garnet_lib.runcost.cost_rows` over its notebooks of ``make reproduce`` (not
+    :data:`garnet_lib.runcost.LONGER_NOTEBOOKS`): ``*_min`` (minutes), ``*_count`` (notebooks) and
+    ``*_gb`` (the largest peak, GB of 1024 MB); empty where that kind was never recorded."""
+    figures = Path(figures)
+    out = []
+    for snap in snapshots(figures):
+        runs = recorded_runs(snap / "run_costs.csv")
+        kind, commits = run_kind(runs, profile)
+        if kind == this_kind:
+            continue
+        mine = [r for r in runs if r["profile"] == profile and r["notebook"] not in LONGER_NOTEBOOKS]
+        total = cost_rows(mine, sorted({r["notebook"] for r in mine}))[-1]
+        out.append({"kind": kind, "commits": " ".join(commits), "run_costs": str((snap / "run_costs.csv").relative_to(figures)),
+                    **{f"{k}_{c}": total.get(f"{k}_{c}") for k in COST_KINDS for c in ("min", "count", "gb")}})
+    return out
+
+
 def agreement(figures=None, out_dir=None, profile: str = "cpu", name: str = "cross_kind") -> str:
     """This run's tables (``figures``, default the figures folder) against every snapshot of a run
     on another CPU kind under ``<figures>/kinds/``: Markdown of :func:`summary_rows`, and with
@@ -262,6 +288,7 @@ def agreement(figures=None, out_dir=None, profile: str = "cpu", name: str = "cro
         write_table(rows, SUMMARY_COLUMNS, out_dir, name, heads)
         write_table(cells, CELL_COLUMNS, out_dir, f"{name}_cells")
         write_table(claims, CLAIM_ROW_COLUMNS, out_dir, f"{name}_claims")
+        write_table(snapshot_cost_rows(figures, this_kind, profile), COST_COLUMNS, out_dir, f"{name}_costs", digits=1)
     return markdown_table(rows, SUMMARY_COLUMNS, heads)
 
 

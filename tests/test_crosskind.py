@@ -95,7 +95,10 @@ def test_run_kind_is_the_latest_run_of_each_tables_notebook(tmp_path):
 
 def test_snapshot_then_agreement_end_to_end(tmp_path):
     bf16, avx2 = tmp_path / "bf16", tmp_path / "avx2"
-    _run_costs(bf16, "AVX512+bf16", commit="c1", wall_s="60")
+    longer = {c: "" for c in RUN_COST_COLUMNS}  # notebook 09 is no part of make reproduce: not in the costs
+    longer.update(notebook="09_longer_training", profile="cpu", caches="empty", wall_s="6000", peak_rss_mb="1",
+                  peak_child_rss_mb="1", cpu="AVX512+bf16", finished_utc="2026-12-24 10:00", commit="c1")
+    _run_costs(bf16, "AVX512+bf16", commit="c1", wall_s="60", extra=[[longer[c] for c in RUN_COST_COLUMNS]])
     _tables(bf16, lstm=(0.40, 0.35, 0.45, 0.40, 0.36, 0.44), ours=(0.70, 0.68, 0.72, 0.71, 0.69, 0.73))
     _run_costs(avx2, "AVX2", commit="c2")
     # the LSTM moves within its interval, ours out of it on view 1 (intervals apart) and its AUC's
@@ -127,11 +130,15 @@ def test_snapshot_then_agreement_end_to_end(tmp_path):
     fig = readme.Figures(avx2)
     assert "| table1 | AVX2 | AVX512+bf16 (`c1`) | 4 | 3 | 2 | -0.10 (ours+gt depth · ours, view_1) | 0 of 1 |" \
         in "\n".join(readme._cross_kind(fig))
-    costs = " ".join(readme._snapshot_costs(fig, sorted(set(crosskind.TABLE_SOURCES.values()))))
+    costs = " ".join(readme._snapshot_costs(fig))
     assert "**The run on `AVX512+bf16`**" in costs and "at commit `c1`" in costs
     assert "from empty caches 5.0 min (5 notebooks" in costs
+    (row,) = read_table(avx2, "cross_kind_costs")  # the table the README quotes, summed independently here
+    assert row["empty_min"] == pytest.approx(5 * 60 / 60) and row["empty_count"] == 5
+    assert row["run_costs"] == "kinds/AVX512+bf16/run_costs.csv" and row["commits"] == "c1"
     _run_costs(avx2, "AVX512+bf16")  # now this run is on the bf16 snapshot's kind: only the AVX2 one is listed
-    costs = " ".join(readme._snapshot_costs(readme.Figures(avx2), ["03_recurrent_training"]))
+    agreement(avx2, out_dir=avx2)
+    costs = " ".join(readme._snapshot_costs(readme.Figures(avx2)))
     assert "**The run on `AVX2`**" in costs and "AVX512+bf16" not in costs
 
 def test_snapshot_needs_every_table(tmp_path):

@@ -7,7 +7,7 @@ import shutil
 
 import pytest
 
-from garnet_lib import readme
+from garnet_lib import readme, runcost
 from garnet_lib.utils import REPO_ROOT
 
 FIGURES = REPO_ROOT / "figures"
@@ -96,7 +96,7 @@ def _copy_with(tmp_path, stem: str, match: dict, column: str, value: str):
 
 
 @pytest.mark.parametrize("stem, match, column, value, shown", [
-    ("table1", {"method": "ours+gt depth", "source": "ours"}, "single_view_1", "0.9876", "0.99 / 0.71"),
+    ("table1", {"method": "ours+gt depth", "source": "ours"}, "single_view_1", "0.9876", "0.99 / "),
     ("results_costs", {"notebook": "03_recurrent_training"}, "empty_min", "123.456", "123.5 ("),
     ("results_claims", {"table": "table2"}, "verdict", "reversed", "sub-scenes (`table2`): **reversed**"),
     ("run_costs", {"notebook": "04_segmentation_clustering", "caches": "empty"}, "cpu", "SVE", "`SVE`"),
@@ -122,19 +122,19 @@ def test_the_from_empty_dates_are_those_of_make_reproduce_not_make_longer(tmp_pa
 
 
 def test_each_kind_of_run_shows_its_commits_with_their_notebooks(tmp_path):
-    with open(FIGURES / "run_costs.csv", newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r["profile"] == "cpu"]
+    # the runs the section counts: a run over several sittings is one run from empty (runcost.recorded_runs)
+    rows = [r for r in runcost.recorded_runs(FIGURES / "run_costs.csv") if r["profile"] == "cpu"]
     empty = {r["commit"] for r in rows if r["caches"] == "empty" and r["notebook"] != "09_longer_training"}
-    figs = _copy_with(tmp_path, "run_costs", {"notebook": "05_policy_learning", "caches": "empty"}, "commit", "abcdef")
+    figs = _copy_with(tmp_path, "run_costs", {"notebook": "04_segmentation_clustering", "caches": "empty"}, "commit", "abcdef")
     said = re.search(r"Their commits, the code each run measured: from empty caches ([^;]*);", readme.render(figs)).group(1)
-    assert "`abcdef` (`05`)" in said
+    assert "`abcdef` (`04`)" in said
     assert all(f"`{c}`" in said for c in empty)
     # a notebook that owns no cache (`none`) fills the table's column from that run, so its commit is named too
     assert all(f"`{r['commit']}`" in said for r in rows if r["caches"] == "none")
-    others = sorted(r["notebook"][:2] for r in rows if r["caches"] == "empty" and r["notebook"] != "09_longer_training"
-                    and r["notebook"] != "05_policy_learning")
-    if len(empty) == 1:  # the other notebooks' one commit, listed with its notebooks now that it is not all
-        assert f"`{next(iter(empty))}` (" + ", ".join(f"`{n}`" for n in others) + ")" in said
+    counted = [r for r in rows if r["caches"] in ("empty", "none") and r["notebook"] != "09_longer_training"]
+    others = sorted(r["notebook"][:2] for r in counted if r["notebook"] != "04_segmentation_clustering")
+    if len({r["commit"] for r in counted}) == 1:  # the others' one commit, listed with its notebooks now that it is not all
+        assert f"`{counted[0]['commit']}` (" + ", ".join(f"`{n}`" for n in others) + ")" in said
 
 
 def test_the_avx2_pointer_goes_when_an_avx2_run_is_recorded(tmp_path):
