@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from garnet_lib import runcost
+
 _spec = importlib.util.spec_from_file_location(
     "sittings", Path(__file__).resolve().parents[1] / "tools" / "sittings.py")
 sittings = importlib.util.module_from_spec(_spec)
@@ -99,15 +101,21 @@ def test_a_cut_off_sitting_resumes_where_it_stopped(tmp_path, monkeypatch):
     def second(nb):
         ran.append(nb.stem)
         seen[nb.stem] = nb.read_text()
+        if nb.stem == "03_c":  # the sittings so far, 02's cut-off one included, are in its figures already
+            seen["segments"] = (clone / "figures" / "run_segments.csv").read_text().count("02_b")
         return 0
 
     assert sittings.run(clone, state, "cpu", longer=False, execute=second) == 0
     assert ran == ["01_a", "02_b", "02_b", "03_c"]
     assert seen["02_b"] == "committed 02_b\n"  # restored before it ran again
+    assert seen["segments"] == 2
     rows = sittings.segments((state / "log.txt").read_text().splitlines())
     assert [(r["notebook"], r["ended"]) for r in rows] == [
         ("01_a", "finished"), ("02_b", "cut off: last heartbeat"), ("02_b", "finished"), ("03_c", "finished")]
     assert (state / "log.txt").read_text().rstrip().endswith("all done")
+    with open(clone / "figures" / "run_segments.csv", newline="") as f:  # for the notebooks after each one
+        assert [(r["notebook"], r["ended"]) for r in csv.DictReader(f)] == [(r["notebook"], r["ended"]) for r in rows]
+    assert sittings.SEGMENTS_CSV == runcost.SEGMENTS_CSV
 
 
 def test_a_failing_notebook_stops_the_run_and_the_cache_must_be_outside_the_clone(tmp_path, monkeypatch):

@@ -11,7 +11,10 @@ reads ``partial``), and the sittings before it are lost to the accounting. This 
   marked in ``<state>/done/`` and skipped next time; one that was cut off is restored from git first
   (a notebook written half-way is not trusted) and executed again. Each start and end goes to
   ``<state>/log.txt``, and a heartbeat file is rewritten every 30 s while it runs: at its next start
-  the tool logs the last heartbeat as the moment the previous sitting was cut off.
+  the tool logs the last heartbeat as the moment the previous sitting was cut off. After each
+  notebook it also writes the log's ``segments`` to the clone's ``figures/run_segments.csv``, so that
+  the notebooks after it (08's cost table, through :func:`garnet_lib.runcost.recorded_runs`) count a
+  notebook's sittings as its one run from empty caches.
 - ``segments``: that log as a CSV (:data:`SEGMENT_COLUMNS`), one row per sitting of a notebook: its
   start, its end (``ended``: ``finished``, ``failed`` or ``cut off``, with the log's own words for
   how the moment is known) and its wall time (seconds, and minutes to 0.1). Where
@@ -41,6 +44,9 @@ import threading
 from datetime import datetime, timezone
 from pathlib import Path
 
+#: The file of the clone's figures folder the sittings are written to (as ``garnet_lib.runcost.SEGMENTS_CSV``
+#: names it; the tool runs without the clone's ``.venv``, so it cannot import it).
+SEGMENTS_CSV = "run_segments.csv"
 #: The columns of ``run_segments.csv``.
 SEGMENT_COLUMNS = ["notebook", "profile", "started_utc", "ended_utc", "wall_s", "wall_min", "ended"]
 STAMP = "%Y-%m-%d %H:%M:%S"
@@ -167,6 +173,7 @@ def run(clone: Path, state: Path, profile: str, longer: bool, execute=None) -> i
             rc = execute(nb)
             with open(log, "a") as f:
                 f.write(f"== {_now()} end {nb.stem} rc={rc}\n")
+            write_segments(segments(log.read_text().splitlines(), profile), clone / "figures" / SEGMENTS_CSV)
             if rc != 0:
                 return rc
             (state / "done" / nb.stem).touch()
