@@ -408,8 +408,7 @@ def _snapshot_costs(fig: Figures) -> list[str]:
     if not fig.has("cross_kind_costs"):
         return []
     out = []
-    cols = [f"{k}_{c}" for k in COST_KINDS for c in ("min", "count", "gb")]
-    for r in fig.rows("cross_kind_costs", "kind", "commits", "run_costs", *cols):
+    for r in fig.rows("cross_kind_costs", *crosskind.COST_COLUMNS):
         commits = r["commits"].split()
         parts = [f"{COST_KINDS[k]} {_f(r[k + '_min'], 1)} min ({r[k + '_count']} notebooks, peak "
                  f"{_f(r[k + '_gb'], 1)} GB)" for k in COST_KINDS if r.get(k + "_min") not in (None, "")]
