@@ -1,6 +1,7 @@
 """Unit tests of tools/lab_check.py's page judge on DOM snippets shaped like JupyterLab 4.6's (no browser)."""
 import importlib.util
 import sys
+from types import SimpleNamespace
 from pathlib import Path
 
 import pytest
@@ -207,3 +208,57 @@ def test_a_lost_kernel_connection_is_tried_once_more(monkeypatch, capsys, tmp_pa
     assert ("try 1 of 2" in out) is retried
     assert ("tried again after: cells queued" in out) is (passes and retried)
     assert out.count("FAIL run") == (0 if passes else 1)
+
+
+class _Clock:
+    """A fake ``time`` module: ``sleep`` moves ``time()`` on, nothing waits."""
+
+    def __init__(self):
+        self.t = 0.0
+
+    def time(self):
+        return self.t
+
+    def sleep(self, s):
+        self.t += s
+
+
+def _kernels_at(t):
+    """The REST /api/kernels answer at fake time t: none, busy, idle 0.6 s, busy again, then idle."""
+    if t < 1.0:
+        return []
+    state = "busy" if t < 2.0 or 2.6 <= t < 3.0 else "idle"
+    return [{"id": "k", "execution_state": state}]
+
+
+_LAB = SimpleNamespace(base="http://127.0.0.1:1", token="t")   # a server's address: the REST calls are faked
+
+
+def test_the_restart_waits_until_the_kernel_has_read_idle_for_the_settle_time(monkeypatch):
+    """Idle from t = 3.0 on (an earlier idle spell of 0.6 s does not count): with a settle time of
+    1 s it returns at 4.0, give or take one 0.2 s poll; a kernel that never settles is an error."""
+    clock = _Clock()
+    monkeypatch.setattr(lab_check, "time", clock)
+    monkeypatch.setattr(lab_check, "api", lambda base, token, path, **kw: _kernels_at(clock.t))
+    lab_check.wait_kernel_settled(_LAB, settle=1.0)
+    assert 4.0 <= clock.t <= 4.0 + 0.2 + 1e-9
+    clock.t = 0.0
+    monkeypatch.setattr(lab_check, "api", lambda *a, **kw: [{"id": "k", "execution_state": "busy"}])
+    with pytest.raises(RuntimeError, match="did not settle idle within 5 s"):
+        lab_check.wait_kernel_settled(_LAB, settle=1.0, timeout=5.0)
+
+
+def test_repeat_run_tallies_single_tries_and_fails_if_any_failed(monkeypatch, capsys, tmp_path):
+    """--repeat-run N: N run checks, each with one try (no second chance to hide a race)."""
+    results, seen = iter([True, False, True]), []
+
+    def fake_check(chromium, out, notebook, tries=lab_check.RUN_TRIES):
+        seen.append(tries)
+        return next(results)
+
+    monkeypatch.setattr(lab_check, "run_check", fake_check)
+    assert lab_check.main(["--repeat-run", "3", "--out", str(tmp_path), "--chromium", "/bin/true"]) == 1
+    assert seen == [1, 1, 1]
+    assert "3 time(s), one try each: 2 passed, 1 failed" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="at least 1"):
+        lab_check.main(["--repeat-run", "-2", "--out", str(tmp_path), "--chromium", "/bin/true"])

@@ -25,14 +25,16 @@ as a widget error like "Loading widget..." does in a trusted notebook.
 Then a reader's run (:func:`run_check`): notebook 02 (cheap under the smoke profile), copied with
 its jupytext pair into a throw-away folder, is opened in a second throw-away JupyterLab and run the
 way a reader runs it, in headless Chromium driven by Playwright (PyPI ``playwright``, launched with
-``executable_path=/usr/bin/chromium``: no browser download): Kernel > "Restart Kernel and Run All
-Cells...", the dialog accepted, Ctrl+S. The saved file must have every code cell executed, a figure
-and no error output, and the ``.py`` that JupyterLab's jupytext saved beside it must hold the same
-cells (:func:`judge_saved`). ``--no-run`` skips it. Measured on a 2-core AMD EPYC (AVX2): 8.7-9.4 s
-for the run, 8-13 s a notebook for the pages. The pages stay on ``--dump-dom``: a Playwright
-version could wait on the page instead of a virtual-time budget and share one browser, for at most
-about half of the check's time, which does not pay for replacing a check that works and is tested
-offline on DOM fixtures.
+``executable_path=/usr/bin/chromium``: no browser download): once the kernel has stayed idle for
+:data:`SETTLE_S`, Kernel > "Restart Kernel and Run All Cells...", the dialog accepted, Ctrl+S. The
+saved file must have every code cell executed, a figure and no error output, and the ``.py`` that
+JupyterLab's jupytext saved beside it must hold the same cells (:func:`judge_saved`). ``--no-run``
+skips it. Measured on a 2-core AMD EPYC (AVX2): 19-26 s for the run (the kernel's start, the settle
+time and a real restart included; 8.7-9.4 s before the settle time, when the restart mostly did not
+happen), 8-13 s a notebook for the pages. The pages stay on ``--dump-dom``: a Playwright version
+could wait on the page instead of a virtual-time budget and share one browser, for at most about
+half of the check's time, which does not pay for replacing a check that works and is tested offline
+on DOM fixtures.
 
 Before that the server's REST API must list the notebooks and offer the ``garnet`` kernel. The
 check itself must leave nothing in the working tree (checkpoints, ``.virtual_documents``, workspace
@@ -369,6 +371,10 @@ def open_in_chromium(chromium: str, url: str, png: Path, tmp: Path, budget_ms: i
 #: The notebook the run check executes in JupyterLab (cheap under the smoke profile: it renders its own scene).
 RUN_NOTEBOOK = "notebooks/02_unprojection_walkthrough.ipynb"
 RUN_ALL = "Restart Kernel and Run All Cells"
+#: Seconds the kernel must read idle before the restart is chosen (:func:`wait_kernel_settled`).
+SETTLE_S = 2.0
+#: The open notebook's toolbar indicator once its kernel is connected and idle (JupyterLab 4).
+IDLE_INDICATOR = '.jp-NotebookPanel:not(.lm-mod-hidden) .jp-Notebook-ExecutionIndicator[data-status="idle"]'
 #: Seconds with cells queued on the page and the kernel idle after which the run counts as lost.
 STALL_S = 30.0
 #: Tries of the run check, each in a fresh JupyterLab and browser: a lost kernel connection (a race
@@ -425,9 +431,26 @@ def kernel_busy(lab: "Lab") -> bool:
     return any(k.get("execution_state") != "idle" for k in api(lab.base, lab.token, "/api/kernels"))
 
 
+def wait_kernel_settled(lab: "Lab", settle: float | None = None, timeout: float = 120.0) -> None:
+    """Wait until every kernel of the server has read idle (REST) for ``settle`` seconds on end
+    (:data:`SETTLE_S`), as a reader's pause before the first menu is; RuntimeError after ``timeout``."""
+    settle = SETTLE_S if settle is None else settle
+    t0, since = time.time(), None
+    while True:
+        kernels = api(lab.base, lab.token, "/api/kernels")
+        idle = bool(kernels) and not kernel_busy(lab)
+        since = (since or time.time()) if idle else None
+        if since and time.time() - since >= settle:
+            return
+        if time.time() - t0 > timeout:
+            raise RuntimeError(f"the kernel did not settle idle within {timeout:.0f} s ({kernels})")
+        time.sleep(0.2)
+
+
 def run_in_lab(chromium: str, lab: "Lab", rel: str, png: Path, timeout: float = 600.0) -> dict:
     """Do what a reader does in JupyterLab, in headless Chromium driven by Playwright: open ``rel``
-    (a path under ``lab.root``), choose Kernel > "Restart Kernel and Run All Cells...", accept the
+    (a path under ``lab.root``), wait until its kernel is idle (:func:`wait_kernel_settled`), choose
+    Kernel > "Restart Kernel and Run All Cells...", accept the
     dialog, wait until every code cell has run (or the kernel is idle with nothing left queued: an
     error stops the run), save with Ctrl+S and wait until the file is written. Returns
     ``{"seconds", "prompts"}``; raises RuntimeError with what was missing on the page."""
@@ -445,6 +468,15 @@ def run_in_lab(chromium: str, lab: "Lab", rel: str, png: Path, timeout: float = 
             page.set_default_timeout(120_000)
             page.goto(url, wait_until="domcontentloaded")
             page.wait_for_selector(".jp-NotebookPanel .jp-CodeCell .jp-InputPrompt")
+            # as a reader does, wait until the kernel is Idle (toolbar) and has stayed so (REST) before
+            # restarting it. Chosen at once (0.3 s after the kernel started, the page's first kernel
+            # websocket still opening), the restart mostly did not happen, and its reconnect could race:
+            # jupyter_server replaced the "stale" connection, misread a message of the closed one
+            # (struct.error in deserialize_binary_message) and the queued cells never reached the kernel.
+            # AVX2, 2 cores, `lab_check.py --repeat-run`: lost 1 of 12 at once, 2 of 13 after the indicator
+            # only, 0 of 28 after SETTLE_S (no stale connection; the kernel restarted in each of the 20 logged)
+            page.wait_for_selector(IDLE_INDICATOR)
+            wait_kernel_settled(lab)
             page.locator(".lm-MenuBar-item", has_text="Kernel").first.click()
             page.locator(".lm-Menu-item:visible", has_text=RUN_ALL).first.click()
             page.locator(".jp-Dialog .jp-mod-accept").click()   # "Restart Kernel?": the accept button
@@ -493,12 +525,12 @@ def run_in_lab(chromium: str, lab: "Lab", rel: str, png: Path, timeout: float = 
     return {"seconds": time.time() - t0, "prompts": prompts}
 
 
-def run_check(chromium: str, out: Path, notebook: str = RUN_NOTEBOOK) -> bool:
+def run_check(chromium: str, out: Path, notebook: str = RUN_NOTEBOOK, tries: int = RUN_TRIES) -> bool:
     """Run ``notebook`` (a copy, with its jupytext pair, in a throw-away folder) in JupyterLab under
     the smoke profile (:func:`run_in_lab`) and judge what was saved (:func:`judge_saved`). Its
     figures and run costs go to the throw-away folder too; the working tree is untouched. A run whose
-    kernel connection was lost (:data:`STALL_S`) is tried once more (:data:`RUN_TRIES`) in a fresh
-    JupyterLab, on a fresh copy, and the printed line says so; any other failure fails the check."""
+    kernel connection was lost (:data:`STALL_S`) is tried again (up to ``tries``, :data:`RUN_TRIES`) in a
+    fresh JupyterLab, on a fresh copy, and the printed line says so; any other failure fails the check."""
     src = REPO / notebook
     tmp = Path(tempfile.mkdtemp(prefix="garnet-lab-run-"))
     root = tmp / "root"
@@ -508,7 +540,7 @@ def run_check(chromium: str, out: Path, notebook: str = RUN_NOTEBOOK) -> bool:
            "MPLBACKEND": None}   # None: unset, the kernel's own inline backend, as for a reader
     retried = ""
     try:
-        for attempt in range(1, RUN_TRIES + 1):
+        for attempt in range(1, tries + 1):
             for f in (src, src.with_suffix(".py")):  # a fresh copy each try
                 shutil.copy2(f, root / rel.parent / f.name)
             shutil.rmtree(tmp / "lab", ignore_errors=True)
@@ -520,11 +552,11 @@ def run_check(chromium: str, out: Path, notebook: str = RUN_NOTEBOOK) -> bool:
                 break
             except RuntimeError as e:
                 lost = "connection to the kernel was lost" in str(e)
-                if not lost or attempt == RUN_TRIES:
+                if not lost or attempt == tries:
                     print(f"FAIL run {notebook}: {e}\n{lab.log_tail(10)}", flush=True)
                     return False
                 retried = f"; tried again after: {e}"
-                print(f"lab-check: run {notebook}, try {attempt} of {RUN_TRIES}: {e}; trying again in a fresh "
+                print(f"lab-check: run {notebook}, try {attempt} of {tries}: {e}; trying again in a fresh "
                       f"JupyterLab\n{lab.log_tail(10)}", flush=True)
             finally:
                 lab.stop()
@@ -580,6 +612,21 @@ def tree_changes(before: dict, after: dict):
 
 
 # --------------------------------------------------------------------------- main
+def repeat_run(chromium: str, out: Path, notebook: str, n: int) -> int:
+    """Run :func:`run_check` ``n`` times with one try each and print how many passed: the measure
+    behind :data:`SETTLE_S` (a flaky race shows only over many tries). Returns 1 if any failed."""
+    from tqdm import tqdm
+
+    if n < 1:
+        raise SystemExit(f"lab-check: --repeat-run wants a count of at least 1, got {n}")
+    out.mkdir(parents=True, exist_ok=True)
+    passed = 0
+    for i in tqdm(range(n), desc=f"run {Path(notebook).name}", unit="try"):
+        passed += run_check(chromium, out, notebook, tries=1)
+    print(f"lab-check: run {notebook} {n} time(s), one try each: {passed} passed, {n - passed} failed", flush=True)
+    return 0 if passed == n else 1
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--notebooks", nargs="+", type=Path,
@@ -591,7 +638,11 @@ def main(argv=None) -> int:
     ap.add_argument("--run", default=RUN_NOTEBOOK, metavar="NOTEBOOK",
                     help=f"a notebook (repo-relative) to run in JupyterLab and save, in a copy (default {RUN_NOTEBOOK})")
     ap.add_argument("--no-run", action="store_true", help="only open the notebooks; run none")
+    ap.add_argument("--repeat-run", type=int, default=0, metavar="N",
+                    help="only the run check, N times with no second try, and a tally (how often a run is lost)")
     args = ap.parse_args(argv)
+    if args.repeat_run:
+        return repeat_run(ensure_chromium(args.chromium), args.out, args.run, args.repeat_run)
 
     t_start = time.time()
     root = args.root.resolve()
