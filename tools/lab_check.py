@@ -426,19 +426,23 @@ def judge_saved(nb: dict, py_text: str | None) -> tuple[dict, list]:
     return stats, problems
 
 
+def _any_busy(kernels: list[dict]) -> bool:
+    """Whether any kernel of a REST ``/api/kernels`` answer is not idle."""
+    return any(k.get("execution_state") != "idle" for k in kernels)
+
+
 def kernel_busy(lab: "Lab") -> bool:
     """Whether any kernel of the server is busy (REST ``/api/kernels``)."""
-    return any(k.get("execution_state") != "idle" for k in api(lab.base, lab.token, "/api/kernels"))
+    return _any_busy(api(lab.base, lab.token, "/api/kernels"))
 
 
-def wait_kernel_settled(lab: "Lab", settle: float | None = None, timeout: float = 120.0) -> None:
+def wait_kernel_settled(lab: "Lab", settle: float = SETTLE_S, timeout: float = 120.0) -> None:
     """Wait until every kernel of the server has read idle (REST) for ``settle`` seconds on end
     (:data:`SETTLE_S`), as a reader's pause before the first menu is; RuntimeError after ``timeout``."""
-    settle = SETTLE_S if settle is None else settle
     t0, since = time.time(), None
     while True:
         kernels = api(lab.base, lab.token, "/api/kernels")
-        idle = bool(kernels) and not kernel_busy(lab)
+        idle = bool(kernels) and not _any_busy(kernels)
         since = (since or time.time()) if idle else None
         if since and time.time() - since >= settle:
             return
@@ -621,7 +625,7 @@ def repeat_run(chromium: str, out: Path, notebook: str, n: int) -> int:
         raise SystemExit(f"lab-check: --repeat-run wants a count of at least 1, got {n}")
     out.mkdir(parents=True, exist_ok=True)
     passed = 0
-    for i in tqdm(range(n), desc=f"run {Path(notebook).name}", unit="try"):
+    for _ in tqdm(range(n), desc=f"run {Path(notebook).name}", unit="try"):
         passed += run_check(chromium, out, notebook, tries=1)
     print(f"lab-check: run {notebook} {n} time(s), one try each: {passed} passed, {n - passed} failed", flush=True)
     return 0 if passed == n else 1
